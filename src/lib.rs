@@ -1,0 +1,2 @@
+//! gctnet: GCT-Net inference in Rust.
+pub mod geometry;
