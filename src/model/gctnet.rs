@@ -1,0 +1,177 @@
+//! GCT-Net, the top level (spec, "GCT-Net (top level)"): two DS blocks, each halving the
+//! correspondences, a 2-channel head on the survivors, the weighted eight-point step, and
+//! the full-size verification (symmetric epipolar distance of every input correspondence
+//! to the estimated E).
+
+use candle_core::{DType, Result as CandleResult, Tensor};
+use candle_nn::VarBuilder;
+use nalgebra::Matrix3;
+
+use super::ds_block::DsBlock;
+use super::nn::Conv1x1;
+use super::{Config, Trace};
+use crate::error::{Error, InputError, Result};
+use crate::geometry::{self, Correspondence};
+
+/// Everything one forward pass computes, for a batch of `B` pairs of `N` correspondences.
+#[derive(Debug, Clone)]
+pub struct ForwardOutput {
+    /// The four stage logits `[w0, w1]` of `ds_0` (`[B, N]`, input order) and of `ds_1`
+    /// (`[B, N1]`, in the order of `keep[0]`).
+    pub logits: [Tensor; 4],
+    /// Kept indices of each DS block: `u32 [B, N1]` into the input, `u32 [B, N2]` into
+    /// `ds_0`'s kept set, each by descending `w1`.
+    pub keep: [Tensor; 2],
+    /// GCGT's guiding samples of each DS block (top `sample_rate` by `w0`).
+    pub sample: [Tensor; 2],
+    /// The eight-point head's logits, `[B, 2, N2]`.
+    pub w2: Tensor,
+    /// The essential matrix of each pair, unit Frobenius norm (its sign is arbitrary).
+    pub essential: Vec<Matrix3<f64>>,
+    /// Symmetric epipolar distance of every input correspondence to its pair's E, `[B][N]`.
+    pub epipolar_distance: Vec<Vec<f64>>,
+}
+
+#[derive(Debug, Clone)]
+pub struct GctNet {
+    pub ds_0: DsBlock,
+    pub ds_1: DsBlock,
+    pub linear: Conv1x1,
+    config: Config,
+    dtype: DType,
+}
+
+impl GctNet {
+    /// Builds the network from a [`VarBuilder`] rooted at the checkpoint's top level; it
+    /// computes in the builder's dtype (F32 or F64).
+    pub fn new(vb: VarBuilder, config: &Config) -> CandleResult<Self> {
+        Ok(Self {
+            ds_0: DsBlock::new(vb.pp("ds_0"), config, config.input_channels[0])?,
+            ds_1: DsBlock::new(vb.pp("ds_1"), config, config.input_channels[1])?,
+            linear: Conv1x1::new(vb.pp("linear"), config.channels, 2)?,
+            config: config.clone(),
+            dtype: vb.dtype(),
+        })
+    }
+
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// The dtype the network computes in.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
+    /// Checks `x [B, N, 4]`: float, enough points, all finite.
+    pub fn validate_input(&self, x: &Tensor) -> Result<()> {
+        let dims = x.dims();
+        if dims.len() != 3 || dims[2] != 4 || dims[0] == 0 {
+            return Err(InputError::BadShape(dims.to_vec()).into());
+        }
+        if !matches!(x.dtype(), DType::F32 | DType::F64) {
+            return Err(InputError::BadDtype(format!("{:?}", x.dtype())).into());
+        }
+        let min = self.config.min_points();
+        if dims[1] < min {
+            return Err(InputError::TooFewPoints { got: dims[1], min }.into());
+        }
+        let values = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+        if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+            let per_pair = dims[1] * 4;
+            return Err(InputError::NonFinite {
+                pair: at / per_pair,
+                index: (at % per_pair) / 4,
+                value: values[at],
+            }
+            .into());
+        }
+        Ok(())
+    }
+
+    /// The forward pass on `x [B, N, 4]` (rows `x1, y1, x2, y2`, camera-normalised).
+    pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
+        self.validate_input(x)?;
+        let x = x.to_dtype(self.dtype)?;
+        trace.record("x", &x);
+        let s0 = self.ds_0.forward(&x, &trace.scope("ds_0"))?;
+        let x1 = Self::second_input(&s0.x_kept, &s0.w0_kept, &s0.w1_kept)?;
+        trace.record("ds_1.input", &x1);
+        let s1 = self.ds_1.forward(&x1, &trace.scope("ds_1"))?;
+        trace.record("ds_1.x_ds", &s1.x_kept);
+        let w2 = self.linear.forward(&s1.features_kept)?;
+        trace.record("w2", &w2);
+        let essential = Self::essential(&s1.x_kept, &w2)?;
+        let epipolar_distance = Self::verify(&x, &essential)?;
+        if trace.is_on() {
+            let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();
+            trace.record(
+                "E",
+                &Tensor::from_vec(flat, (essential.len(), 9), x.device())?,
+            );
+            let n = x.dim(1)?;
+            let ed: Vec<f64> = epipolar_distance.concat();
+            trace.record(
+                "ed",
+                &Tensor::from_vec(ed, (essential.len(), n), x.device())?,
+            );
+        }
+        Ok(ForwardOutput {
+            logits: [s0.w0, s0.w1, s1.w0, s1.w1],
+            keep: [s0.keep, s1.keep],
+            sample: [s0.sample, s1.sample],
+            w2,
+            essential,
+            epipolar_distance,
+        })
+    }
+
+    /// `ds_1`'s input `[B, N1, 6]`: the kept coordinates and `relu(tanh(.))` of the kept
+    /// `w0` and `w1`.
+    pub fn second_input(
+        x_kept: &Tensor,
+        w0_kept: &Tensor,
+        w1_kept: &Tensor,
+    ) -> CandleResult<Tensor> {
+        let squash = |w: &Tensor| w.tanh()?.relu()?.unsqueeze(2);
+        Tensor::cat(&[x_kept.clone(), squash(w0_kept)?, squash(w1_kept)?], 2)
+    }
+
+    /// The weighted eight-point step of each pair, from the survivors' coordinates
+    /// `[B, N2, 4]` and the head's logits `[B, 2, N2]`, solved in f64.
+    pub fn essential(x_kept: &Tensor, w2: &Tensor) -> Result<Vec<Matrix3<f64>>> {
+        let corr = rows4(x_kept)?;
+        let logits = w2.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+        corr.iter()
+            .zip(&logits)
+            .enumerate()
+            .map(|(pair, (c, l))| {
+                let l: Vec<[f64; 2]> = l[0].iter().zip(&l[1]).map(|(&a, &b)| [a, b]).collect();
+                geometry::eight_point_from_logits(c, &l)
+                    .map_err(|source| Error::Geometry { pair, source })
+            })
+            .collect()
+    }
+
+    /// The full-size verification: symmetric epipolar distance of every correspondence of
+    /// `x [B, N, 4]` to its pair's E.
+    pub fn verify(x: &Tensor, essential: &[Matrix3<f64>]) -> Result<Vec<Vec<f64>>> {
+        Ok(rows4(x)?
+            .iter()
+            .zip(essential)
+            .map(|(c, e)| geometry::symmetric_epipolar_distance(c, e))
+            .collect())
+    }
+}
+
+/// `[B, N, 4]` -> per pair, its correspondences in f64.
+fn rows4(x: &Tensor) -> CandleResult<Vec<Vec<Correspondence>>> {
+    let v = x.to_dtype(DType::F64)?.to_vec3::<f64>()?;
+    Ok(v.into_iter()
+        .map(|pair| pair.into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect())
+        .collect())
+}
+
+fn row_major(e: &Matrix3<f64>) -> impl Iterator<Item = f64> + '_ {
+    (0..3).flat_map(move |i| (0..3).map(move |j| e[(i, j)]))
+}
