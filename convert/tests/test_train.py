@@ -1,0 +1,114 @@
+"""Training smoke tests at toy scale on the CPU (seconds): the loss is finite,
+it falls on a fixed batch, checkpoints have the authors' format, and resuming
+reproduces an uninterrupted run exactly."""
+
+import json
+
+import pytest
+import torch
+
+import reference
+import synthetic
+import train
+
+TOY = {"channels": 16, "gcet_clusters": 8, "gcgt_clusters": 16, "res_blocks": 1}
+
+
+def toy_model(seed=0):
+    torch.manual_seed(seed)
+    return reference.GCTNet(reference.GCTNetConfig.from_dict(TOY))
+
+
+def toy_batch(seed=0, b=4, n=96):
+    g = torch.Generator()
+    g.manual_seed(seed)
+    return synthetic.generate(b, n, g)
+
+
+def test_classification_loss_balances_and_weights():
+    # Against a hand computation: 1 positive (ed 0 -> eta = e^-1), 3 negatives;
+    # pos_weight = 3.
+    logits = torch.tensor([[2.0, -1.0, 0.5, 0.0]])
+    ed = torch.tensor([[0.0, 1.0, 1.0, 1.0]], dtype=torch.float64)
+    z = 2.0 * torch.exp(torch.tensor(-1.0))
+    expect = (
+        3 * -torch.log(torch.sigmoid(z))
+        - torch.log(torch.sigmoid(torch.tensor([1.0, -0.5, 0.0]))).sum()
+    ) / 4
+    torch.testing.assert_close(train.classification_loss(logits, ed), expect)
+
+
+def test_essential_loss_is_zero_at_gt_and_clamped():
+    pb = toy_batch()
+    e_gt = synthetic.essential_from_pose(pb.R, pb.t).reshape(-1, 9)
+    assert float(train.essential_loss(e_gt, pb.virt)) < 1e-8
+    wrong = torch.eye(3, dtype=torch.float64).expand(pb.R.shape[0], 3, 3).reshape(-1, 9)
+    value = float(train.essential_loss(wrong, pb.virt))
+    assert 0 < value <= train.ESS_MARGIN
+
+
+def test_loss_finite_and_decreases_on_a_fixed_batch():
+    torch.set_num_threads(1)
+    model = toy_model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    batch = toy_batch()
+    losses = []
+    for i in range(30):
+        parts = train.train_step(model, opt, batch, use_essential=i >= 10)
+        assert parts is not None and all(
+            map(lambda v: v == v and abs(v) < 1e6, parts.values())
+        )
+        losses.append(parts["cls"])
+    assert sum(losses[-5:]) / 5 < 0.8 * losses[0]
+
+
+def test_bf16_autocast_step_runs_with_fp32_geometry():
+    model = toy_model()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    parts = train.train_step(
+        model, opt, toy_batch(), use_essential=True, autocast_dtype=torch.bfloat16
+    )
+    assert parts is not None and parts["loss"] == parts["loss"]
+
+
+def run(out, iterations, resume=False):
+    argv = [
+        "--out", str(out), "--iterations", str(iterations), "--batch-size", "3", "--n", "64",
+        "--val-every", "2", "--log-every", "1", "--val-pairs", "2", "--val-n", "64",
+        "--ess-warmup", "2", "--model-config", json.dumps(TOY), "--seed", "5",
+    ]  # fmt: skip
+    return train.main(argv + (["--resume"] if resume else []))
+
+
+def test_checkpoint_format_and_resume_is_exact(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    run(straight, 4)
+    run(split, 2)
+    first = torch.load(split / "checkpoint.pth", weights_only=True)
+    assert first["epoch"] == 2
+    run(split, 4, resume=True)
+    a = torch.load(straight / "checkpoint.pth", weights_only=True)
+    b = torch.load(split / "checkpoint.pth", weights_only=True)
+    assert {"epoch", "state_dict", "best_acc", "optimizer"} <= set(a)
+    assert a["epoch"] == b["epoch"] == 4
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for k in a["state_dict"]:
+        assert torch.equal(a["state_dict"][k], b["state_dict"][k]), k
+    # Resume changed the weights (it trained) and reproduced them bit for bit.
+    assert not torch.equal(
+        first["state_dict"]["linear.weight"], b["state_dict"]["linear.weight"]
+    )
+    assert torch.equal(a["generator"], b["generator"])
+    best = torch.load(straight / "model_best.pth", weights_only=True)
+    assert isinstance(best["best_acc"], float) and best["epoch"] in (2, 4)
+    lines = [json.loads(x) for x in (straight / "log.jsonl").read_text().splitlines()]
+    vals = [x for x in lines if "val" in x]
+    assert {"synthetic", "motorcycle"} <= set(vals[-1]["val"])
+    assert {"mAP@5", "mAP@20", "precision", "recall", "f1"} <= set(
+        vals[-1]["val"]["synthetic"]
+    )
+
+
+def test_resume_without_checkpoint_is_an_error(tmp_path):
+    with pytest.raises(SystemExit, match="no such file"):
+        run(tmp_path, 2, resume=True)
