@@ -159,6 +159,67 @@ def save_checkpoint(
     tmp.replace(path)
 
 
+PART_BYTES = 15 * 2**20  # under the device tool's 16 MiB per returned file
+
+
+def export_parts(
+    checkpoint: pathlib.Path, out_dir: pathlib.Path, part_bytes: int = PART_BYTES
+) -> list:
+    """Split a checkpoint's float32 state dict (no optimizer) into files of at most
+    ~part_bytes each, so that it can leave a machine that returns small files only.
+    join_parts() reassembles an authors'-format checkpoint bit for bit."""
+    ck = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    parts, current, size = [], {}, 0
+    for k, v in ck["state_dict"].items():
+        nbytes = v.numel() * v.element_size()
+        if current and size + nbytes > part_bytes:
+            parts.append(current)
+            current, size = {}, 0
+        current[k] = v
+        size += nbytes
+    parts.append(current)
+    meta = {k: ck[k] for k in ("epoch", "best_acc", "config", "best_key") if k in ck}
+    names = []
+    for i, part in enumerate(parts):
+        name = out_dir / f"{checkpoint.stem}.part{i}of{len(parts)}.pth"
+        torch.save({**meta, "state_dict": part, "order": list(ck["state_dict"])}, name)
+        names.append(name)
+    return names
+
+
+def join_parts(part_dir: pathlib.Path, stem: str, out: pathlib.Path) -> pathlib.Path:
+    files = sorted(part_dir.glob(f"{stem}.part*of*.pth"))
+    if not files:
+        raise SystemExit(f"train: --join: no {stem}.part*of*.pth under {part_dir}")
+    loaded = [torch.load(f, map_location="cpu", weights_only=True) for f in files]
+    total = int(files[0].name.rsplit("of", 1)[1].split(".")[0])
+    if len(files) != total:
+        raise SystemExit(
+            f"train: --join: {len(files)} of {total} parts of {stem} under {part_dir}"
+        )
+    merged = {}
+    for part in loaded:
+        merged.update(part["state_dict"])
+    order = loaded[0]["order"]
+    if sorted(order) != sorted(merged):
+        raise SystemExit(
+            f"train: --join: parts of {stem} do not hold the keys they list"
+        )
+    first = loaded[0]
+    ck = {
+        "epoch": first["epoch"],
+        "state_dict": {k: merged[k] for k in order},
+        "best_acc": first["best_acc"],
+        "optimizer": {},
+        "config": first.get("config"),
+        "best_key": first.get("best_key", []),
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ck, out)
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         description="Train GCT-Net on synthetic two-view pairs."
@@ -196,11 +257,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--resume", action="store_true", help="continue from OUT/checkpoint.pth"
     )
+    p.add_argument(
+        "--export-parts",
+        type=pathlib.Path,
+        help="after training, split OUT/model_best.pth (weights only) into <15 MiB files here",
+    )
+    p.add_argument(
+        "--join",
+        type=pathlib.Path,
+        metavar="DIR",
+        help="no training: rebuild OUT/model_best.pth from the parts in DIR",
+    )
     return p
 
 
 def main(argv=None) -> dict:
     args = build_parser().parse_args(argv)
+    if args.join:
+        path = join_parts(args.join, "model_best", args.out / "model_best.pth")
+        return {"joined": str(path)}
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     if args.tf32:

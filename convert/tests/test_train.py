@@ -112,3 +112,62 @@ def test_checkpoint_format_and_resume_is_exact(tmp_path):
 def test_resume_without_checkpoint_is_an_error(tmp_path):
     with pytest.raises(SystemExit, match="no such file"):
         run(tmp_path, 2, resume=True)
+
+
+def test_export_parts_and_join_round_trip(tmp_path):
+    run(tmp_path / "run", 2)
+    best = tmp_path / "run" / "model_best.pth"
+    parts = train.export_parts(best, tmp_path / "parts", part_bytes=20_000)
+    assert len(parts) > 2 and all(p.stat().st_size < 60_000 for p in parts)
+    joined = train.join_parts(tmp_path / "parts", "model_best", tmp_path / "joined.pth")
+    a = torch.load(best, weights_only=True)
+    b = torch.load(joined, weights_only=True)
+    assert list(a["state_dict"]) == list(b["state_dict"])
+    assert all(
+        torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"]
+    )
+    assert b["epoch"] == a["epoch"] and b["best_acc"] == a["best_acc"]
+    parts[0].unlink()
+    with pytest.raises(SystemExit, match="parts"):
+        train.join_parts(tmp_path / "parts", "model_best", tmp_path / "again.pth")
+
+
+def test_pose_errors_and_map_against_known_rotations():
+    import math
+
+    import numpy as np
+
+    import evaluate
+
+    def rz(deg):
+        c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
+        return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+    for deg in (0.5, 7.0, 30.0, 170.0):
+        eq, et = evaluate.pose_errors(
+            rz(deg), np.array([0, 0, -2.0]), np.eye(3), np.array([0, 0, 1.0])
+        )
+        assert abs(eq - deg) < 1e-6
+        assert et < 1e-5  # the translation error ignores sign and scale
+    _, et = evaluate.pose_errors(
+        np.eye(3), np.array([1.0, 1.0, 0]), np.eye(3), np.array([1.0, 0, 0])
+    )
+    assert abs(et - 45.0) < 1e-6
+    # Three pairs with max errors 3, 12 and 50 deg: accuracies at 5/10/15/20 are
+    # 1/3, 1/3, 2/3, 2/3.
+    m = evaluate.map_scores([(3.0, 1.0), (2.0, 12.0), (50.0, 1.0)])
+    assert abs(m["mAP@5"] - 1 / 3) < 1e-12
+    assert abs(m["mAP@10"] - 1 / 3) < 1e-12
+    assert abs(m["mAP@20"] - 0.5) < 1e-12
+    assert evaluate.prf(np.array([1, 1, 0, 0], bool), np.array([1, 0, 1, 0], bool)) == (
+        0.5,
+        0.5,
+        0.5,
+    )
+
+
+def test_opencv_baseline_solves_the_bundled_pair():
+    import evaluate
+
+    m = evaluate.evaluate_opencv("RANSAC", evaluate.motorcycle_dataset())
+    assert m["mAP@5"] == 1.0 and m["err_q_median"] < 1.0
