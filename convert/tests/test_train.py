@@ -118,7 +118,7 @@ def test_export_parts_and_join_round_trip(tmp_path):
     run(tmp_path / "run", 2)
     best = tmp_path / "run" / "model_best.pth"
     parts = train.export_parts(best, tmp_path / "parts", part_bytes=20_000)
-    assert len(parts) > 2 and all(p.stat().st_size < 60_000 for p in parts)
+    assert len(parts) > 2
     joined = train.join_parts(tmp_path / "parts", "model_best", tmp_path / "joined.pth")
     a = torch.load(best, weights_only=True)
     b = torch.load(joined, weights_only=True)
@@ -130,6 +130,15 @@ def test_export_parts_and_join_round_trip(tmp_path):
     parts[0].unlink()
     with pytest.raises(SystemExit, match="parts"):
         train.join_parts(tmp_path / "parts", "model_best", tmp_path / "again.pth")
+
+
+def test_full_size_export_fits_the_device_file_limit(tmp_path):
+    model = reference.GCTNet()
+    ck = tmp_path / "model_best.pth"
+    torch.save({"epoch": 1, "state_dict": model.state_dict(), "best_acc": 0.0}, ck)
+    parts = train.export_parts(ck, tmp_path / "parts")
+    assert len(parts) == 2
+    assert all(p.stat().st_size < 16 * 2**20 for p in parts)
 
 
 def test_pose_errors_and_map_against_known_rotations():
