@@ -2,20 +2,43 @@
 //!
 //! Implements ARCHITECTURE.md § Geometry: the weighted eight-point solve that turns
 //! the network's last logits into an essential matrix, the symmetric epipolar
-//! distance used for verification and inlier decisions, and (in later files) the
-//! relative pose with OpenCV `recoverPose` semantics and the evaluation metrics.
+//! distance used for verification and inlier decisions, the relative pose with
+//! OpenCV `recoverPose` semantics, and the evaluation metrics (pose errors, mAP,
+//! precision / recall / F1).
+//!
+//! ```
+//! use gctnet::geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
+//! # fn demo(corr: &[[f64; 4]], w: &[f64]) -> Result<(), gctnet::geometry::GeometryError> {
+//! let e = weighted_eight_point(corr, w)?;
+//! let inlier: Vec<bool> = symmetric_epipolar_distance(corr, &e).iter().map(|&d| d < 1e-4).collect();
+//! let pose = recover_pose(&e, corr, Some(&inlier))?;
+//! println!("R = {}, t = {}, {} points in front", pose.pose.r, pose.pose.t, pose.inliers);
+//! # Ok(()) }
+//! ```
 //!
 //! All coordinates are camera-normalised (`K^-1 [u, v, 1]`); the convention is
 //! `x2^T E x1 = 0`. Nothing here depends on candle.
 
+mod camera;
 mod eight_point;
 mod epipolar;
+mod metrics;
+mod pose;
 mod svd;
 
+pub use camera::{normalize_correspondences, Intrinsics};
 pub use eight_point::{
     eight_point_from_logits, network_weights, project_to_essential, weighted_eight_point,
 };
 pub use epipolar::{sampson_distance, symmetric_epipolar_distance};
+pub use metrics::{
+    map_at, pose_error, precision_recall_f1, quaternion_from_matrix, try_precision_recall_f1, Prf,
+    FAILED_POSE_ERROR,
+};
+pub use pose::{
+    decompose_essential, evaluation_pose, recover_pose, recover_pose_candidates, Pose,
+    RecoveredPose, DISTANCE_THRESHOLD, EVALUATION_MIN_POINTS,
+};
 
 /// (x1, y1, x2, y2): camera-normalised coordinates of one correspondence, image 1 then 2.
 pub type Correspondence = [f64; 4];

@@ -65,6 +65,17 @@ fn descending<const N: usize>(a: &SMatrix<f64, N, N>) -> ([usize; N], [f64; N]) 
     (order, sorted)
 }
 
+/// The right singular vector of the smallest singular value of a square matrix
+/// (unit norm, sign arbitrary): the homogeneous least-squares solution of `A x = 0`.
+pub(crate) fn smallest_right_singular_vector<const N: usize>(
+    a: &SMatrix<f64, N, N>,
+) -> SMatrix<f64, N, 1> {
+    let mut w = *a;
+    let v = jacobi(&mut w);
+    let (order, _) = descending(&w);
+    v.column(order[N - 1]).into_owned()
+}
+
 /// `m = U diag(s) V^T` with `s` descending and `U`, `V` orthogonal (returns `V`, not
 /// `V^T`). The third left vector is completed as `±u0 x u1`, which stays exact when
 /// `m` has rank 2 (every essential matrix), where `a_2 / s_2` would be 0/0.

@@ -1,0 +1,795 @@
+//! Geometry against closed-form truth and OpenCV (issue 4; ARCHITECTURE.md § Geometry).
+//!
+//! The OpenCV cases come from `convert/make_geometry_cases.py` (see
+//! `testdata/geometry/manifest.json`): `cargo test --release --test geometry -- --nocapture`
+//! prints the agreement table and every disagreement.
+
+use std::f64::consts::PI;
+use std::path::PathBuf;
+
+use gctnet::geometry::*;
+use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
+
+// ---------------------------------------------------------------- helpers
+
+/// Small deterministic generator (SplitMix64) so scenes need no crate.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next()
+    }
+}
+
+/// A noise-free scene: points in front of both cameras at depths 3..10, unit baseline.
+fn scene(rng: &mut Rng, n: usize, angle_deg: f64) -> (Vec<Correspondence>, Pose) {
+    let axis = Unit::new_normalize(Vector3::new(
+        rng.uniform(-1.0, 1.0),
+        rng.uniform(-1.0, 1.0),
+        rng.uniform(-1.0, 1.0),
+    ));
+    let r = Rotation3::from_axis_angle(&axis, angle_deg.to_radians()).into_inner();
+    let t = Vector3::new(
+        rng.uniform(-1.0, 1.0),
+        rng.uniform(-1.0, 1.0),
+        rng.uniform(-1.0, 1.0),
+    )
+    .normalize();
+    let mut corr = Vec::new();
+    while corr.len() < n {
+        let z = rng.uniform(3.0, 10.0);
+        let x = Vector3::new(rng.uniform(-0.6, 0.6) * z, rng.uniform(-0.6, 0.6) * z, z);
+        let y = r * x + t;
+        if y[2] > 0.5 {
+            corr.push([x[0] / x[2], x[1] / x[2], y[0] / y[2], y[1] / y[2]]);
+        }
+    }
+    (corr, Pose { r, t })
+}
+
+fn dist_up_to_sign(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    (a - b).amax().min((a + b).amax())
+}
+
+fn unit_e(p: &Pose) -> Matrix3<f64> {
+    let e = p.essential();
+    e / e.norm()
+}
+
+// ---------------------------------------------------------------- closed form
+
+#[test]
+fn noise_free_scenes_recover_e_r_t() {
+    let mut rng = Rng(4);
+    let mut worst = (0.0f64, 0.0f64, 0.0f64);
+    for i in 0..50 {
+        let (corr, gt) = scene(&mut rng, 40 + 4 * i, 2.0 + i as f64);
+        let w: Vec<f64> = (0..corr.len()).map(|_| rng.uniform(0.1, 1.0)).collect();
+        let e = weighted_eight_point(&corr, &w).unwrap();
+        let de = dist_up_to_sign(&e, &unit_e(&gt));
+        assert!(de < 1e-9, "scene {i}: E off by {de:e}");
+        assert!((e.norm() - 1.0).abs() < 1e-12);
+        let rec = recover_pose(&e, &corr, None).unwrap();
+        let dr = (rec.pose.r - gt.r).amax();
+        let dt = (rec.pose.t - gt.t).amax();
+        assert!(
+            dr < 1e-9 && dt < 1e-9,
+            "scene {i}: R off {dr:e}, t off {dt:e}"
+        );
+        assert_eq!(
+            rec.inliers,
+            corr.len(),
+            "scene {i}: every point is in front"
+        );
+        assert!(rec.mask.iter().all(|&b| b));
+        // The evaluation path on the same scene gives the same pose.
+        let ed = symmetric_epipolar_distance(&corr, &e);
+        let ev = evaluation_pose(&e, &corr, &ed).unwrap().unwrap();
+        assert!((ev.pose.r - gt.r).amax() < 1e-9 && (ev.pose.t - gt.t).amax() < 1e-9);
+        let (eq, et) = pose_error(&rec.pose, &gt);
+        worst = (worst.0.max(de), worst.1.max(eq), worst.2.max(et));
+    }
+    println!(
+        "noise-free: max |E - E_gt| {:e}, max err_q {:e}, max err_t {:e}",
+        worst.0, worst.1, worst.2
+    );
+}
+
+#[test]
+fn network_weights_follow_the_spec_form() {
+    let logits: [[f64; 2]; 3] = [[0.0, 0.0], [2.0, -1.0], [-3.0, 0.5]];
+    let raw: Vec<f64> = logits
+        .iter()
+        .map(|&[a, b]| b.exp() / (1.0 + (-a).exp()))
+        .collect();
+    let s: f64 = raw.iter().sum::<f64>() + 1e-5;
+    for (w, r) in network_weights(&logits).iter().zip(&raw) {
+        assert!((w - r / s).abs() < 1e-15);
+    }
+    // Network form and the plain form agree, and the weights matter.
+    let mut rng = Rng(9);
+    let (mut corr, _) = scene(&mut rng, 30, 10.0);
+    corr[0][2] += 0.3; // one gross outlier
+    let mut logits: Vec<[f64; 2]> = vec![[3.0, 0.0]; corr.len()];
+    logits[0] = [-30.0, 0.0];
+    let e1 = eight_point_from_logits(&corr, &logits).unwrap();
+    let e2 = weighted_eight_point(&corr, &network_weights(&logits)).unwrap();
+    assert!(dist_up_to_sign(&e1, &e2) < 1e-12);
+    let uniform = weighted_eight_point(&corr, &vec![1.0; corr.len()]).unwrap();
+    assert!(dist_up_to_sign(&e1, &uniform) > 1e-3);
+}
+
+#[test]
+fn projection_gives_the_nearest_essential_matrix() {
+    let mut rng = Rng(11);
+    let (_, gt) = scene(&mut rng, 8, 20.0);
+    let e = unit_e(&gt);
+    assert!(
+        (project_to_essential(&e) - e).amax() < 1e-14,
+        "an essential matrix is a fixed point"
+    );
+    let mut noisy = e;
+    for v in noisy.iter_mut() {
+        *v += rng.uniform(-1e-2, 1e-2);
+    }
+    let p = project_to_essential(&noisy);
+    let s = p.singular_values();
+    let mut s = [s[0], s[1], s[2]];
+    s.sort_by(|a, b| b.total_cmp(a));
+    assert!(
+        (s[0] - s[1]).abs() < 1e-13 && s[2].abs() < 1e-13,
+        "singular values {s:?}"
+    );
+    // Nearest: no worse than the true essential matrix rescaled optimally.
+    let scaled = e * (e.dot(&noisy));
+    assert!((p - noisy).norm() <= (scaled - noisy).norm() + 1e-15);
+}
+
+#[test]
+fn decomposition_contains_the_truth_in_opencv_structure() {
+    let mut rng = Rng(12);
+    for i in 0..20 {
+        let (_, gt) = scene(&mut rng, 8, 5.0 + 4.0 * i as f64);
+        let c = decompose_essential(&unit_e(&gt)).unwrap();
+        assert_eq!(c[0].r, c[2].r);
+        assert_eq!(c[1].r, c[3].r);
+        assert_eq!(c[0].t, -c[2].t);
+        assert_eq!(c[0].t, c[1].t);
+        for p in &c {
+            assert!((p.r.determinant() - 1.0).abs() < 1e-12);
+            assert!((p.r.transpose() * p.r - Matrix3::identity()).amax() < 1e-12);
+            assert!(dist_up_to_sign(&unit_e(p), &unit_e(&gt)) < 1e-12);
+        }
+        let hits = c
+            .iter()
+            .filter(|p| (p.r - gt.r).amax() < 1e-12 && (p.t - gt.t).amax() < 1e-12)
+            .count();
+        assert_eq!(hits, 1, "exactly one candidate is the truth");
+    }
+}
+
+#[test]
+fn distances_match_the_closed_form() {
+    // E = [t]_x with t = (1, 0, 0), R = I: epipolar lines are y = const in both
+    // images, so both point-to-line distances are |y1 - y2|, with unit line normals.
+    let e = Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0);
+    let corr = [
+        [0.3, 0.1, -0.2, 0.25],
+        [0.0, 0.0, 5.0, 0.0],
+        [1.0, -2.0, 3.0, 1.0],
+    ];
+    let ed = symmetric_epipolar_distance(&corr, &e);
+    let sd = sampson_distance(&corr, &e);
+    for (i, c) in corr.iter().enumerate() {
+        let d2 = (c[1] - c[3]).powi(2);
+        assert!(
+            (ed[i] - 2.0 * d2 / (1.0 + 1e-15)).abs() <= 1e-15 * d2.max(1.0),
+            "ed {i}"
+        );
+        assert!(
+            (sd[i] - d2 / 2.0).abs() <= 1e-15 * d2.max(1.0),
+            "sampson {i}"
+        );
+    }
+    // General E: the spec's ed is the sum of the squared point-to-line distances in
+    // both images (up to its 1e-15 terms), measured here with explicit line geometry.
+    let mut rng = Rng(13);
+    let (corr, gt) = scene(&mut rng, 40, 15.0);
+    let noisy: Vec<Correspondence> = corr
+        .iter()
+        .map(|c| {
+            [
+                c[0],
+                c[1],
+                c[2] + rng.uniform(-0.01, 0.01),
+                c[3] + rng.uniform(-0.01, 0.01),
+            ]
+        })
+        .collect();
+    let e = unit_e(&gt);
+    let ed = symmetric_epipolar_distance(&noisy, &e);
+    for (c, d) in noisy.iter().zip(&ed) {
+        let l2 = e * Vector3::new(c[0], c[1], 1.0);
+        let l1 = e.transpose() * Vector3::new(c[2], c[3], 1.0);
+        let line_dist =
+            |l: &Vector3<f64>, x: f64, y: f64| (l[0] * x + l[1] * y + l[2]) / l.xy().norm();
+        let want = line_dist(&l2, c[2], c[3]).powi(2) + line_dist(&l1, c[0], c[1]).powi(2);
+        assert!((d - want).abs() <= 1e-12 * want + 1e-20, "{d} vs {want}");
+    }
+    // Points on their lines have zero distance; the pair of epipoles gives 0, not NaN.
+    assert!(symmetric_epipolar_distance(&corr, &e)
+        .iter()
+        .all(|&d| d < 1e-25));
+    assert_eq!(
+        sampson_distance(&[[0.0, 0.0, 0.0, 0.0]], &Matrix3::zeros()),
+        vec![0.0]
+    );
+}
+
+#[test]
+fn metrics_closed_form() {
+    let gt = Pose {
+        r: Matrix3::identity(),
+        t: Vector3::new(0.0, 0.0, 1.0),
+    };
+    for deg in [0.5, 3.0, 20.0, 90.0, 170.0] {
+        let a = f64::to_radians(deg);
+        let est = Pose {
+            r: Rotation3::from_axis_angle(&Vector3::y_axis(), a).into_inner(),
+            t: Vector3::new(a.sin(), 0.0, -a.cos()) * 3.0,
+        };
+        let (eq, et) = pose_error(&est, &gt);
+        assert!((eq - a).abs() < 1e-9, "{deg}: err_q {eq}");
+        // Sign-free: the direction error of -t at angle a is min(a, pi - a).
+        let want_t = (PI - a).min(a);
+        assert!((et - want_t).abs() < 1e-9, "{deg}: err_t {et}");
+    }
+    let zero_t = Pose {
+        r: gt.r,
+        t: Vector3::zeros(),
+    };
+    assert!((pose_error(&zero_t, &gt).1 - PI / 2.0).abs() < 1e-12);
+    let d = f64::to_radians;
+    let errs = [
+        (d(1.0), d(2.0)),   // < 5
+        (d(4.0), d(7.0)),   // < 10
+        (d(12.0), d(1.0)),  // < 15
+        (d(19.9), d(19.0)), // < 20
+        (d(5.0), d(0.0)),   // exactly 5: not below 5
+        FAILED_POSE_ERROR,
+    ];
+    assert!((map_at(&errs, 5) - 1.0 / 6.0).abs() < 1e-15);
+    assert!((map_at(&errs, 10) - (1.0 / 6.0 + 3.0 / 6.0) / 2.0).abs() < 1e-15);
+    let m20 = (1.0 + 3.0 + 4.0 + 5.0) / 6.0 / 4.0;
+    assert!((map_at(&errs, 20) - m20).abs() < 1e-15);
+    assert!(map_at(&[], 5).is_nan() && map_at(&errs, 4).is_nan());
+    assert!(map_at(&[(f64::NAN, 0.0)], 20) == 0.0);
+
+    let p = precision_recall_f1(&[true, true, false, false], &[true, false, true, false]);
+    assert_eq!((p.precision, p.recall, p.f1), (0.5, 0.5, 0.5));
+    let p = precision_recall_f1(&[true, true, true, false], &[true, true, false, false]);
+    assert!((p.f1 - 0.8).abs() < 1e-15);
+    let none = precision_recall_f1(&[false; 3], &[false; 3]);
+    assert_eq!((none.precision, none.recall, none.f1), (0.0, 0.0, 0.0));
+    assert!(precision_recall_f1(&[true], &[true, false]).f1.is_nan());
+    assert!(try_precision_recall_f1(&[true], &[true, false]).is_err());
+}
+
+#[test]
+fn intrinsics_round_trip() {
+    let k = Intrinsics {
+        fx: 500.0,
+        fy: 480.0,
+        cx: 320.0,
+        cy: 240.0,
+    };
+    assert_eq!(Intrinsics::from_matrix(&k.to_matrix()).unwrap(), k);
+    let p = k.normalize([820.0, 0.0]);
+    assert_eq!(p, [1.0, -0.5]);
+    assert_eq!(k.denormalize(p), [820.0, 0.0]);
+    let k2 = Intrinsics {
+        fx: 1.0,
+        fy: 1.0,
+        cx: 0.0,
+        cy: 0.0,
+    };
+    let n = normalize_correspondences(&[[820.0, 0.0, 3.0, 4.0]], &k, &k2);
+    assert_eq!(n, vec![[1.0, -0.5, 3.0, 4.0]]);
+    let mut skewed = k.to_matrix();
+    skewed[(0, 1)] = 0.5;
+    assert!(Intrinsics::from_matrix(&skewed).is_err());
+    assert!(Intrinsics::from_matrix(&Matrix3::zeros()).is_err());
+}
+
+#[test]
+fn degenerate_input_is_an_error() {
+    let mut rng = Rng(5);
+    let (corr, gt) = scene(&mut rng, 12, 10.0);
+    let e = gt.essential();
+    let w = vec![1.0; 12];
+    use GeometryError as G;
+    let err = |r: Result<Matrix3<f64>, GeometryError>| r.unwrap_err();
+    assert_eq!(
+        err(weighted_eight_point(&corr[..7], &w[..7])),
+        G::TooFewPoints { needed: 8, got: 7 }
+    );
+    assert_eq!(
+        err(weighted_eight_point(&corr, &[0.0; 12])),
+        G::AllWeightsZero { count: 12 }
+    );
+    let mut few = vec![0.0; 12];
+    few[..7].fill(1.0);
+    assert_eq!(
+        err(weighted_eight_point(&corr, &few)),
+        G::TooFewPoints { needed: 8, got: 7 }
+    );
+    let mut nan = corr.clone();
+    nan[3][2] = f64::NAN;
+    assert_eq!(
+        err(weighted_eight_point(&nan, &w)),
+        G::NonFinite {
+            array: "correspondences",
+            index: 3
+        }
+    );
+    let mut wn = w.clone();
+    wn[5] = f64::INFINITY;
+    assert_eq!(
+        err(weighted_eight_point(&corr, &wn)),
+        G::NonFinite {
+            array: "weights",
+            index: 5
+        }
+    );
+    wn[5] = -1.0;
+    assert!(matches!(
+        err(weighted_eight_point(&corr, &wn)),
+        G::NegativeWeight { index: 5, .. }
+    ));
+    assert!(matches!(
+        err(weighted_eight_point(&corr, &w[..11])),
+        G::LengthMismatch { .. }
+    ));
+    let mut huge = w.clone();
+    huge[0] = 1e308;
+    huge[1] = 1e308;
+    assert!(matches!(
+        err(weighted_eight_point(&corr, &huge)),
+        G::Degenerate { .. }
+    ));
+    let mut l = vec![[0.0, 0.0]; 12];
+    l[2][1] = f64::NAN;
+    assert_eq!(
+        err(eight_point_from_logits(&corr, &l)),
+        G::NonFinite {
+            array: "logits",
+            index: 2
+        }
+    );
+    // exp overflow in the spec's weight formula is caught, not solved.
+    l[2] = [0.0, 1000.0];
+    assert!(eight_point_from_logits(&corr, &l).is_err());
+
+    assert!(decompose_essential(&Matrix3::zeros()).is_err());
+    let mut en = e;
+    en[(1, 1)] = f64::NAN;
+    assert!(decompose_essential(&en).is_err());
+    assert!(recover_pose(&en, &corr, None).is_err());
+    assert!(recover_pose(&e, &[], None).is_err());
+    assert!(recover_pose(&e, &nan, None).is_err());
+    assert!(recover_pose(&e, &corr, Some(&[true; 3])).is_err());
+    let ed = symmetric_epipolar_distance(&corr, &e);
+    assert!(evaluation_pose(&e, &corr, &ed[..5]).is_err());
+    let mut edn = ed.clone();
+    edn[0] = f64::NAN;
+    assert!(evaluation_pose(&e, &corr, &edn).is_err());
+    // Too few selected is the spec's failure, not an error.
+    assert!(evaluation_pose(&e, &corr[..4], &ed[..4]).unwrap().is_none());
+    assert!(evaluation_pose(&e, &corr[..1], &ed[..1]).unwrap().is_none());
+}
+
+#[test]
+fn recover_pose_respects_the_input_mask_and_ties() {
+    let mut rng = Rng(6);
+    let (corr, gt) = scene(&mut rng, 30, 12.0);
+    let e = gt.essential();
+    let mut m = vec![true; 30];
+    m[..10].fill(false);
+    let rec = recover_pose(&e, &corr, Some(&m)).unwrap();
+    assert_eq!(rec.inliers, 20);
+    assert_eq!(rec.mask, m);
+    // An all-false mask ties all four at zero: OpenCV then returns (R1, t).
+    let none = recover_pose(&e, &corr, Some(&[false; 30])).unwrap();
+    let c = decompose_essential(&e).unwrap();
+    assert_eq!((none.inliers, none.pose), (0, c[0]));
+}
+
+// ---------------------------------------------------------------- OpenCV cases
+
+struct Cases {
+    offsets: Vec<i64>,
+    f: std::collections::HashMap<&'static str, Vec<f64>>,
+    i: std::collections::HashMap<&'static str, Vec<i64>>,
+    b: std::collections::HashMap<&'static str, Vec<bool>>,
+}
+
+type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
+
+fn read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
+    npz.by_name(name)
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+        .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
+        .into_vec::<T>()
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+}
+
+fn load() -> Cases {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata/geometry/cases.npz");
+    let mut npz = npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (run convert/make_geometry_cases.py)",
+            path.display()
+        )
+    });
+    let mut f = std::collections::HashMap::new();
+    for k in [
+        "corr",
+        "ed",
+        "noise",
+        "outlier_share",
+        "e",
+        "r_gt",
+        "t_gt",
+        "r_all",
+        "t_all",
+        "r_mask",
+        "t_mask",
+        "r_eval",
+        "t_eval",
+        "err",
+        "map",
+        "cv_r1",
+        "cv_r2",
+        "cv_t",
+    ] {
+        f.insert(k, read::<f64>(&mut npz, k));
+    }
+    let mut i = std::collections::HashMap::new();
+    for k in [
+        "category",
+        "source",
+        "good_all",
+        "good_mask",
+        "good_eval",
+        "eval_ok",
+    ] {
+        i.insert(k, read::<i64>(&mut npz, k));
+    }
+    let mut b = std::collections::HashMap::new();
+    for k in [
+        "label",
+        "mask_in",
+        "mask_all",
+        "mask_mask",
+        "sel",
+        "mask_eval",
+    ] {
+        b.insert(
+            k,
+            read::<u8>(&mut npz, k)
+                .into_iter()
+                .map(|v| v != 0)
+                .collect(),
+        );
+    }
+    let offsets = read::<i64>(&mut npz, "offsets");
+    Cases { offsets, f, i, b }
+}
+
+impl Cases {
+    fn n(&self) -> usize {
+        self.offsets.len() - 1
+    }
+    fn range(&self, c: usize) -> std::ops::Range<usize> {
+        self.offsets[c] as usize..self.offsets[c + 1] as usize
+    }
+    fn corr(&self, c: usize) -> Vec<Correspondence> {
+        let v = &self.f["corr"];
+        self.range(c)
+            .map(|p| [v[4 * p], v[4 * p + 1], v[4 * p + 2], v[4 * p + 3]])
+            .collect()
+    }
+    fn mat(&self, k: &str, c: usize) -> Matrix3<f64> {
+        Matrix3::from_row_slice(&self.f[k][9 * c..9 * c + 9])
+    }
+    fn vec3(&self, k: &str, c: usize) -> Vector3<f64> {
+        Vector3::from_column_slice(&self.f[k][3 * c..3 * c + 3])
+    }
+    fn mask(&self, k: &str, c: usize) -> Vec<bool> {
+        self.b[k][self.range(c)].to_vec()
+    }
+}
+
+const CATEGORIES: [&str; 7] = [
+    "general",
+    "large_rotation",
+    "small_baseline",
+    "far_points",
+    "near_planar",
+    "forward_motion",
+    "noise_free",
+];
+const SOURCES: [&str; 3] = ["ransac", "gt_perturbed", "eight_point"];
+
+/// Compares one call form; `None` when Rust and OpenCV agree, else the reason.
+fn compare(
+    ours: &RecoveredPose,
+    cands: &[RecoveredPose; 4],
+    r: &Matrix3<f64>,
+    t: &Vector3<f64>,
+    good: i64,
+    mask: &[bool],
+) -> Option<String> {
+    let dr = (ours.pose.r - r).amax();
+    let dt = (ours.pose.t - t).amax();
+    let same_mask = ours.mask == mask;
+    if dr < 1e-6 && dt < 1e-6 && ours.inliers as i64 == good && same_mask {
+        return None;
+    }
+    let counts: Vec<usize> = cands.iter().map(|c| c.inliers).collect();
+    let max = *counts.iter().max().unwrap();
+    let tie = counts.iter().filter(|&&c| c == max).count() > 1;
+    let diff = ours.mask.iter().zip(mask).filter(|(a, b)| a != b).count();
+    Some(format!(
+        "|dR| {dr:.1e} |dt| {dt:.1e} inliers ours {} cv {good}, {diff} mask entries differ, \
+         candidate counts {counts:?}{}",
+        ours.inliers,
+        if tie { " (TIE: order decides)" } else { "" }
+    ))
+}
+
+#[test]
+fn agrees_with_opencv_recover_pose() {
+    let cs = load();
+    let n = cs.n();
+    let mut disagree: Vec<String> = Vec::new();
+    let mut bad_pairs = std::collections::BTreeSet::new();
+    let mut per_form = [0usize; 3];
+    let mut max_e8 = 0.0f64;
+    let mut order_same = 0;
+    let mut max_ed_rel = 0.0f64;
+    let mut selection_flips: Vec<String> = Vec::new();
+    for c in 0..n {
+        let corr = cs.corr(c);
+        let e = cs.mat("e", c);
+        let tag = format!(
+            "case {c} ({}, E from {}, noise {:.0e}, outliers {:.0}%)",
+            CATEGORIES[cs.i["category"][c] as usize],
+            SOURCES[cs.i["source"][c] as usize],
+            cs.f["noise"][c],
+            100.0 * cs.f["outlier_share"][c]
+        );
+        // Our decomposition yields OpenCV's candidate set; record whether the order matches.
+        let ours = decompose_essential(&e).unwrap();
+        let (r1, r2, t) = (cs.mat("cv_r1", c), cs.mat("cv_r2", c), cs.vec3("cv_t", c));
+        let has = |r: &Matrix3<f64>| ours.iter().any(|p| (p.r - r).amax() < 1e-6);
+        assert!(
+            has(&r1) && has(&r2),
+            "{tag}: OpenCV's rotations are not among ours"
+        );
+        assert!(ours.iter().any(|p| (p.t - t).amax() < 1e-6), "{tag}: t");
+        if (ours[0].r - r1).amax() < 1e-6 && (ours[0].t - t).amax() < 1e-6 {
+            order_same += 1;
+        }
+        // The eight-point E source was solved by numpy's LAPACK eigh with the labels as weights.
+        if cs.i["source"][c] == 2 {
+            let w: Vec<f64> = cs
+                .mask("label", c)
+                .iter()
+                .map(|&b| f64::from(u8::from(b)))
+                .collect();
+            let e8 = weighted_eight_point(&corr, &w).unwrap();
+            max_e8 = max_e8.max(dist_up_to_sign(&e8, &e));
+        }
+
+        let forms: [(&str, Option<Vec<bool>>); 2] =
+            [("all", None), ("mask", Some(cs.mask("mask_in", c)))];
+        for (fi, (form, m)) in forms.iter().enumerate() {
+            let rec = recover_pose(&e, &corr, m.as_deref()).unwrap();
+            let cands = recover_pose_candidates(&e, &corr, m.as_deref()).unwrap();
+            let good = cs.i[if fi == 0 { "good_all" } else { "good_mask" }][c];
+            let (rk, tk, mk) = if fi == 0 {
+                ("r_all", "t_all", "mask_all")
+            } else {
+                ("r_mask", "t_mask", "mask_mask")
+            };
+            if let Some(why) = compare(
+                &rec,
+                &cands,
+                &cs.mat(rk, c),
+                &cs.vec3(tk, c),
+                good,
+                &cs.mask(mk, c),
+            ) {
+                per_form[fi] += 1;
+                bad_pairs.insert(c);
+                disagree.push(format!("{tag} [{form}]: {why}"));
+            }
+        }
+        // The authors' evaluation form. Distances first: they must equal numpy's to
+        // rounding; then the selection, which may differ only where a point's ed is
+        // within that rounding of the threshold (noise-free scenes: all ed ~ 1e-30).
+        let ed = symmetric_epipolar_distance(&corr, &e);
+        let ed_py = &cs.f["ed"][cs.range(c)];
+        let ed_max = ed_py.iter().cloned().fold(0.0, f64::max);
+        let ed_diff = ed
+            .iter()
+            .zip(ed_py)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        // ed is a squared residual: rounding of x2^T E x1 (terms of order 1 cancelling
+        // to ~0) is absolute, so compare sqrt(ed) with an absolute tolerance.
+        let root_diff = ed
+            .iter()
+            .zip(ed_py)
+            .map(|(a, b)| (a.sqrt() - b.sqrt()).abs() / (1.0 + b.sqrt()))
+            .fold(0.0, f64::max);
+        assert!(
+            root_diff <= 1e-12,
+            "{tag}: sqrt(ed) differs from numpy by {root_diff:e}"
+        );
+        max_ed_rel = max_ed_rel.max(root_diff);
+        let sel_py = cs.mask("sel", c);
+        let k = (corr.len() / 10).max(1);
+        let th_py = {
+            let mut s = ed_py.to_vec();
+            s.sort_by(f64::total_cmp);
+            s[k]
+        };
+        let ours_eval = evaluation_pose(&e, &corr, &ed).unwrap();
+        let kept_ours = ours_eval.as_ref().map(|r| r.mask.len());
+        let kept_py = sel_py.iter().filter(|&&s| s).count();
+        let sel_ours: Vec<bool> = {
+            let mut s = ed.clone();
+            s.sort_by(f64::total_cmp);
+            ed.iter().map(|&d| d <= s[k]).collect()
+        };
+        let n_sel = sel_ours.iter().filter(|&&s| s).count();
+        // evaluation_pose decomposes exactly the selected subset, or reports a failure.
+        assert_eq!(
+            kept_ours,
+            (n_sel >= EVALUATION_MIN_POINTS).then_some(n_sel),
+            "{tag}"
+        );
+        if sel_ours != sel_py {
+            for p in (0..corr.len()).filter(|&p| sel_ours[p] != sel_py[p]) {
+                assert!(
+                    (ed_py[p] - th_py).abs() <= 4.0 * ed_diff,
+                    "{tag}: point {p} selected differently, ed {} vs threshold {th_py} beyond rounding {ed_diff:e}",
+                    ed_py[p]
+                );
+            }
+            selection_flips.push(format!(
+                "{tag}: ed max {ed_max:.1e}, rounding {ed_diff:.1e}"
+            ));
+        }
+        // recoverPose on exactly numpy's selection, against OpenCV's answer for it.
+        let kept: Vec<Correspondence> = corr
+            .iter()
+            .zip(&sel_py)
+            .filter(|(_, &s)| s)
+            .map(|(p, _)| *p)
+            .collect();
+        let why = match (kept.len() >= EVALUATION_MIN_POINTS, cs.i["eval_ok"][c] != 0) {
+            (false, false) => None,
+            (true, true) => {
+                let rec = recover_pose(&e, &kept, None).unwrap();
+                let cands = recover_pose_candidates(&e, &kept, None).unwrap();
+                let cv_mask: Vec<bool> = cs
+                    .mask("mask_eval", c)
+                    .into_iter()
+                    .zip(&sel_py)
+                    .filter(|(_, &s)| s)
+                    .map(|(m, _)| m)
+                    .collect();
+                compare(
+                    &rec,
+                    &cands,
+                    &cs.mat("r_eval", c),
+                    &cs.vec3("t_eval", c),
+                    cs.i["good_eval"][c],
+                    &cv_mask,
+                )
+            }
+            _ => Some(format!("failure flag differs ({kept_py} kept)")),
+        };
+        if let Some(why) = why {
+            per_form[2] += 1;
+            bad_pairs.insert(c);
+            disagree.push(format!("{tag} [eval]: {why}"));
+        }
+    }
+    let rate = 1.0 - bad_pairs.len() as f64 / n as f64;
+    println!(
+        "OpenCV recoverPose agreement: {} / {n} pairs ({:.2} %) agree in all three call forms; \
+         disagreements per form all/mask/eval: {per_form:?}",
+        n - bad_pairs.len(),
+        100.0 * rate
+    );
+    println!("decomposition order equals OpenCV's (R1 and t first) in {order_same} / {n}");
+    println!("eight-point vs numpy eigh: max |E - E_np| up to sign {max_e8:.1e}");
+    println!("symmetric epipolar distance vs numpy: max |sqrt(ed) - sqrt(ed_np)| / (1 + sqrt(ed_np)) = {max_ed_rel:.1e}");
+    println!(
+        "evaluation selection differs from numpy's only by rounding ties at the threshold in {} pairs",
+        selection_flips.len()
+    );
+    for d in &selection_flips {
+        println!("SELECTION-ROUNDING {d}");
+    }
+    for d in &disagree {
+        println!("DISAGREE {d}");
+    }
+    assert!(
+        max_e8 < 1e-8,
+        "eight-point differs from numpy by {max_e8:e}"
+    );
+    assert!(rate >= 0.99, "agreement {rate} below 99 %");
+}
+
+#[test]
+fn metrics_match_the_python_reference() {
+    let cs = load();
+    let n = cs.n();
+    let mut worst = 0.0f64;
+    let mut ours_errors = Vec::new();
+    for c in 0..n {
+        let gt = Pose {
+            r: cs.mat("r_gt", c),
+            t: cs.vec3("t_gt", c),
+        };
+        let want = (cs.f["err"][2 * c], cs.f["err"][2 * c + 1]);
+        let got = if cs.i["eval_ok"][c] != 0 {
+            pose_error(
+                &Pose {
+                    r: cs.mat("r_eval", c),
+                    t: cs.vec3("t_eval", c),
+                },
+                &gt,
+            )
+        } else {
+            FAILED_POSE_ERROR
+        };
+        let d = (got.0 - want.0).abs().max((got.1 - want.1).abs());
+        assert!(d < 1e-9, "case {c}: ours {got:?}, Python {want:?}");
+        worst = worst.max(d);
+        // The full Rust pipeline on the same E.
+        let corr = cs.corr(c);
+        let e = cs.mat("e", c);
+        let ed = symmetric_epipolar_distance(&corr, &e);
+        ours_errors.push(match evaluation_pose(&e, &corr, &ed).unwrap() {
+            Some(rec) => pose_error(&rec.pose, &gt),
+            None => FAILED_POSE_ERROR,
+        });
+    }
+    let py: Vec<(f64, f64)> = (0..n)
+        .map(|c| (cs.f["err"][2 * c], cs.f["err"][2 * c + 1]))
+        .collect();
+    for (i, deg) in [5, 10, 20].into_iter().enumerate() {
+        let want = cs.f["map"][i];
+        let got = map_at(&py, deg);
+        let pipeline = map_at(&ours_errors, deg);
+        println!("mAP@{deg}: Python {want:.6}, Rust on Python errors {got:.6}, Rust pipeline {pipeline:.6}");
+        assert!((got - want).abs() < 1e-9, "mAP@{deg}: {got} vs {want}");
+        assert!(
+            (pipeline - want).abs() < 1e-9,
+            "pipeline mAP@{deg}: {pipeline} vs {want}"
+        );
+    }
+    println!("max |pose error - Python| {worst:.1e}");
+}
