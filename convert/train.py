@@ -115,11 +115,13 @@ def train_step(model, optimizer, batch, use_essential: bool, autocast_dtype=None
         return None
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
-    if not all(torch.isfinite(g).all() for g in grads):
+    # One device sync for the whole check (matters on the GPU).
+    if not bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all()):
         optimizer.zero_grad(set_to_none=True)
         return None
     optimizer.step()
     parts["loss"] = float(loss.detach())
+    parts["ess_on"] = bool(use_essential)
     return parts
 
 
@@ -244,6 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--ess-warmup", type=int, default=20000, help="iterations before L_e is on"
     )
+    p.add_argument(
+        "--ess-warmup-frac",
+        type=float,
+        default=0.0,
+        help="with --time-budget: also switch L_e on after this fraction of the budget",
+    )
     p.add_argument("--val-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=50)
     p.add_argument("--val-pairs", type=int, default=64)
@@ -302,9 +310,8 @@ def main(argv=None) -> dict:
             )
         model.load_state_dict(ck["state_dict"])
         optimizer.load_state_dict(ck["optimizer"])
-        generator.set_state(
-            ck["generator"].cpu()
-        )  # generator states are CPU byte tensors
+        # Generator states are CPU byte tensors, whatever the generator's device.
+        generator.set_state(ck["generator"].cpu())
         start, best = int(ck["epoch"]), list(ck.get("best_key", []))
 
     datasets = {"synthetic": evaluate.synthetic_dataset(args.val_pairs, args.val_n)}
@@ -319,6 +326,13 @@ def main(argv=None) -> dict:
         if args.time_budget and time.time() - t0 > args.time_budget:
             break
         batch = synthetic.generate(args.batch_size, args.n, generator)
+        elapsed = time.time() - t0
+        if (
+            args.ess_warmup_frac > 0
+            and args.time_budget
+            and elapsed >= args.ess_warmup_frac * args.time_budget
+        ):
+            args.ess_warmup = min(args.ess_warmup, it)  # on from now, and it stays on
         parts = train_step(
             model, optimizer, batch, it >= args.ess_warmup, autocast_dtype
         )

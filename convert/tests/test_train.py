@@ -71,13 +71,13 @@ def test_bf16_autocast_step_runs_with_fp32_geometry():
     assert parts is not None and parts["loss"] == parts["loss"]
 
 
-def run(out, iterations, resume=False):
+def run(out, iterations, resume=False, extra=()):
     argv = [
         "--out", str(out), "--iterations", str(iterations), "--batch-size", "3", "--n", "64",
         "--val-every", "2", "--log-every", "1", "--val-pairs", "2", "--val-n", "64",
         "--ess-warmup", "2", "--model-config", json.dumps(TOY), "--seed", "5",
     ]  # fmt: skip
-    return train.main(argv + (["--resume"] if resume else []))
+    return train.main(argv + (["--resume"] if resume else []) + list(extra))
 
 
 def test_checkpoint_format_and_resume_is_exact(tmp_path):
@@ -107,6 +107,25 @@ def test_checkpoint_format_and_resume_is_exact(tmp_path):
     assert {"mAP@5", "mAP@20", "precision", "recall", "f1"} <= set(
         vals[-1]["val"]["synthetic"]
     )
+
+
+def test_essential_loss_switches_on_by_iteration_or_by_time(tmp_path):
+    def flags(out):
+        lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+        return [x["ess_on"] for x in lines if "ess_on" in x]
+
+    run(tmp_path / "a", 4)  # --ess-warmup 2: off for iterations 0, 1
+    assert flags(tmp_path / "a") == [False, False, True, True]
+    extra = [
+        "--ess-warmup",
+        "100",
+        "--time-budget",
+        "3600",
+        "--ess-warmup-frac",
+        "1e-9",
+    ]
+    run(tmp_path / "b", 3, extra=extra)
+    assert flags(tmp_path / "b") == [True, True, True]
 
 
 def test_resume_without_checkpoint_is_an_error(tmp_path):
