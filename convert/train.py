@@ -59,11 +59,16 @@ def _fp32(fn):
     return wrapped
 
 
-# GCTNet.forward calls these module-level names, so wrapping them here covers it.
-if not getattr(reference.weighted_eight_point, "_train_fp32", False):
-    reference.weighted_eight_point = _fp32(reference.weighted_eight_point)
-    reference.symmetric_epipolar_distance = _fp32(reference.symmetric_epipolar_distance)
-    reference.weighted_eight_point._train_fp32 = True
+def _geometry_in_fp32() -> None:
+    """Wrap the reference's geometry for autocast runs. GCTNet.forward calls these
+    module-level names, so wrapping them covers it; float32/64 calls are unchanged.
+    Done only when autocast is asked for, so plain runs use the reference as is."""
+    if not getattr(reference.weighted_eight_point, "_train_fp32", False):
+        reference.weighted_eight_point = _fp32(reference.weighted_eight_point)
+        reference.symmetric_epipolar_distance = _fp32(
+            reference.symmetric_epipolar_distance
+        )
+        reference.weighted_eight_point._train_fp32 = True
 
 
 def classification_loss(logits: torch.Tensor, ed: torch.Tensor) -> torch.Tensor:
@@ -102,6 +107,8 @@ def gct_loss(
 def train_step(model, optimizer, batch, use_essential: bool, autocast_dtype=None):
     """One Adam step; a non-finite loss or gradient skips the update (returns None)."""
     model.train()
+    if autocast_dtype is not None:
+        _geometry_in_fp32()
     device = batch.xs.device.type
     with torch.autocast(
         device_type=device,

@@ -69,6 +69,10 @@ def test_bf16_autocast_step_runs_with_fp32_geometry():
         model, opt, toy_batch(), use_essential=True, autocast_dtype=torch.bfloat16
     )
     assert parts is not None and parts["loss"] == parts["loss"]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(toy_batch().xs)
+    assert out.logits[0].dtype == torch.bfloat16  # the network did run in bf16
+    assert out.e_hat.dtype == torch.float32 and out.ed.dtype == torch.float32
 
 
 def run(out, iterations, resume=False, extra=()):
