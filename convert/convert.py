@@ -302,6 +302,10 @@ def convert(src: Path, dst: Path, dtype: str = "f32") -> Summary:
     try:
         with open(tmp, "wb") as f:
             f.write(deterministic_safetensors(tensors, metadata))
+        # mkstemp creates the file 0600; give it the mode a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, dst)
     except BaseException:
         if os.path.exists(tmp):

@@ -2,6 +2,7 @@
 refusals that name the fault and leave no file, dtypes and metadata."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -91,6 +92,17 @@ def test_metadata_contract(tmp_path, state, capsys):
     assert meta["source_sha256"] == convert.sha256_of(src)
     assert meta["epoch"] == "12" and meta["best_acc"] == "0.4375"
     assert all(isinstance(v, str) for v in meta.values())
+
+
+def test_output_file_mode_follows_umask(tmp_path, state, capsys):
+    src = save_authors(tmp_path / "model_best.pth", state)
+    out = tmp_path / "gctnet.safetensors"
+    old = os.umask(0o022)
+    try:
+        assert run_main(capsys, src, "-o", out)[0] == 0
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o644
 
 
 def test_output_is_deterministic(tmp_path, state, capsys):
