@@ -217,6 +217,9 @@ fn read_header(file: &Path, bytes: &[u8]) -> Result<(usize, Metadata), WeightsEr
 fn describe_safetensors_error(e: &safetensors::SafeTensorError, len: usize) -> String {
     use safetensors::SafeTensorError as E;
     match e {
+        E::HeaderTooLarge => {
+            "the header length field is implausibly large (is this a safetensors file?)".into()
+        }
         E::HeaderTooSmall => format!("file is {len} bytes, too short for a safetensors header"),
         E::InvalidHeaderLength => {
             "header length points past the end of the file (truncated?)".into()

@@ -85,13 +85,7 @@ pub fn weighted_eight_point(
         });
     }
 
-    let mut a = SMatrix::<f64, 9, 9>::zeros();
-    for (p, &w) in corr.iter().zip(weights) {
-        if w > 0.0 {
-            let r = row(p);
-            a += (r * r.transpose()) * w;
-        }
-    }
+    let a = eight_point_system(corr, weights);
     if a.iter().any(|v| !v.is_finite()) {
         return Err(GeometryError::Degenerate {
             what: "eight-point system overflowed (coordinates or weights too large)".into(),
@@ -119,6 +113,20 @@ pub fn weighted_eight_point(
         });
     }
     Ok(Matrix3::from_row_slice(v.as_slice()) / norm)
+}
+
+/// The symmetric 9x9 system `A = sum_p w_p row(p)^T row(p)` of the weighted eight-point
+/// step, without checks (the inspection path records it; [`weighted_eight_point`] solves
+/// it).
+pub fn eight_point_system(corr: &[Correspondence], weights: &[f64]) -> SMatrix<f64, 9, 9> {
+    let mut a = SMatrix::<f64, 9, 9>::zeros();
+    for (p, &w) in corr.iter().zip(weights) {
+        if w > 0.0 {
+            let r = row(p);
+            a += (r * r.transpose()) * w;
+        }
+    }
+    a
 }
 
 /// The network's weights from the last DS block's two logit channels (spec form):

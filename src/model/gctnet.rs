@@ -104,6 +104,7 @@ impl GctNet {
         let essential = Self::essential(&s1.x_kept, &w2)?;
         let epipolar_distance = Self::verify(&x, &essential)?;
         if trace.is_on() {
+            Self::record_eight_point(&s1.x_kept, &w2, trace)?;
             let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();
             trace.record(
                 "E",
@@ -151,6 +152,29 @@ impl GctNet {
                     .map_err(|source| Error::Geometry { pair, source })
             })
             .collect()
+    }
+
+    /// Records the eight-point step's weights `[B, N2]` and systems `[B, 9, 9]`.
+    fn record_eight_point(x_kept: &Tensor, w2: &Tensor, trace: &Trace) -> Result<()> {
+        let corr = rows4(x_kept)?;
+        let (mut weights, mut systems) = (Vec::new(), Vec::new());
+        for (c, l) in corr.iter().zip(w2.to_dtype(DType::F64)?.to_vec3::<f64>()?) {
+            let l: Vec<[f64; 2]> = l[0].iter().zip(&l[1]).map(|(&a, &b)| [a, b]).collect();
+            let w = geometry::network_weights(&l);
+            // nalgebra is column-major; A is symmetric, so either order is row-major.
+            systems.extend(geometry::eight_point_system(c, &w).iter().copied());
+            weights.extend(w);
+        }
+        let (b, n2) = (corr.len(), corr.first().map_or(0, Vec::len));
+        trace.record(
+            "eight_point.weights",
+            &Tensor::from_vec(weights, (b, n2), x_kept.device())?,
+        );
+        trace.record(
+            "eight_point.A",
+            &Tensor::from_vec(systems, (b, 9, 9), x_kept.device())?,
+        );
+        Ok(())
     }
 
     /// The full-size verification: symmetric epipolar distance of every correspondence of

@@ -102,9 +102,8 @@ impl Config {
         if self.gcet_clusters == 0 || self.gcgt_clusters == 0 || self.res_blocks == 0 {
             return Err("cluster counts and res_blocks must be positive".into());
         }
-        if !(self.keep_rate > 0.0 && self.keep_rate <= 1.0)
-            || !(self.sample_rate > 0.0 && self.sample_rate <= 1.0)
-        {
+        let in_unit = |r: f64| r > 0.0 && r <= 1.0;
+        if !(in_unit(self.keep_rate) && in_unit(self.sample_rate)) {
             return Err(format!(
                 "keep_rate {} must lie in (0, 1] and sample_rate {} in (0, 1]",
                 self.keep_rate, self.sample_rate

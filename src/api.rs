@@ -1,0 +1,348 @@
+//! The library API for Rust matchers: load the network once, prune many sets of putative
+//! matches. A [`Pruner`] is `Send + Sync`; share it across threads behind an `Arc`.
+//!
+//! ```no_run
+//! use gctnet::{Pruner, Options};
+//! # fn main() -> gctnet::Result<()> {
+//! let pruner = Pruner::open("gctnet.safetensors")?;
+//! // (x1, y1, x2, y2) in camera-normalised coordinates, image 1 then image 2.
+//! let matches: Vec<[f64; 4]> = vec![[0.1, 0.2, 0.12, 0.19]; 64];
+//! let pruned = pruner.prune(&matches)?;
+//! println!("{} inliers, E = {}", pruned.num_inliers(), pruned.essential);
+//! # Ok(()) }
+//! ```
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use nalgebra::{Matrix3, Point2};
+
+use crate::error::{Error, InputError, Result};
+use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
+use crate::model::{ForwardOutput, GctNet, Trace};
+use crate::weights::Weights;
+
+/// The dtype the network computes in. `F32` is what users run; `F64` makes outputs
+/// comparable with a float64 PyTorch run to about 1e-9.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    #[default]
+    F32,
+    F64,
+}
+
+impl Precision {
+    fn dtype(self) -> DType {
+        match self {
+            Precision::F32 => DType::F32,
+            Precision::F64 => DType::F64,
+        }
+    }
+}
+
+/// Which correspondences the relative pose is recovered from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PoseFrom {
+    /// The authors' evaluation protocol (spec, "Pose"): about the 10 % with the smallest
+    /// epipolar distance, if at least 5.
+    #[default]
+    Evaluation,
+    /// Every correspondence whose epipolar distance is below the inlier threshold.
+    Inliers,
+}
+
+/// How network outputs become decisions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Options {
+    /// A correspondence is an inlier when its symmetric epipolar distance to the estimated
+    /// E is below this (the training labels' threshold, 1e-4, by default).
+    pub threshold: f64,
+    /// Which correspondences the pose is recovered from.
+    pub pose_from: PoseFrom,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            threshold: 1e-4,
+            pose_from: PoseFrom::Evaluation,
+        }
+    }
+}
+
+/// The outcome for one pair of images.
+#[derive(Debug, Clone)]
+pub struct Pruned {
+    /// Per correspondence: inlier (epipolar distance below the threshold).
+    pub inlier_mask: Vec<bool>,
+    /// Per correspondence: symmetric epipolar distance to [`Pruned::essential`].
+    pub epipolar_distance: Vec<f64>,
+    /// Per correspondence: the first stage's logits `w0` and `w1` (input order).
+    pub w0: Vec<f64>,
+    pub w1: Vec<f64>,
+    /// Per correspondence: `sigmoid(w1)`, the first stage's inlier probability.
+    pub probability: Vec<f64>,
+    /// The estimated essential matrix (unit Frobenius norm, arbitrary sign),
+    /// `x2^T E x1 = 0`.
+    pub essential: Matrix3<f64>,
+    /// The relative pose, or `None` when too few correspondences support one.
+    pub pose: Option<RecoveredPose>,
+    /// All four stage logits: `ds_0.w0`, `ds_0.w1` (input order), `ds_1.w0`, `ds_1.w1` (in
+    /// the order of `keep[0]`).
+    pub stage_logits: [Vec<f64>; 4],
+    /// Kept indices of each DS block (`keep[1]` indexes `keep[0]`).
+    pub keep: [Vec<usize>; 2],
+}
+
+impl Pruned {
+    /// Indices of the inliers, ascending.
+    pub fn inliers(&self) -> Vec<usize> {
+        self.inlier_mask
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &m)| m.then_some(i))
+            .collect()
+    }
+
+    pub fn num_inliers(&self) -> usize {
+        self.inlier_mask.iter().filter(|&&m| m).count()
+    }
+
+    /// `keep[1]` mapped back to input indices: the correspondences that reached the
+    /// eight-point step.
+    pub fn final_kept(&self) -> Vec<usize> {
+        self.keep[1].iter().map(|&i| self.keep[0][i]).collect()
+    }
+}
+
+/// Anything a matcher holds that reads as correspondences in camera-normalised
+/// coordinates.
+pub trait Matches {
+    /// The correspondences as `(x1, y1, x2, y2)` rows.
+    fn correspondences(&self) -> Result<Vec<Correspondence>>;
+}
+
+impl Matches for [[f64; 4]] {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        Ok(self.to_vec())
+    }
+}
+
+impl Matches for [[f32; 4]] {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        Ok(self.iter().map(|r| r.map(f64::from)).collect())
+    }
+}
+
+impl<const N: usize, T: Copy> Matches for [[T; 4]; N]
+where
+    [[T; 4]]: Matches,
+{
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        self.as_slice().correspondences()
+    }
+}
+
+impl<T> Matches for Vec<T>
+where
+    [T]: Matches,
+{
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        self.as_slice().correspondences()
+    }
+}
+
+fn zip_points<P>(p1: &[P], p2: &[P], xy: impl Fn(&P) -> [f64; 2]) -> Result<Vec<Correspondence>> {
+    if p1.len() != p2.len() {
+        return Err(InputError::Other(format!(
+            "{} points in image 1 but {} in image 2; matches must pair them one to one",
+            p1.len(),
+            p2.len()
+        ))
+        .into());
+    }
+    Ok(p1
+        .iter()
+        .zip(p2)
+        .map(|(a, b)| {
+            let (a, b) = (xy(a), xy(b));
+            [a[0], a[1], b[0], b[1]]
+        })
+        .collect())
+}
+
+impl Matches for (&[Point2<f64>], &[Point2<f64>]) {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        zip_points(self.0, self.1, |p| [p.x, p.y])
+    }
+}
+
+impl Matches for (&[Point2<f32>], &[Point2<f32>]) {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        zip_points(self.0, self.1, |p| [p.x as f64, p.y as f64])
+    }
+}
+
+impl Matches for (&[[f64; 2]], &[[f64; 2]]) {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        zip_points(self.0, self.1, |p| *p)
+    }
+}
+
+impl Matches for (&[[f32; 2]], &[[f32; 2]]) {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        zip_points(self.0, self.1, |p| [p[0] as f64, p[1] as f64])
+    }
+}
+
+/// GCT-Net, loaded once.
+#[derive(Debug, Clone)]
+pub struct Pruner {
+    net: GctNet,
+    weights: Weights,
+    options: Options,
+}
+
+impl Pruner {
+    /// Opens a converted weights file, computing in f32.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        Self::from_weights(Weights::open(path)?, Precision::F32)
+    }
+
+    /// Builds from validated weights (a file, bytes, or embedded) in the given precision.
+    pub fn from_weights(weights: Weights, precision: Precision) -> Result<Self> {
+        let cfg = weights.config().clone();
+        let net = weights.build(precision.dtype(), |vb| GctNet::new(vb, &cfg))?;
+        Ok(Self {
+            net,
+            weights,
+            options: Options::default(),
+        })
+    }
+
+    /// The same network with other decision options.
+    pub fn with_options(mut self, options: Options) -> Self {
+        self.options = options;
+        self
+    }
+
+    pub fn options(&self) -> &Options {
+        &self.options
+    }
+
+    /// The weights this pruner was built from (metadata, configuration).
+    pub fn weights(&self) -> &Weights {
+        &self.weights
+    }
+
+    /// The network itself, for inspection.
+    pub fn network(&self) -> &GctNet {
+        &self.net
+    }
+
+    /// The smallest number of correspondences the network accepts.
+    pub fn min_points(&self) -> usize {
+        self.net.config().min_points()
+    }
+
+    /// Prunes one set of matches (camera-normalised coordinates).
+    pub fn prune<M: Matches + ?Sized>(&self, matches: &M) -> Result<Pruned> {
+        let corr = matches.correspondences()?;
+        let mut out = self.prune_batch(std::slice::from_ref(&corr))?;
+        Ok(out.remove(0))
+    }
+
+    /// Prunes matches given in pixels, normalising them with each image's intrinsics.
+    pub fn prune_pixels<M: Matches + ?Sized>(
+        &self,
+        matches: &M,
+        k1: &Intrinsics,
+        k2: &Intrinsics,
+    ) -> Result<Pruned> {
+        let px = matches.correspondences()?;
+        self.prune(&geometry::normalize_correspondences(&px, k1, k2))
+    }
+
+    /// Prunes several pairs with the same number of matches in one batched forward pass.
+    pub fn prune_batch(&self, pairs: &[Vec<Correspondence>]) -> Result<Vec<Pruned>> {
+        let Some(first) = pairs.first() else {
+            return Ok(Vec::new());
+        };
+        let n = first.len();
+        if let Some((i, p)) = pairs.iter().enumerate().find(|(_, p)| p.len() != n) {
+            return Err(InputError::Other(format!(
+                "pair {i} has {} matches but pair 0 has {n}; a batch needs equal sizes",
+                p.len()
+            ))
+            .into());
+        }
+        let flat: Vec<f64> = pairs
+            .iter()
+            .flat_map(|p| p.iter().flatten().copied())
+            .collect();
+        let x = Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?;
+        let out = self.forward(&x, &Trace::off())?;
+        (0..pairs.len())
+            .map(|b| self.decide(&out, b, &pairs[b]))
+            .collect()
+    }
+
+    /// The raw forward pass on `x [B, N, 4]`, optionally recording intermediates.
+    pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
+        self.net.forward(x, trace)
+    }
+
+    /// Turns pair `b` of a forward pass into decisions and a pose.
+    pub fn decide(&self, out: &ForwardOutput, b: usize, corr: &[Correspondence]) -> Result<Pruned> {
+        let row = |t: &Tensor| -> Result<Vec<f64>> {
+            Ok(t.get(b)?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
+        };
+        let idx = |t: &Tensor| -> Result<Vec<usize>> {
+            Ok(t.get(b)?
+                .to_vec1::<u32>()?
+                .into_iter()
+                .map(|i| i as usize)
+                .collect())
+        };
+        let stage_logits = [
+            row(&out.logits[0])?,
+            row(&out.logits[1])?,
+            row(&out.logits[2])?,
+            row(&out.logits[3])?,
+        ];
+        let essential = out.essential[b];
+        let ed = out.epipolar_distance[b].clone();
+        let inlier_mask: Vec<bool> = ed.iter().map(|&d| d < self.options.threshold).collect();
+        let geometry_err = |source| Error::Geometry { pair: b, source };
+        let pose = match self.options.pose_from {
+            PoseFrom::Evaluation => {
+                geometry::evaluation_pose(&essential, corr, &ed).map_err(geometry_err)?
+            }
+            PoseFrom::Inliers => {
+                if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
+                    Some(
+                        geometry::recover_pose(&essential, corr, Some(&inlier_mask))
+                            .map_err(geometry_err)?,
+                    )
+                } else {
+                    None
+                }
+            }
+        };
+        let probability = stage_logits[1]
+            .iter()
+            .map(|&w| 1.0 / (1.0 + (-w).exp()))
+            .collect();
+        Ok(Pruned {
+            inlier_mask,
+            epipolar_distance: ed,
+            w0: stage_logits[0].clone(),
+            w1: stage_logits[1].clone(),
+            probability,
+            essential,
+            pose,
+            keep: [idx(&out.keep[0])?, idx(&out.keep[1])?],
+            stage_logits,
+        })
+    }
+}

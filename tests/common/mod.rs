@@ -1,0 +1,192 @@
+//! Shared helpers of the parity tests: the golden fixtures written by
+//! `convert/make_golden.py` (see `testdata/golden/manifest.json`), tensors made from them,
+//! and the error measures the issues define.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+
+use candle_core::{DType, Device, Tensor};
+use gctnet::io::{read_npy, Array};
+use gctnet::{GctNet, Weights};
+
+pub fn testdata() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata")
+}
+
+pub fn manifest() -> serde_json::Value {
+    let path = testdata().join("golden/manifest.json");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).expect("manifest.json is valid JSON")
+}
+
+/// One golden set: `precision` is `f32` or `f64`, `set` is `b2_n256` or `b1_n2000`.
+pub struct Golden {
+    pub precision: &'static str,
+    pub set: &'static str,
+}
+
+impl Golden {
+    pub fn new(precision: &'static str, set: &'static str) -> Self {
+        Self { precision, set }
+    }
+
+    pub fn dtype(&self) -> DType {
+        match self.precision {
+            "f64" => DType::F64,
+            _ => DType::F32,
+        }
+    }
+
+    /// The golden names of this set, from the manifest.
+    pub fn names(&self) -> Vec<String> {
+        manifest()["files"]
+            .as_array()
+            .expect("manifest has files")
+            .iter()
+            .filter(|f| f["set"] == self.set && f["precision"] == self.precision)
+            .map(|f| f["name"].as_str().expect("name").to_string())
+            .collect()
+    }
+
+    pub fn array(&self, name: &str) -> Array {
+        let path = testdata()
+            .join("golden")
+            .join(self.precision)
+            .join(self.set)
+            .join(format!("{name}.npy"));
+        read_npy(&path).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// A golden float tensor in this set's dtype, reshaped to `shape`.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Tensor {
+        let a = self.array(name);
+        let v = a.to_f64();
+        assert_eq!(
+            v.len(),
+            shape.iter().product::<usize>(),
+            "{name}: golden shape {:?} vs {shape:?}",
+            a.shape
+        );
+        Tensor::from_vec(v, shape, &Device::Cpu)
+            .and_then(|t| t.to_dtype(self.dtype()))
+            .expect("tensor")
+    }
+
+    /// A golden index array as `u32` tensor of `shape`.
+    pub fn indices(&self, name: &str, shape: &[usize]) -> Tensor {
+        let v: Vec<u32> = self
+            .array(name)
+            .to_i64()
+            .expect("indices")
+            .iter()
+            .map(|&i| i as u32)
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
+    }
+
+    /// The golden network input as `[B, N, 4]`.
+    pub fn input(&self) -> Tensor {
+        let shape = self.array("x").shape;
+        self.tensor("x", &[shape[0], shape[2], shape[3]])
+    }
+}
+
+pub fn fixture(name: &str) -> PathBuf {
+    testdata().join("fixture").join(name)
+}
+
+pub fn load_net(file: &str, dtype: DType) -> GctNet {
+    let weights = Weights::open(fixture(file)).unwrap_or_else(|e| panic!("{e}"));
+    let cfg = weights.config().clone();
+    weights
+        .build(dtype, |vb| GctNet::new(vb, &cfg))
+        .unwrap_or_else(|e| panic!("{e}"))
+}
+
+pub fn values(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1::<f64>())
+        .expect("values")
+}
+
+pub fn index_values(t: &Tensor) -> Vec<i64> {
+    t.to_dtype(DType::I64)
+        .and_then(|t| t.flatten_all())
+        .and_then(|t| t.to_vec1::<i64>())
+        .expect("indices")
+}
+
+/// The issues' relative error, `max|a - b| / max|b|`.
+pub fn rel_err(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len(), "compared arrays differ in length");
+    let num = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max);
+    let den = b.iter().map(|y| y.abs()).fold(0.0, f64::max);
+    if den == 0.0 {
+        num
+    } else {
+        num / den
+    }
+}
+
+/// Relative error of essential matrices (rows of 9), each up to its sign.
+pub fn rel_err_up_to_sign(a: &[f64], b: &[f64]) -> f64 {
+    a.chunks(9)
+        .zip(b.chunks(9))
+        .map(|(x, y)| {
+            let neg: Vec<f64> = x.iter().map(|v| -v).collect();
+            rel_err(x, y).min(rel_err(&neg, y))
+        })
+        .fold(0.0, f64::max)
+}
+
+/// Collects named comparisons; fails once at the end listing every failure, so a run shows
+/// all disagreeing layers, each under its own name.
+#[derive(Default)]
+pub struct Report {
+    rows: Vec<(String, f64, f64)>,
+    failures: Vec<String>,
+}
+
+impl Report {
+    pub fn check(&mut self, name: &str, err: f64, tol: f64) {
+        self.rows.push((name.to_string(), err, tol));
+        // NaN fails too.
+        if err.is_nan() || err > tol {
+            self.failures.push(format!(
+                "{name}: relative error {err:.3e} exceeds {tol:.1e}"
+            ));
+        }
+    }
+
+    pub fn check_equal(&mut self, name: &str, got: &[i64], want: &[i64]) {
+        let differ = got.len() != want.len() || got.iter().zip(want).any(|(a, b)| a != b);
+        self.rows.push((name.to_string(), differ as u8 as f64, 0.0));
+        if differ {
+            let n = got.iter().zip(want).filter(|(a, b)| a != b).count();
+            self.failures
+                .push(format!("{name}: {n} of {} indices differ", want.len()));
+        }
+    }
+
+    pub fn fail(&mut self, msg: String) {
+        self.failures.push(msg);
+    }
+
+    /// Prints the table (visible with `--nocapture`) and fails on any failure.
+    pub fn finish(self, title: &str) {
+        println!("{title}");
+        for (name, err, tol) in &self.rows {
+            println!("  {name:<28} {err:>10.3e}  (limit {tol:.1e})");
+        }
+        assert!(
+            self.failures.is_empty(),
+            "{title}:\n{}",
+            self.failures.join("\n")
+        );
+    }
+}

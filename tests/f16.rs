@@ -1,0 +1,69 @@
+//! The f16 conversion of the fixture: every tensor equals the f32 one rounded to f16, and
+//! the f16 file runs end to end (computed in f32). How far its outputs move from the f32
+//! goldens is printed as information, not asserted as parity.
+
+mod common;
+
+use candle_core::DType;
+use common::{load_net, rel_err, rel_err_up_to_sign, values, Golden};
+use gctnet::{Trace, Weights};
+
+#[test]
+fn f16_tensors_are_the_f32_ones_rounded() {
+    let w32 = Weights::open(common::fixture("gctnet-random.safetensors")).expect("f32 fixture");
+    let w16 = Weights::open(common::fixture("gctnet-random-f16.safetensors")).expect("f16 fixture");
+    assert_eq!(w32.tensor_names(), w16.tensor_names());
+    assert_eq!(w32.config(), w16.config());
+    for key in w32.tensor_names() {
+        let a = w32.raw_tensor(&key).expect("read").expect("present");
+        let b = w16.raw_tensor(&key).expect("read").expect("present");
+        assert_eq!(b.dtype(), DType::F16, "{key}");
+        let rounded = a.to_dtype(DType::F16).expect("round");
+        let bits = |t: &candle_core::Tensor| -> Vec<u16> {
+            t.flatten_all()
+                .and_then(|t| t.to_vec1::<half::f16>())
+                .expect("f16 values")
+                .iter()
+                .map(|v| v.to_bits())
+                .collect()
+        };
+        assert_eq!(
+            bits(&rounded),
+            bits(&b),
+            "{key}: f16 tensor is not the f32 one rounded to nearest"
+        );
+    }
+}
+
+#[test]
+fn f16_weights_run_end_to_end() {
+    let golden = Golden::new("f32", "b1_n2000");
+    let net = load_net("gctnet-random-f16.safetensors", DType::F32);
+    let trace = Trace::recording();
+    let out = net
+        .forward(&golden.input(), &trace)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let got = trace.tensors();
+    println!("f16 weights vs f32 goldens (information, not parity):");
+    for name in ["ds_0.w0", "ds_0.w1", "ds_1.w0", "ds_1.w1", "ed"] {
+        let v = values(&got[name]);
+        assert!(v.iter().all(|x| x.is_finite()), "{name} not finite");
+        println!(
+            "  {name:<10} {:.3e}",
+            rel_err(&v, &golden.array(name).to_f64())
+        );
+    }
+    println!(
+        "  E          {:.3e}",
+        rel_err_up_to_sign(&values(&got["E"]), &golden.array("E").to_f64())
+    );
+    let flips = out.epipolar_distance[0]
+        .iter()
+        .zip(golden.array("ed").to_f64())
+        .filter(|(a, b)| (**a < 1e-4) != (*b < 1e-4))
+        .count();
+    println!(
+        "  inlier decisions that differ: {flips} of {}",
+        out.epipolar_distance[0].len()
+    );
+}
