@@ -92,18 +92,19 @@ pub fn parse_npy(bytes: impl Read) -> Result<Array, String> {
         return Err("structured dtypes are not supported; expected a plain numeric array".into());
     };
     let bad = |e: std::io::Error| format!("cannot decode the data: {e}");
-    let data =
-        match (ts.type_char(), ts.size_field()) {
-            (TypeChar::Float, 4) => ArrayData::F32(npy.into_vec().map_err(bad)?),
-            (TypeChar::Float, 8) => ArrayData::F64(npy.into_vec().map_err(bad)?),
-            (TypeChar::Int, 8) => ArrayData::I64(npy.into_vec().map_err(bad)?),
-            (TypeChar::Int, 4) => ArrayData::I32(npy.into_vec().map_err(bad)?),
-            (TypeChar::Uint, 1) => ArrayData::U8(npy.into_vec().map_err(bad)?),
-            (TypeChar::Bool, 1) => ArrayData::Bool(npy.into_vec().map_err(bad)?),
-            _ => return Err(format!(
+    let data = match (ts.type_char(), ts.size_field()) {
+        (TypeChar::Float, 4) => ArrayData::F32(npy.into_vec().map_err(bad)?),
+        (TypeChar::Float, 8) => ArrayData::F64(npy.into_vec().map_err(bad)?),
+        (TypeChar::Int, 8) => ArrayData::I64(npy.into_vec().map_err(bad)?),
+        (TypeChar::Int, 4) => ArrayData::I32(npy.into_vec().map_err(bad)?),
+        (TypeChar::Uint, 1) => ArrayData::U8(npy.into_vec().map_err(bad)?),
+        (TypeChar::Bool, 1) => ArrayData::Bool(npy.into_vec().map_err(bad)?),
+        _ => {
+            return Err(format!(
                 "unsupported dtype `{ts}`; expected float32, float64, int32, int64, uint8 or bool"
-            )),
-        };
+            ))
+        }
+    };
     Ok(Array { shape, data })
 }
 
