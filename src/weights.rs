@@ -79,6 +79,13 @@ impl Weights {
         Self::from_buffer(path.to_path_buf(), Buffer::Mapped(map))
     }
 
+    /// The default weights compiled into this crate (README.md, "Bundled weights").
+    #[cfg(feature = "bundled-weights")]
+    pub fn bundled() -> Result<Self, WeightsError> {
+        static BUNDLED: &[u8] = include_bytes!("../testdata/models/gctnet-default.safetensors");
+        Self::from_static(BUNDLED, "<bundled weights>")
+    }
+
     /// Validates weights held in memory; `name` is used in error messages.
     pub fn from_bytes(bytes: Vec<u8>, name: impl Into<PathBuf>) -> Result<Self, WeightsError> {
         Self::from_buffer(name.into(), Buffer::Owned(bytes))

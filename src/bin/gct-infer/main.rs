@@ -21,6 +21,24 @@ const EXAMPLE: &str = "Examples:
   gct-infer matches/ --weights model.safetensors --output results.npz
   gct-infer bench --n 2000 --batch 1 --runs 10";
 
+/// A mistake in the flags that clap cannot see (exit code 2, like clap's own).
+#[derive(Debug)]
+struct Usage(String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+macro_rules! usage {
+    ($($arg:tt)*) => {
+        return Err(anyhow::Error::new(Usage(format!($($arg)*))))
+    };
+}
+
 /// Prune putative two-view correspondences with GCT-Net (Guo et al., AAAI 2024): per
 /// correspondence an inlier decision, its epipolar distance and the network's scores; per
 /// pair the essential matrix and the relative pose.
@@ -42,8 +60,8 @@ enum Command {
 /// Flags shared by inference and the benchmark.
 #[derive(Args, Debug, Clone)]
 struct ModelArgs {
-    /// Converted weights (safetensors from convert/convert.py). Default: the weights
-    /// embedded in this binary.
+    /// Converted weights (safetensors from convert/convert.py). Default: the bundled
+    /// weights compiled into this binary (see README.md).
     #[arg(long, value_name = "FILE")]
     weights: Option<PathBuf>,
     /// Precision of the forward pass; f64 reproduces a float64 PyTorch run to ~1e-9.
@@ -115,9 +133,6 @@ struct InferArgs {
     quiet: bool,
 }
 
-/// The weights compiled into the binary (see README.md, "Bundled weights").
-static EMBEDDED: &[u8] = include_bytes!("../../../testdata/models/gctnet-default.safetensors");
-
 fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
@@ -135,7 +150,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", one_line(&e));
-            ExitCode::from(1)
+            ExitCode::from(if e.is::<Usage>() { 2 } else { 1 })
         }
     }
 }
@@ -155,7 +170,7 @@ fn one_line(e: &anyhow::Error) -> String {
 fn set_threads(threads: Option<usize>) -> Result<()> {
     if let Some(n) = threads {
         if n == 0 {
-            bail!("--threads must be at least 1");
+            usage!("--threads must be at least 1");
         }
         // gemm runs on rayon's global pool; candle's element-wise kernels read this.
         std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
@@ -171,7 +186,12 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
     set_threads(model.threads)?;
     let weights = match &model.weights {
         Some(path) => Weights::open(path)?,
-        None => Weights::from_static(EMBEDDED, "<embedded weights>")?,
+        #[cfg(feature = "bundled-weights")]
+        None => Weights::bundled()?,
+        #[cfg(not(feature = "bundled-weights"))]
+        None => bail!(
+            "no --weights given, and this build has no bundled weights (feature `bundled-weights`)"
+        ),
     };
     let precision = match model.dtype {
         DtypeArg::F32 => Precision::F32,
@@ -181,13 +201,13 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
 }
 
 fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .with_context(|| format!("--{flag} `{s}`: expected four numbers fx,fy,cx,cy"))?;
+    let parsed: std::result::Result<Vec<f64>, _> =
+        s.split(',').map(|p| p.trim().parse::<f64>()).collect();
+    let Ok(v) = parsed else {
+        usage!("--{flag} `{s}`: expected four numbers fx,fy,cx,cy");
+    };
     let [fx, fy, cx, cy] = v[..] else {
-        bail!(
+        usage!(
             "--{flag} `{s}`: expected four numbers fx,fy,cx,cy, got {}",
             v.len()
         );
@@ -196,7 +216,7 @@ fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
         || fx == 0.0
         || fy == 0.0
     {
-        bail!("--{flag} `{s}`: focal lengths must be non-zero and all values finite");
+        usage!("--{flag} `{s}`: focal lengths must be non-zero and all values finite");
     }
     Ok(Intrinsics { fx, fy, cx, cy })
 }
@@ -227,7 +247,7 @@ fn intrinsics(args: &InferArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
             parse_intrinsics("k1", k1)?,
             parse_intrinsics("k2", k2)?,
         ))),
-        _ => bail!("--pixels needs --k1 and --k2, or --intrinsics K1K2.npy"),
+        _ => usage!("--pixels needs --k1 and --k2, or --intrinsics K1K2.npy"),
     }
 }
 
@@ -294,10 +314,21 @@ fn read_pairs(path: &Path) -> Result<Vec<Vec<[f64; 4]>>> {
 
 fn infer(args: &InferArgs) -> Result<()> {
     if !(args.threshold > 0.0 && args.threshold.is_finite()) {
-        bail!(
+        usage!(
             "--threshold must be a positive number, got {}",
             args.threshold
         );
+    }
+    if let Some(path) = &args.output {
+        if !matches!(
+            path.extension().and_then(|e| e.to_str()),
+            Some("json" | "npz")
+        ) {
+            usage!(
+                "--output {}: the file name must end in .json or .npz",
+                path.display()
+            );
+        }
     }
     let files = input_files(&args.inputs)?;
     let k = intrinsics(args)?;
