@@ -1,0 +1,129 @@
+//! The library API: limits on N, batch independence, the input forms a matcher has, and
+//! sharing one pruner across threads.
+
+mod common;
+
+use std::sync::Arc;
+
+use gctnet::geometry::Intrinsics;
+use gctnet::{Error, InputError, Precision, Pruner, Weights};
+use nalgebra::Point2;
+
+fn pruner(precision: Precision) -> Pruner {
+    let w = Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture");
+    Pruner::from_weights(w, precision).expect("builds")
+}
+
+/// Correspondences from the f64 golden input (a synthetic two-view scene), pair `b`.
+fn scene(b: usize, n: usize) -> Vec<[f64; 4]> {
+    let x = common::Golden::new("f64", "b2_n256").array("x").to_f64();
+    x[b * 256 * 4..(b * 256 + n) * 4]
+        .chunks_exact(4)
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect()
+}
+
+#[test]
+fn minimum_number_of_points() {
+    let p = pruner(Precision::F32);
+    assert_eq!(p.min_points(), 32);
+    p.prune(&scene(0, 32)).expect("32 points run");
+    match p.prune(&scene(0, 31)) {
+        Err(Error::Input(InputError::TooFewPoints { got: 31, min: 32 })) => {}
+        other => panic!("expected TooFewPoints, got {other:?}"),
+    }
+}
+
+#[test]
+fn pairs_in_a_batch_do_not_mix() {
+    let p = pruner(Precision::F64);
+    let pairs = vec![scene(0, 200), scene(1, 200), scene(0, 200)];
+    let batch = p.prune_batch(&pairs).expect("batch");
+    for (i, pair) in pairs.iter().enumerate() {
+        let alone = p.prune(pair).expect("alone");
+        let err = common::rel_err(&batch[i].stage_logits[3], &alone.stage_logits[3]);
+        assert!(
+            err < 1e-12,
+            "pair {i}: batched differs from alone by {err:e}"
+        );
+        assert_eq!(batch[i].keep, alone.keep);
+        assert!((batch[i].essential - alone.essential).norm() < 1e-12);
+    }
+    let err = p.prune_batch(&[scene(0, 100), scene(0, 99)]).unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("pair 1 has 99 matches but pair 0 has 100"),
+        "{err}"
+    );
+}
+
+#[test]
+fn every_input_form_gives_the_same_result() {
+    let p = pruner(Precision::F64);
+    let corr = scene(0, 128);
+    let base = p.prune(&corr).expect("rows");
+    let p1: Vec<Point2<f64>> = corr.iter().map(|c| Point2::new(c[0], c[1])).collect();
+    let p2: Vec<Point2<f64>> = corr.iter().map(|c| Point2::new(c[2], c[3])).collect();
+    let from_points = p.prune(&(p1.as_slice(), p2.as_slice())).expect("points");
+    assert_eq!(from_points.stage_logits, base.stage_logits);
+    let a1: Vec<[f64; 2]> = corr.iter().map(|c| [c[0], c[1]]).collect();
+    let a2: Vec<[f64; 2]> = corr.iter().map(|c| [c[2], c[3]]).collect();
+    let from_arrays = p.prune(&(a1.as_slice(), a2.as_slice())).expect("arrays");
+    assert_eq!(from_arrays.stage_logits, base.stage_logits);
+
+    // Pixels: map through K and back.
+    let k1 = Intrinsics {
+        fx: 800.0,
+        fy: 810.0,
+        cx: 320.0,
+        cy: 240.0,
+    };
+    let k2 = Intrinsics {
+        fx: 900.0,
+        fy: 905.0,
+        cx: 330.0,
+        cy: 250.0,
+    };
+    let px: Vec<[f64; 4]> = corr
+        .iter()
+        .map(|c| {
+            let (a, b) = (k1.denormalize([c[0], c[1]]), k2.denormalize([c[2], c[3]]));
+            [a[0], a[1], b[0], b[1]]
+        })
+        .collect();
+    let from_px = p.prune_pixels(&px, &k1, &k2).expect("pixels");
+    assert!(common::rel_err(&from_px.stage_logits[0], &base.stage_logits[0]) < 1e-9);
+
+    let mismatched = p.prune(&(p1.as_slice(), &p2[..100]));
+    assert!(matches!(mismatched, Err(Error::Input(_))), "{mismatched:?}");
+    let f32_rows: Vec<[f32; 4]> = corr.iter().map(|c| c.map(|v| v as f32)).collect();
+    pruner(Precision::F32).prune(&f32_rows).expect("f32 rows");
+}
+
+#[test]
+fn one_pruner_serves_many_threads() {
+    let p = Arc::new(pruner(Precision::F32));
+    let corr = scene(1, 256);
+    let want = p.prune(&corr).expect("runs").essential;
+    let handles: Vec<_> = (0..3)
+        .map(|_| {
+            let (p, corr) = (p.clone(), corr.clone());
+            std::thread::spawn(move || p.prune(&corr).expect("runs").essential)
+        })
+        .collect();
+    for h in handles {
+        assert_eq!(h.join().expect("thread"), want);
+    }
+}
+
+#[test]
+fn non_finite_input_is_named() {
+    let p = pruner(Precision::F32);
+    let mut corr = scene(0, 64);
+    corr[17][2] = f64::INFINITY;
+    let err = p.prune(&corr).unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "correspondence 17 of pair 0 holds a non-finite value (inf)"
+    );
+}
