@@ -3,13 +3,14 @@
 //! the top `sample_rate` points by `w0`, a second score `w1`, and keep the top `keep_rate`
 //! by `w1`.
 
-use candle_core::{Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::gcet::Gcet;
+use super::gcet::{knn_pair, Gcet};
 use super::gcgt::Gcgt;
+use super::kernels::{self, Mat, Real};
 use super::layers::ResNetStack;
-use super::nn::{gather_columns, gather_rows, top_k, Conv1x1, ConvBn};
+use super::nn::{dispatch, top_k_row, Conv1x1, ConvBn};
 use super::{Config, Trace};
 
 /// What a DS block hands on.
@@ -69,44 +70,108 @@ impl DsBlock {
 
     /// `x [B, N, Cin]` (channels last, as the checkpoint's `[B, 1, N, Cin]`).
     pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<DsOutput> {
-        let n = x.dim(1)?;
-        let h = self
-            .conv
-            .forward(&x.transpose(1, 2)?.contiguous()?)?
-            .relu()?;
-        trace.record("conv", &h);
-        let h = self.res_module1.forward(&h)?;
-        trace.record("res_module1", &h);
-        let h = self.gc.forward(&h, &trace.scope("gc"))?;
-        trace.record("gc", &h);
-        let h = self.res_module2.forward(&h)?;
-        trace.record("res_module2", &h);
-        let w0 = Self::score(&self.linear_0, &h)?;
-        trace.record("w0", &w0);
+        let (b, _n, cin) = x.dims3()?;
+        if cin != self.conv.in_channels() {
+            candle_core::bail!(
+                "DS block: {cin} input channels, expected {}",
+                self.conv.in_channels()
+            );
+        }
+        dispatch!(self.conv.dtype(), T => {
+            let x = kernels::mats::<T>(x)?;
+            let out = trace.per_pair(b, |p, tr| self.run(&x[p], tr))?;
+            DsPair::stack(&out)
+        })
+    }
 
-        let sample = top_k(&w0, Config::count(n, self.sample_rate))?;
-        trace.record("sample", &sample);
-        let h = self
-            .gsg
-            .forward(&h, &gather_columns(&h, &sample)?, &trace.scope("gsg"))?;
-        trace.record("gsg", &h);
-        let w1 = Self::score(&self.linear_1, &h)?;
-        trace.record("w1", &w1);
+    /// One pair, `x [N, Cin]`.
+    pub(crate) fn run<T: Real>(&self, x: &Mat<T>, trace: &Trace) -> Result<DsPair<T>> {
+        let n = x.rows;
+        let mut h = self.conv.run(x.view().t());
+        kernels::relu(&mut h);
+        trace.record_mat("conv", &h)?;
+        let h = self.res_module1.run(h);
+        trace.record_mat("res_module1", &h)?;
+        let idx = knn_pair(&h, self.gc.k());
+        let h = self.gc.run(&h, &idx, &trace.scope("gc"))?;
+        trace.record_mat("gc", &h)?;
+        let h = self.res_module2.run(h);
+        trace.record_mat("res_module2", &h)?;
+        let w0 = self.linear_0.run(h.view()).data;
+        trace.record_with("w0", || Tensor::from_slice(&w0, (1, n), &Device::Cpu))?;
 
-        let keep = top_k(&w1, Config::count(n, self.keep_rate))?;
-        trace.record("keep", &keep);
-        let coords = x.narrow(2, 0, 4)?;
-        let pick =
-            |s: &Tensor| -> Result<Tensor> { gather_rows(&s.unsqueeze(2)?, &keep)?.squeeze(2) };
-        Ok(DsOutput {
-            x_kept: gather_rows(&coords, &keep)?,
-            w0_kept: pick(&w0)?,
-            w1_kept: pick(&w1)?,
-            features_kept: gather_columns(&h, &keep)?,
+        let sample = top_k_row(&w0, Config::count(n, self.sample_rate));
+        trace.record_with("sample", || {
+            Tensor::from_slice(&sample, (1, sample.len()), &Device::Cpu)
+        })?;
+        let guide = h.gather_cols(&sample);
+        let h = self.gsg.run(&h, &guide, &trace.scope("gsg"))?;
+        trace.record_mat("gsg", &h)?;
+        let w1 = self.linear_1.run(h.view()).data;
+        trace.record_with("w1", || Tensor::from_slice(&w1, (1, n), &Device::Cpu))?;
+
+        let keep = top_k_row(&w1, Config::count(n, self.keep_rate));
+        trace.record_with("keep", || {
+            Tensor::from_slice(&keep, (1, keep.len()), &Device::Cpu)
+        })?;
+        let x_kept = Mat::from_vec(
+            keep.len(),
+            4,
+            keep.iter()
+                .flat_map(|&i| x.row(i as usize)[..4].iter().copied())
+                .collect(),
+        );
+        let pick = |w: &[T]| keep.iter().map(|&i| w[i as usize]).collect();
+        Ok(DsPair {
+            x_kept,
+            w0_kept: pick(&w0),
+            w1_kept: pick(&w1),
+            features_kept: h.gather_cols(&keep),
             w0,
             w1,
             sample,
             keep,
+        })
+    }
+}
+
+/// One pair's [`DsOutput`].
+pub(crate) struct DsPair<T> {
+    pub w0: Vec<T>,
+    pub w1: Vec<T>,
+    pub sample: Vec<u32>,
+    pub keep: Vec<u32>,
+    pub x_kept: Mat<T>,
+    pub w0_kept: Vec<T>,
+    pub w1_kept: Vec<T>,
+    pub features_kept: Mat<T>,
+}
+
+impl<T: Real> DsPair<T> {
+    /// `[B, len]` from one row per pair.
+    pub(crate) fn rows<V: candle_core::WithDType>(
+        rows: impl Iterator<Item = Vec<V>>,
+    ) -> Result<Tensor> {
+        let rows: Vec<Vec<V>> = rows.collect();
+        let len = rows.first().map_or(0, Vec::len);
+        Tensor::from_vec(rows.concat(), (rows.len(), len), &Device::Cpu)
+    }
+
+    pub(crate) fn stack(pairs: &[Self]) -> Result<DsOutput> {
+        Ok(DsOutput {
+            w0: Self::rows(pairs.iter().map(|p| p.w0.clone()))?,
+            w1: Self::rows(pairs.iter().map(|p| p.w1.clone()))?,
+            sample: Self::rows(pairs.iter().map(|p| p.sample.clone()))?,
+            keep: Self::rows(pairs.iter().map(|p| p.keep.clone()))?,
+            x_kept: kernels::stack(&pairs.iter().map(|p| p.x_kept.clone()).collect::<Vec<_>>())?,
+            w0_kept: Self::rows(pairs.iter().map(|p| p.w0_kept.clone()))?,
+            w1_kept: Self::rows(pairs.iter().map(|p| p.w1_kept.clone()))?,
+            features_kept: kernels::stack(
+                &pairs
+                    .iter()
+                    .map(|p| p.features_kept.clone())
+                    .collect::<Vec<_>>(),
+            )?,
         })
     }
 }

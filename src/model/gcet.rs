@@ -5,12 +5,20 @@
 //! one (`an`, the (1,3) convolutions over the ordered neighbours) and a "credible" one
 //! (`mx`, max over neighbours of a ResNet block), pools each into clusters, lets them
 //! attend to themselves and each other, fuses, and spreads them back over the points.
+//!
+//! The edge features `[f_i; f_i - f_j]` are never built: every convolution that reads them
+//! directly (`conv.0`, and `mlp1`'s `left.0` and `right.0`) is linear in them, so with its
+//! weight split as `W = [Wa | Wb]` over the two halves,
+//! `W [f_i; f_i - f_j] = (Wa + Wb) f_i - Wb f_j`: both products are taken once per point
+//! and combined per edge by a gather (spec, GCET; the identity is exact up to rounding).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
-use super::layers::{Aff, ConvGroup, Interaction, ResNetBlock};
-use super::nn::{gather_columns, top_k_row, BatchNorm};
+use super::kernels::{self, matmul_into_with, moments, top_k_of, Mat, Real, View};
+use super::layers::{expect_channels, Aff, ConvGroup, Interaction, ResNetBlock, IN_EPS};
+use super::nn::{dispatch, fold_rows, Conv1x1};
 use super::{Config, Trace};
 
 /// The `k` nearest neighbours of each point in feature space, nearest first, `u32 [B, N, k]`.
@@ -18,81 +26,201 @@ use super::{Config, Trace};
 /// point itself comes first.
 pub fn knn(f: &Tensor, k: usize) -> Result<Tensor> {
     let (b, _c, n) = f.dims3()?;
-    let inner = (f.transpose(1, 2)?.matmul(f)? * -2.0)?;
-    let xx = f.sqr()?.sum_keepdim(1)?;
-    let d = xx
-        .neg()?
-        .broadcast_sub(&inner)?
-        .broadcast_sub(&xx.transpose(1, 2)?)?;
-    let d = d
-        .to_dtype(candle_core::DType::F64)?
-        .flatten_all()?
-        .to_vec1::<f64>()?;
-    let mut idx = Vec::with_capacity(b * n * k);
-    for row in d.chunks_exact(n) {
-        idx.extend(top_k_row(row, k));
+    if k > n {
+        candle_core::bail!("kNN: {k} neighbours asked of {n} points");
     }
-    Tensor::from_vec(idx, (b, n, k), f.device())
+    dispatch!(f.dtype(), T => {
+        let mut idx = Vec::with_capacity(b * n * k);
+        for m in kernels::mats::<T>(f)? {
+            idx.extend(knn_pair(&m, k));
+        }
+        Tensor::from_vec(idx, (b, n, k), f.device())
+    })
 }
 
-/// The graph features `[B, 2C, N * k]`: for point `i` and neighbour slot `j`, column
-/// `i * k + j` holds `concat(f_i, f_i - f_{idx[i, j]})`.
-pub fn graph(f: &Tensor, idx: &Tensor) -> Result<Tensor> {
-    let (b, c, n) = f.dims3()?;
-    let k = idx.dim(2)?;
-    let neighbours = gather_columns(f, &idx.reshape((b, n * k))?)?;
-    let centre = f
-        .unsqueeze(3)?
-        .broadcast_as((b, c, n, k))?
-        .reshape((b, c, n * k))?;
-    let diff = (&centre - neighbours)?;
-    Tensor::cat(&[centre, diff], 1)
+/// kNN of the columns of one pair's `f [C, N]`, `N * k` indices. Rows of the distance
+/// matrix are computed in blocks and reduced to their top k at once, so memory stays
+/// linear in N. Each entry is evaluated in the reference's order,
+/// `d[i, j] = (-|f_j|^2 - (-2 f_i.f_j)) - |f_i|^2`, so that near-ties round alike.
+pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
+    let (c, n) = (f.rows, f.cols);
+    let ft = f.transpose(); // [N, C]: each block's rows are contiguous
+    let xx: Vec<T> = ft
+        .data
+        .chunks(c.max(1))
+        .map(|r| T::from_f64(r.iter().map(|&v| (v * v).to_f64()).sum::<f64>()))
+        .collect();
+    const BLOCK: usize = 64;
+    let mut out = vec![0u32; n * k];
+    let two = T::from_f64(-2.0);
+    out.par_chunks_mut(BLOCK * k)
+        .enumerate()
+        .for_each(|(bi, out)| {
+            let i0 = bi * BLOCK;
+            let rows = out.len() / k;
+            let mut d = vec![T::zero(); rows * n];
+            matmul_into_with(
+                &mut d,
+                View::dense(&ft.data[i0 * c..(i0 + rows) * c], rows, c),
+                f.view(),
+                false,
+                false,
+            );
+            let mut idx = Vec::with_capacity(n);
+            for (r, (drow, orow)) in d.chunks_mut(n).zip(out.chunks_mut(k)).enumerate() {
+                let xi = xx[i0 + r];
+                for (v, &xj) in drow.iter_mut().zip(&xx) {
+                    *v = (-xj - two * *v) - xi;
+                }
+                top_k_of(drow, k, &mut idx);
+                orow.copy_from_slice(&idx);
+            }
+        });
+    out
+}
+
+/// A kNN graph: the point features `[B, C, N]` and the neighbour lists `u32 [B, N, k]`.
+/// Its edge features `concat(f_i, f_i - f_{idx[i, j]})` at column `i * k + j` of
+/// `[B, 2C, N * k]` are what the spec's convolutions read; [`Graph::edges`] builds them,
+/// the forward pass does not need to.
+#[derive(Debug, Clone)]
+pub struct Graph {
+    features: Tensor,
+    neighbours: Tensor,
+}
+
+impl Graph {
+    pub fn features(&self) -> &Tensor {
+        &self.features
+    }
+
+    pub fn neighbours(&self) -> &Tensor {
+        &self.neighbours
+    }
+
+    /// The explicit edge features `[B, 2C, N * k]`.
+    pub fn edges(&self) -> Result<Tensor> {
+        let f = &self.features;
+        let (b, c, n) = f.dims3()?;
+        let k = self.neighbours.dim(2)?;
+        let nb = super::nn::gather_columns(f, &self.neighbours.reshape((b, n * k))?)?;
+        let centre = f
+            .unsqueeze(3)?
+            .broadcast_as((b, c, n, k))?
+            .reshape((b, c, n * k))?;
+        let diff = (&centre - nb)?;
+        Tensor::cat(&[centre, diff], 1)
+    }
+
+    fn pair<T: Real>(&self, b: usize) -> Result<(Mat<T>, Vec<u32>)> {
+        let f = Mat::from_tensor(&self.features, b)?;
+        let idx = self.neighbours.get(b)?.flatten_all()?.to_vec1::<u32>()?;
+        Ok((f, idx))
+    }
+}
+
+/// The kNN graph of `f [B, C, N]` with neighbours `idx u32 [B, N, k]` (checked).
+pub fn graph(f: &Tensor, idx: &Tensor) -> Result<Graph> {
+    let (b, _c, n) = f.dims3()?;
+    let (bi, ni, _k) = idx.dims3()?;
+    if (bi, ni) != (b, n) {
+        candle_core::bail!(
+            "graph: neighbours {:?} for features {:?}",
+            idx.dims(),
+            f.dims()
+        );
+    }
+    let neighbours = idx.to_dtype(candle_core::DType::U32)?;
+    let max = neighbours.flatten_all()?.max(0)?.to_scalar::<u32>()?;
+    if max as usize >= n {
+        candle_core::bail!("graph: neighbour index {max} out of range for {n} points");
+    }
+    Ok(Graph {
+        features: f.clone(),
+        neighbours,
+    })
+}
+
+/// A convolution over edge features `[f_i; f_i - f_j]` (input `2C`), as its two per-point
+/// products: `centre = (Wa + Wb) f + b` and `neighbour = Wb f`, for `taps` column taps
+/// (`taps` = 3 for the `(1,3)` kernel, whose neighbour products are stacked by tap).
+#[derive(Debug, Clone)]
+struct EdgeConv {
+    centre: Conv1x1,
+    neighbour: Conv1x1,
+}
+
+impl EdgeConv {
+    /// `w [O, 2C, taps]` row-major (the checkpoint's `[O, 2C, 1, taps]`), `b [O]`, and an
+    /// optional folded batch norm `(s, t)`.
+    fn new(
+        w: &[f64],
+        b: &[f64],
+        c: usize,
+        taps: usize,
+        bn: Option<(Vec<f64>, Vec<f64>)>,
+        dtype: candle_core::DType,
+    ) -> Result<Self> {
+        let o = b.len();
+        let mut centre = vec![0.0; o * c];
+        let mut neighbour = vec![0.0; taps * o * c];
+        for oc in 0..o {
+            for t in 0..taps {
+                for ic in 0..c {
+                    let wa = w[(oc * 2 * c + ic) * taps + t];
+                    let wb = w[(oc * 2 * c + c + ic) * taps + t];
+                    centre[oc * c + ic] += wa + wb;
+                    neighbour[(t * o + oc) * c + ic] = wb;
+                }
+            }
+        }
+        let mut bias = b.to_vec();
+        let mut zero = vec![0.0; taps * o];
+        if let Some((s, sh)) = bn {
+            fold_rows(&mut centre, &mut bias, c, &s, &sh);
+            let s_taps: Vec<f64> = (0..taps).flat_map(|_| s.iter().copied()).collect();
+            let no_shift = vec![0.0; taps * o];
+            fold_rows(&mut neighbour, &mut zero, c, &s_taps, &no_shift);
+        }
+        Ok(Self {
+            centre: Conv1x1::from_f64(&centre, &bias, c, dtype)?,
+            neighbour: Conv1x1::from_f64(&neighbour, &zero, c, dtype)?,
+        })
+    }
+
+    /// The per-point products `([O, N], [taps * O, N])`.
+    fn products<T: Real>(&self, f: &Mat<T>) -> (Mat<T>, Mat<T>) {
+        (self.centre.run(f.view()), self.neighbour.run(f.view()))
+    }
 }
 
 /// Convolution with kernel (1, 3) and stride (1, 3) over `[B, I, N, W]`: output column `g`
 /// reads input columns `3g, 3g + 1, 3g + 2` -> `[B, O, N, W / 3]`. With `W = 3` this is
 /// also the stride-1 (1, 3) convolution.
-#[derive(Debug, Clone)]
-struct Conv1x3 {
-    weight: Tensor,
-    bias: Tensor,
-}
-
-impl Conv1x3 {
-    fn new(vb: VarBuilder, in_channels: usize, out_channels: usize) -> Result<Self> {
-        // [out, in, 1, 3] row-major is [out, in * 3] with column `i * 3 + t`.
-        let weight = vb
-            .get((out_channels, in_channels, 1, 3), "weight")?
-            .reshape((out_channels, in_channels * 3))?;
-        let bias = vb
-            .get(out_channels, "bias")?
-            .reshape((1, out_channels, 1))?;
-        Ok(Self { weight, bias })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, i, n, w) = x.dims4()?;
-        let g = w / 3;
-        // x[b, i, n, 3g + t] -> columns (i, t), rows (n, g) of one matrix product.
-        let cols = x
-            .reshape((b, i, n, g, 3))?
-            .permute((0, 1, 4, 2, 3))?
-            .contiguous()?
-            .reshape((b, i * 3, n * g))?;
-        let y = self.weight.broadcast_left(b)?.matmul(&cols)?;
-        let o = y.dim(1)?;
-        y.broadcast_add(&self.bias)?.reshape((b, o, n, g))
-    }
+///
+/// GCET.conv's second (1,3) convolution reads the three columns of the first's output,
+/// stored `[(I, g), N]`, i.e. row `i * 3 + g`, so that the checkpoint's `[O, I, 1, 3]`
+/// weight is already the `[O, I * 3]` left operand of one matrix product.
+fn conv1x3(vb: &VarBuilder, bn: &VarBuilder, channels: usize) -> Result<Conv1x1> {
+    let w = kernels::values(&vb.get((channels, channels, 1, 3), "weight")?)?;
+    let mut b = kernels::values(&vb.get(channels, "bias")?)?;
+    let mut w = w;
+    let (s, t) = super::nn::bn_affine(bn, channels)?;
+    fold_rows(&mut w, &mut b, channels * 3, &s, &t);
+    Conv1x1::from_f64(&w, &b, channels * 3, vb.dtype())
 }
 
 /// GCET(k = 9, C, M).
 #[derive(Debug, Clone)]
 pub struct Gcet {
     k: usize,
-    conv0: Conv1x3,
-    bn1: BatchNorm,
-    conv3: Conv1x3,
-    bn4: BatchNorm,
+    /// `conv.0` with `conv.1` folded, per point.
+    conv0: EdgeConv,
+    /// `conv.3` with `conv.4` folded.
+    conv3: Conv1x1,
+    /// `mlp1.left.0` and `mlp1.right.0`, per point.
+    mlp1_left0: EdgeConv,
+    mlp1_right0: EdgeConv,
     pub change1: ResNetBlock,
     pub mlp1: ResNetBlock,
     pub change2: ResNetBlock,
@@ -113,15 +241,23 @@ impl Gcet {
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let c = cfg.channels;
         let m = cfg.gcet_clusters;
+        let dtype = vb.dtype();
         let conv = vb.pp("conv");
+        let c0 = conv.pp(0);
+        let w0 = kernels::values(&c0.get((2 * c, 2 * c, 1, 3), "weight")?)?;
+        let b0 = kernels::values(&c0.get(2 * c, "bias")?)?;
+        let bn1 = super::nn::bn_affine(&conv.pp(1), 2 * c)?;
+        let mlp1 = vb.pp("mlp1");
+        let (wl, bl) = Conv1x1::read(&mlp1.pp("left").pp(0), 2 * c, 2 * c)?;
+        let (wr, br) = Conv1x1::read(&mlp1.pp("right").pp(0), 2 * c, 2 * c)?;
         Ok(Self {
             k: cfg.k,
-            conv0: Conv1x3::new(conv.pp(0), 2 * c, 2 * c)?,
-            bn1: BatchNorm::new(conv.pp(1), 2 * c)?,
-            conv3: Conv1x3::new(conv.pp(3), 2 * c, 2 * c)?,
-            bn4: BatchNorm::new(conv.pp(4), 2 * c)?,
+            conv0: EdgeConv::new(&w0, &b0, c, 3, Some(bn1), dtype)?,
+            conv3: conv1x3(&conv.pp(3), &conv.pp(4), 2 * c)?,
+            mlp1_left0: EdgeConv::new(&wl, &bl, c, 1, None, dtype)?,
+            mlp1_right0: EdgeConv::new(&wr, &br, c, 1, None, dtype)?,
             change1: ResNetBlock::new(vb.pp("change1"), 2 * c, c, true)?,
-            mlp1: ResNetBlock::new(vb.pp("mlp1"), 2 * c, 2 * c, true)?,
+            mlp1: ResNetBlock::new(mlp1, 2 * c, 2 * c, true)?,
             change2: ResNetBlock::new(vb.pp("change2"), 2 * c, c, true)?,
             conv_group1: ConvGroup::new(vb.pp("conv_group1"), c, m)?,
             conv_group2: ConvGroup::new(vb.pp("conv_group2"), c, m)?,
@@ -135,6 +271,14 @@ impl Gcet {
             aff2: Aff::new(vb.pp("aff2"), c, cfg.aff_reduction)?,
             aff3: Aff::new(vb.pp("aff3"), c, cfg.aff_reduction)?,
         })
+    }
+
+    pub(crate) fn k(&self) -> usize {
+        self.k
+    }
+
+    fn channels(&self) -> usize {
+        self.mlp1_left0.centre.in_channels()
     }
 
     /// `f [B, C, N]` -> `[B, C, N]`, computing its own kNN graph.
@@ -151,71 +295,174 @@ impl Gcet {
         idx: &Tensor,
         trace: &Trace,
     ) -> Result<Tensor> {
-        trace.record("knn", idx);
+        let g = self.checked(f, idx)?;
+        dispatch!(self.conv3.dtype(), T => {
+            let b = f.dim(0)?;
+            let out = trace.per_pair(b, |p, tr| {
+                let (f, idx) = g.pair::<T>(p)?;
+                self.run(&f, &idx, tr)
+            })?;
+            kernels::stack(&out)
+        })
+    }
+
+    fn checked(&self, f: &Tensor, idx: &Tensor) -> Result<Graph> {
+        expect_channels("GCET", f, self.channels())?;
         let g = graph(f, idx)?;
-        let an = self.structure_context(&g)?;
-        trace.record("an", &an);
-        let mx = self.credible_context(&g)?;
-        trace.record("mx", &mx);
-        self.fuse(&an, &mx, trace)
+        if g.neighbours.dim(2)? != self.k {
+            candle_core::bail!("GCET: {} neighbours given, k = {}", idx.dim(2)?, self.k);
+        }
+        Ok(g)
+    }
+
+    /// One pair: `f [C, N]` and its neighbour lists `idx [N * k]`.
+    pub(crate) fn run<T: Real>(&self, f: &Mat<T>, idx: &[u32], trace: &Trace) -> Result<Mat<T>> {
+        trace.record_with("knn", || {
+            Tensor::from_slice(idx, (1, f.cols, self.k), &candle_core::Device::Cpu)
+        })?;
+        let an = self.structure_pair(f, idx);
+        trace.record_mat("an", &an)?;
+        let mx = self.credible_pair(f, idx);
+        trace.record_mat("mx", &mx)?;
+        self.fuse_pair(&an, &mx, trace)
     }
 
     /// `an`, the structure graph context: (1,3)/3 over the 9 ordered neighbours, (1,3),
-    /// then `change1`. `g [B, 2C, N * k]` -> `[B, C, N]`.
-    pub fn structure_context(&self, g: &Tensor) -> Result<Tensor> {
-        let (b, c2, nk) = g.dims3()?;
-        let n = nk / self.k;
-        let an = g.reshape((b, c2, n, self.k))?;
-        let an = self
-            .bn1
-            .forward(&flat(&self.conv0.forward(&an)?)?)?
-            .relu()?;
-        let an = an.reshape((b, c2, n, 3))?;
-        let an = self
-            .bn4
-            .forward(&flat(&self.conv3.forward(&an)?)?)?
-            .relu()?;
-        self.change1.forward(&an)
+    /// then `change1`. `[B, C, N]` -> `[B, C, N]`.
+    pub fn structure_context(&self, g: &Graph) -> Result<Tensor> {
+        let g = self.checked(&g.features, &g.neighbours)?;
+        dispatch!(self.conv3.dtype(), T => {
+            let out = (0..g.features.dim(0)?)
+                .map(|p| {
+                    let (f, idx) = g.pair::<T>(p)?;
+                    Ok(self.structure_pair(&f, &idx))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            kernels::stack(&out)
+        })
     }
 
     /// `mx`, the credible graph context: `mlp1` on all N * k edges, max over the
-    /// neighbours, then `change2`. `g [B, 2C, N * k]` -> `[B, C, N]`.
-    pub fn credible_context(&self, g: &Tensor) -> Result<Tensor> {
-        let (b, c2, nk) = g.dims3()?;
-        let mx = self.mlp1.forward(g)?;
-        let mx = mx.reshape((b, c2, nk / self.k, self.k))?.max(D::Minus1)?;
-        self.change2.forward(&mx)
+    /// neighbours, then `change2`. `[B, C, N]` -> `[B, C, N]`.
+    pub fn credible_context(&self, g: &Graph) -> Result<Tensor> {
+        let g = self.checked(&g.features, &g.neighbours)?;
+        dispatch!(self.conv3.dtype(), T => {
+            let out = (0..g.features.dim(0)?)
+                .map(|p| {
+                    let (f, idx) = g.pair::<T>(p)?;
+                    Ok(self.credible_pair(&f, &idx))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            kernels::stack(&out)
+        })
+    }
+
+    fn structure_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32]) -> Mat<T> {
+        let (n, k) = (f.cols, self.k);
+        let (centre, nb) = self.conv0.products(f);
+        let o = centre.rows;
+        // y[o * 3 + g, i] = relu(centre[o, i] - sum_t nb[t * O + o, idx[i, 3g + t]]).
+        let mut y = Mat::zeros(o * 3, n);
+        y.data
+            .par_chunks_mut(3 * n)
+            .enumerate()
+            .for_each(|(oc, rows)| {
+                let p = centre.row(oc);
+                let q = [nb.row(oc), nb.row(o + oc), nb.row(2 * o + oc)];
+                for (g, row) in rows.chunks_mut(n).enumerate() {
+                    for (i, v) in row.iter_mut().enumerate() {
+                        let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
+                        let s = q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
+                        *v = (p[i] - s).maxv(T::zero());
+                    }
+                }
+            });
+        let mut an = self.conv3.run(y.view());
+        kernels::relu(&mut an);
+        self.change1.run(&an)
+    }
+
+    fn credible_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32]) -> Mat<T> {
+        let (n, k) = (f.cols, self.k);
+        let nk = n * k;
+        let (p, q) = self.mlp1_left0.products(f);
+        let o = p.rows;
+        let bn2 = &self.mlp1.bn2;
+        let (s2, t2) = (bn2.scale::<T>(), bn2.shift::<T>());
+        let eps = T::from_f64(IN_EPS);
+        // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges.
+        let mut h = Mat::zeros(o, nk);
+        h.data.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
+            let (pr, qr) = (p.row(oc), q.row(oc));
+            for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
+                for (v, &j) in out.iter_mut().zip(nb) {
+                    *v = pi - qr[j as usize];
+                }
+            }
+            let (mean, var) = moments(row);
+            let den = (var + eps).sqrt();
+            let (s, t) = (s2[oc], t2[oc]);
+            for v in row.iter_mut() {
+                *v = ((*v - mean) / den * s + t).maxv(T::zero());
+            }
+        });
+        let z = self.mlp1.conv4.run(h.view());
+        drop(h);
+        let (r, s) = self.mlp1_right0.products(f);
+        let bn6 = &self.mlp1.bn6;
+        let (s6, t6) = (bn6.scale::<T>(), bn6.shift::<T>());
+        // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
+        let mut mx = Mat::zeros(o, n);
+        mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
+            let zr = z.row(oc);
+            let (mean, var) = moments(zr);
+            let den = (var + eps).sqrt();
+            let (rr, sr) = (r.row(oc), s.row(oc));
+            let (sc, sh) = (s6[oc], t6[oc]);
+            for (((m, zs), nb), &ri) in out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
+            {
+                let mut best = T::zero();
+                for (&z, &j) in zs.iter().zip(nb) {
+                    let y = (z - mean) / den * sc + sh;
+                    best = best.maxv(y + (ri - sr[j as usize]));
+                }
+                *m = best;
+            }
+        });
+        self.change2.run(&mx)
     }
 
     /// Cluster both contexts, attend within and across them, fuse, and recover.
     pub fn fuse(&self, an: &Tensor, mx: &Tensor, trace: &Trace) -> Result<Tensor> {
-        let ca = self.conv_group1.cluster(an)?;
-        let cm = self.conv_group2.cluster(mx)?;
-        trace.record("ca", &ca);
-        trace.record("cm", &cm);
-        let a_self = self.inter1.forward(&ca, &ca, &ca)?;
-        let m_self = self.inter2.forward(&cm, &cm, &cm)?;
-        let a_cross = self.intra1.forward(&ca, &cm, &cm)?;
-        let m_cross = self.intra2.forward(&cm, &ca, &ca)?;
-        trace.record("a_self", &a_self);
-        trace.record("m_self", &m_self);
-        trace.record("a_cross", &a_cross);
-        trace.record("m_cross", &m_cross);
-        let fa = self.aff1.forward(&a_self, &a_cross)?;
-        let fm = self.aff2.forward(&m_self, &m_cross)?;
-        trace.record("fa", &fa);
-        trace.record("fm", &fm);
-        // Cross wiring (spec): fa is spread with mx's assignment, fm with an's.
-        let up_m = self.conv_group3.recover(&fa, mx)?;
-        let up_a = self.conv_group4.recover(&fm, an)?;
-        trace.record("up_m", &up_m);
-        trace.record("up_a", &up_a);
-        self.aff3.forward(&up_m, &up_a)
+        dispatch!(self.conv3.dtype(), T => {
+            let (a, m) = (kernels::mats::<T>(an)?, kernels::mats::<T>(mx)?);
+            let out = trace.per_pair(a.len(), |p, tr| self.fuse_pair(&a[p], &m[p], tr))?;
+            kernels::stack(&out)
+        })
     }
-}
 
-/// `[B, C, N, W]` -> `[B, C, N * W]`.
-fn flat(x: &Tensor) -> Result<Tensor> {
-    let (b, c, n, w) = x.dims4()?;
-    x.reshape((b, c, n * w))
+    fn fuse_pair<T: Real>(&self, an: &Mat<T>, mx: &Mat<T>, trace: &Trace) -> Result<Mat<T>> {
+        let ca = self.conv_group1.run_cluster(an);
+        let cm = self.conv_group2.run_cluster(mx);
+        trace.record_mat("ca", &ca)?;
+        trace.record_mat("cm", &cm)?;
+        let a_self = self.inter1.run(&ca, &ca, &ca);
+        let m_self = self.inter2.run(&cm, &cm, &cm);
+        let a_cross = self.intra1.run(&ca, &cm, &cm);
+        let m_cross = self.intra2.run(&cm, &ca, &ca);
+        trace.record_mat("a_self", &a_self)?;
+        trace.record_mat("m_self", &m_self)?;
+        trace.record_mat("a_cross", &a_cross)?;
+        trace.record_mat("m_cross", &m_cross)?;
+        let fa = self.aff1.run(&a_self, &a_cross);
+        let fm = self.aff2.run(&m_self, &m_cross);
+        trace.record_mat("fa", &fa)?;
+        trace.record_mat("fm", &fm)?;
+        // Cross wiring (spec): fa is spread with mx's assignment, fm with an's.
+        let up_m = self.conv_group3.run_recover(&fa, mx);
+        let up_a = self.conv_group4.run_recover(&fm, an);
+        trace.record_mat("up_m", &up_m)?;
+        trace.record_mat("up_a", &up_a)?;
+        Ok(self.aff3.run(&up_m, &up_a))
+    }
 }

@@ -6,11 +6,12 @@
 //! with a convolution over the cluster axis; both are fused and spread back over the points.
 
 use candle_core::{Result, Tensor};
-use candle_nn::ops::softmax_last_dim;
 use candle_nn::VarBuilder;
+use rayon::prelude::*;
 
-use super::layers::{Aff, ConvGroup, IN_EPS_GROUP};
-use super::nn::{instance_norm, BatchNorm, Conv1x1, LayerNorm, Linear};
+use super::kernels::{self, matmul_into_with, Mat, Real, View};
+use super::layers::{expect_channels, Aff, ConvGroup, IN_EPS_GROUP};
+use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, LayerNorm, Linear};
 use super::{Config, Trace};
 
 /// One transformer layer (4 heads in the released model), no dropout (key prefix `gsg.transformer`): queries from
@@ -18,6 +19,7 @@ use super::{Config, Trace};
 #[derive(Debug, Clone)]
 pub struct TransformerLayer {
     heads: usize,
+    dim: usize,
     proj_q: Linear,
     proj_k: Linear,
     proj_v: Linear,
@@ -35,6 +37,7 @@ impl TransformerLayer {
         let out = vb.pp("output");
         Ok(Self {
             heads,
+            dim: d,
             proj_q: Linear::new(proj.pp("proj_q"), d, d)?,
             proj_k: Linear::new(proj.pp("proj_k"), d, d)?,
             proj_v: Linear::new(proj.pp("proj_v"), d, d)?,
@@ -48,24 +51,67 @@ impl TransformerLayer {
 
     /// `x [B, L, d]`, `y [B, L', d]` -> `[B, L, d]`.
     pub fn forward(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        let (b, l, d) = x.dims3()?;
-        let (heads_n, dh) = (self.heads, d / self.heads);
-        // Channel `head * dh + c` belongs to head `head`.
-        let heads = |t: Tensor| -> Result<Tensor> {
-            let len = t.dim(1)?;
-            t.reshape((b, len, heads_n, dh))?
-                .transpose(1, 2)?
-                .contiguous()
+        for t in [x, y] {
+            let (_, _, d) = t.dims3()?;
+            if d != self.dim {
+                candle_core::bail!("transformer: width {d}, expected {}", self.dim);
+            }
+        }
+        dispatch!(self.proj_q.dtype(), T => per_pair2::<T>(x, y, |x, y| self.run(x, y)))
+    }
+
+    pub(crate) fn run<T: Real>(&self, x: &Mat<T>, y: &Mat<T>) -> Mat<T> {
+        let (l, d) = (x.rows, x.cols);
+        let lk = y.rows;
+        let dh = d / self.heads;
+        let q = self.proj_q.run(x);
+        let k = self.proj_k.run(y);
+        let v = self.proj_v.run(y);
+        let scale = T::from_f64((dh as f64).sqrt());
+        // Channel `head * dh + c` belongs to head `head`: each head reads strided column
+        // blocks of q, k, v and writes its block of h.
+        let head = |hd: usize| -> Vec<T> {
+            fn cols<T>(m: &Mat<T>, rows: usize, at: usize, dh: usize, d: usize) -> View<'_, T> {
+                View {
+                    data: &m.data[at..],
+                    rows,
+                    cols: dh,
+                    rs: d as isize,
+                    cs: 1,
+                }
+            }
+            let at = hd * dh;
+            let mut s = vec![T::zero(); l * lk];
+            matmul_into_with(
+                &mut s,
+                cols(&q, l, at, dh, d),
+                cols(&k, lk, at, dh, d).t(),
+                false,
+                false,
+            );
+            s.iter_mut().for_each(|v| *v /= scale);
+            let mut s = Mat::from_vec(l, lk, s);
+            kernels::softmax_rows(&mut s);
+            let mut o = vec![T::zero(); l * dh];
+            matmul_into_with(&mut o, s.view(), cols(&v, lk, at, dh, d), false, false);
+            o
         };
-        let q = heads(self.proj_q.forward(x)?)?;
-        let k = heads(self.proj_k.forward(y)?)?;
-        let v = heads(self.proj_v.forward(y)?)?;
-        let s = (q.matmul(&k.transpose(2, 3)?)? / (dh as f64).sqrt())?;
-        let a = softmax_last_dim(&s)?;
-        let h = a.matmul(&v)?.transpose(1, 2)?.reshape((b, l, d))?;
-        let s = self.norm.forward(&(self.linear.forward(&h)? + x)?)?;
-        let ff = self.squeeze.forward(&self.expand.forward(&s)?.relu()?)?;
-        self.out_norm.forward(&(s + ff)?)
+        let per_head: Vec<Vec<T>> = (0..self.heads).into_par_iter().map(head).collect();
+        let mut h = Mat::zeros(l, d);
+        for (hd, o) in per_head.iter().enumerate() {
+            for (r, row) in o.chunks(dh).enumerate() {
+                h.data[r * d + hd * dh..r * d + (hd + 1) * dh].copy_from_slice(row);
+            }
+        }
+        let mut s = self.linear.run(&h);
+        kernels::add_assign(&mut s, x);
+        self.norm.apply(&mut s);
+        let mut e = self.expand.run(&s);
+        kernels::relu(&mut e);
+        let mut ff = self.squeeze.run(&e);
+        kernels::add_assign(&mut ff, &s);
+        self.out_norm.apply(&mut ff);
+        ff
     }
 }
 
@@ -109,38 +155,55 @@ impl Gcgt {
     /// The "OAFilter" side path on the clusters `cq [B, C, M]`: normalise and convolve over
     /// channels, transpose so that a convolution mixes the clusters, transpose back.
     pub fn side(&self, cq: &Tensor) -> Result<Tensor> {
-        let s = instance_norm(cq, IN_EPS_GROUP)?;
-        let s = self
-            .conv1_conv
-            .forward(&self.conv1_bn.forward(&s)?.relu()?)?;
-        let s = s.transpose(1, 2)?.contiguous()?; // [B, M, C]: BN over M, conv M -> M
-        let s = (&s
-            + self
-                .conv2_conv
-                .forward(&self.conv2_bn.forward(&s)?.relu()?)?)?;
-        let s = s.transpose(1, 2)?.contiguous()?; // back to [B, C, M], IN over M
-        let s = instance_norm(&s, IN_EPS_GROUP)?;
-        let s = self
-            .conv3_conv
-            .forward(&self.conv3_bn.forward(&s)?.relu()?)?;
-        cq + s
+        expect_channels("GCGT side", cq, self.conv1_conv.in_channels())?;
+        dispatch!(self.conv1_conv.dtype(), T => per_pair::<T>(cq, |m| self.run_side(m)))
+    }
+
+    fn run_side<T: Real>(&self, cq: &Mat<T>) -> Mat<T> {
+        let mut s = cq.clone();
+        self.conv1_bn
+            .after_instance_norm(&mut s, IN_EPS_GROUP, true);
+        // [M, C]: BN over M, conv M -> M
+        let mut st = self.conv1_conv.run(s.view()).transpose();
+        let mut u = st.clone();
+        self.conv2_bn.apply(&mut u, true);
+        kernels::add_assign(&mut st, &self.conv2_conv.run(u.view()));
+        // back to [C, M], IN over M
+        let mut s = st.transpose();
+        self.conv3_bn
+            .after_instance_norm(&mut s, IN_EPS_GROUP, true);
+        let mut s = self.conv3_conv.run(s.view());
+        kernels::add_assign(&mut s, cq);
+        s
     }
 
     /// `q [B, C, N]` all points, `v [B, C, Ns]` the guiding sample -> `[B, C, N]`.
     pub fn forward(&self, q: &Tensor, v: &Tensor, trace: &Trace) -> Result<Tensor> {
-        let cq = self.conv_group1.cluster(q)?;
-        let cv = self.conv_group2.cluster(v)?;
-        trace.record("cq", &cq);
-        trace.record("cv", &cv);
-        let s = self.side(&cq)?;
-        trace.record("side", &s);
-        let x = cq.transpose(1, 2)?.contiguous()?;
-        let y = cv.transpose(1, 2)?.contiguous()?;
-        let t = self.transformer.forward(&x, &y)?;
-        trace.record("transformer", &t);
-        let t = (&cq + t.transpose(1, 2)?)?;
-        let f = self.aff1.forward(&t, &s)?;
-        let f = self.conv_group3.recover(&f, q)?;
-        self.aff2.forward(&f, q)
+        expect_channels("GCGT", q, self.conv1_conv.in_channels())?;
+        expect_channels("GCGT", v, self.conv1_conv.in_channels())?;
+        dispatch!(self.conv1_conv.dtype(), T => {
+            let (q, v) = (kernels::mats::<T>(q)?, kernels::mats::<T>(v)?);
+            if q.len() != v.len() {
+                candle_core::bail!("GCGT: batch sizes {} and {} differ", q.len(), v.len());
+            }
+            let out = trace.per_pair(q.len(), |p, tr| self.run(&q[p], &v[p], tr))?;
+            kernels::stack(&out)
+        })
+    }
+
+    pub(crate) fn run<T: Real>(&self, q: &Mat<T>, v: &Mat<T>, trace: &Trace) -> Result<Mat<T>> {
+        let cq = self.conv_group1.run_cluster(q);
+        let cv = self.conv_group2.run_cluster(v);
+        trace.record_mat("cq", &cq)?;
+        trace.record_mat("cv", &cv)?;
+        let s = self.run_side(&cq);
+        trace.record_mat("side", &s)?;
+        let t = self.transformer.run(&cq.transpose(), &cv.transpose());
+        trace.record_mat("transformer", &t)?;
+        let mut t = t.transpose();
+        kernels::add_assign(&mut t, &cq);
+        let f = self.aff1.run(&t, &s);
+        let f = self.conv_group3.run_recover(&f, q);
+        Ok(self.aff2.run(&f, q))
     }
 }

@@ -7,8 +7,9 @@ use candle_core::{DType, Result as CandleResult, Tensor};
 use candle_nn::VarBuilder;
 use nalgebra::Matrix3;
 
-use super::ds_block::DsBlock;
-use super::nn::Conv1x1;
+use super::ds_block::{DsBlock, DsOutput, DsPair};
+use super::kernels::{self, Mat, Real};
+use super::nn::{dispatch, Conv1x1};
 use super::{Config, Trace};
 use crate::error::{Error, InputError, Result};
 use crate::geometry::{self, Correspondence};
@@ -94,13 +95,7 @@ impl GctNet {
         self.validate_input(x)?;
         let x = x.to_dtype(self.dtype)?;
         trace.record("x", &x);
-        let s0 = self.ds_0.forward(&x, &trace.scope("ds_0"))?;
-        let x1 = Self::second_input(&s0.x_kept, &s0.w0_kept, &s0.w1_kept)?;
-        trace.record("ds_1.input", &x1);
-        let s1 = self.ds_1.forward(&x1, &trace.scope("ds_1"))?;
-        trace.record("ds_1.x_ds", &s1.x_kept);
-        let w2 = self.linear.forward(&s1.features_kept)?;
-        trace.record("w2", &w2);
+        let (s0, s1, w2) = dispatch!(self.dtype, T => self.forward_pairs::<T>(&x, trace))?;
         let essential = Self::essential(&s1.x_kept, &w2)?;
         let epipolar_distance = Self::verify(&x, &essential)?;
         if trace.is_on() {
@@ -125,6 +120,36 @@ impl GctNet {
             essential,
             epipolar_distance,
         })
+    }
+
+    /// Both DS blocks and the head, pair by pair.
+    fn forward_pairs<T: Real>(
+        &self,
+        x: &Tensor,
+        trace: &Trace,
+    ) -> CandleResult<(DsOutput, DsOutput, Tensor)> {
+        let xs = kernels::mats::<T>(x)?;
+        let pairs = trace.per_pair(xs.len(), |p, tr| {
+            let s0 = self.ds_0.run(&xs[p], &tr.scope("ds_0"))?;
+            let x1 = second_input_pair(&s0);
+            tr.record_mat("ds_1.input", &x1)?;
+            let s1 = self.ds_1.run(&x1, &tr.scope("ds_1"))?;
+            tr.record_mat("ds_1.x_ds", &s1.x_kept)?;
+            let w2 = self.linear.run(s1.features_kept.view());
+            tr.record_mat("w2", &w2)?;
+            Ok((s0, s1, w2))
+        })?;
+        let (mut p0, mut p1, mut w2) = (Vec::new(), Vec::new(), Vec::new());
+        for (a, b, w) in pairs {
+            p0.push(a);
+            p1.push(b);
+            w2.push(w);
+        }
+        Ok((
+            DsPair::stack(&p0)?,
+            DsPair::stack(&p1)?,
+            kernels::stack(&w2)?,
+        ))
     }
 
     /// `ds_1`'s input `[B, N1, 6]`: the kept coordinates and `relu(tanh(.))` of the kept
@@ -186,6 +211,25 @@ impl GctNet {
             .map(|(c, e)| geometry::symmetric_epipolar_distance(c, e))
             .collect())
     }
+}
+
+/// One pair's `ds_1` input `[N1, 6]`, as [`GctNet::second_input`].
+fn second_input_pair<T: Real>(s0: &DsPair<T>) -> Mat<T> {
+    let squash = |w: T| w.tanh().maxv(T::zero());
+    let data = (0..s0.x_kept.rows)
+        .flat_map(|r| {
+            let x = s0.x_kept.row(r);
+            [
+                x[0],
+                x[1],
+                x[2],
+                x[3],
+                squash(s0.w0_kept[r]),
+                squash(s0.w1_kept[r]),
+            ]
+        })
+        .collect();
+    Mat::from_vec(s0.x_kept.rows, 6, data)
 }
 
 /// `[B, N, 4]` -> per pair, its correspondences in f64.

@@ -14,6 +14,7 @@ pub mod ds_block;
 pub mod gcet;
 pub mod gcgt;
 pub mod gctnet;
+pub(crate) mod kernels;
 pub mod layers;
 pub mod nn;
 mod trace;

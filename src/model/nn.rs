@@ -2,36 +2,162 @@
 //! matrix product, batch norm in eval mode, instance norm over the point axis, layer norm,
 //! linear layers, and the discrete selections (top-k, point gathers).
 //!
+//! Each layer keeps its parameters in the network's dtype and runs on one pair at a time
+//! through [`super::kernels`]; the tensor-level `forward`s loop over the batch. Eval-mode
+//! batch norms that follow a convolution are folded into it at load (`W' = s W`,
+//! `b' = s b + t`), computed in f64 and rounded once.
+//!
 //! Normalisation statistics are computed in two passes (mean, then the mean of squared
 //! deviations), as PyTorch does; candle-nn's fused layer norm uses `E[x^2] - mean^2`, which
 //! loses digits in f32.
 
-use candle_core::{DType, Result, Tensor, D};
+use candle_core::{DType, Result, Tensor, WithDType};
 use candle_nn::VarBuilder;
+
+use super::kernels::{self, mats, stack, top_k_of, Buf, Mat, Real, View};
+
+/// Runs `$body` with `$t` the Rust type of `$dtype` (f32 or f64).
+macro_rules! dispatch {
+    ($dtype:expr, $t:ident => $body:expr) => {
+        match $dtype {
+            candle_core::DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            candle_core::DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            other => Err(candle_core::Error::Msg(format!(
+                "the network computes in f32 or f64, not {other:?}"
+            ))),
+        }
+    };
+}
+pub(crate) use dispatch;
+
+/// Applies `f` to every pair of `x [B, R, C]` (converted to `T`) and stacks the results.
+pub(crate) fn per_pair<T: Real>(x: &Tensor, f: impl Fn(&Mat<T>) -> Mat<T>) -> Result<Tensor> {
+    let out: Vec<Mat<T>> = mats::<T>(x)?.iter().map(f).collect();
+    stack(&out)
+}
+
+/// The same for a function of two tensors of equal batch size.
+pub(crate) fn per_pair2<T: Real>(
+    a: &Tensor,
+    b: &Tensor,
+    f: impl Fn(&Mat<T>, &Mat<T>) -> Mat<T>,
+) -> Result<Tensor> {
+    let (a, b) = (mats::<T>(a)?, mats::<T>(b)?);
+    if a.len() != b.len() {
+        candle_core::bail!("batch sizes differ: {} and {}", a.len(), b.len());
+    }
+    let out: Vec<Mat<T>> = a.iter().zip(&b).map(|(a, b)| f(a, b)).collect();
+    stack(&out)
+}
+
+/// Eval batch norm as one scale and one shift per channel, in f64:
+/// `(x - running_mean) / sqrt(running_var + 1e-5) * weight + bias`.
+pub(crate) fn bn_affine(vb: &VarBuilder, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    const EPS: f64 = 1e-5;
+    let get = |name: &str| kernels::values(&vb.get(channels, name)?);
+    let (w, b) = (get("weight")?, get("bias")?);
+    let (mean, var) = (get("running_mean")?, get("running_var")?);
+    let scale: Vec<f64> = w
+        .iter()
+        .zip(&var)
+        .map(|(w, v)| w / (v + EPS).sqrt())
+        .collect();
+    let shift = b
+        .iter()
+        .zip(&mean)
+        .zip(&scale)
+        .map(|((b, m), s)| b - m * s)
+        .collect();
+    Ok((scale, shift))
+}
 
 /// 1x1 convolution over `[B, C_in, L]`: `y[o, l] = b[o] + sum_i W[o, i] x[i, l]`.
 /// Keys `weight [out, in, 1, 1]`, `bias [out]`.
 #[derive(Debug, Clone)]
 pub struct Conv1x1 {
-    weight: Tensor,
-    bias: Tensor,
+    weight: Buf,
+    bias: Buf,
+    in_channels: usize,
 }
 
 impl Conv1x1 {
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize) -> Result<Self> {
-        let weight = vb
-            .get((out_channels, in_channels, 1, 1), "weight")?
-            .reshape((out_channels, in_channels))?;
-        let bias = vb
-            .get(out_channels, "bias")?
-            .reshape((1, out_channels, 1))?;
-        Ok(Self { weight, bias })
+        let (w, b) = Self::read(&vb, in_channels, out_channels)?;
+        Self::from_f64(&w, &b, in_channels, vb.dtype())
+    }
+
+    /// The raw `weight [out * in]` and `bias [out]` as f64.
+    pub(crate) fn read(
+        vb: &VarBuilder,
+        in_channels: usize,
+        out_channels: usize,
+    ) -> Result<(Vec<f64>, Vec<f64>)> {
+        let w = kernels::values(&vb.get((out_channels, in_channels, 1, 1), "weight")?)?;
+        let b = kernels::values(&vb.get(out_channels, "bias")?)?;
+        Ok((w, b))
+    }
+
+    pub(crate) fn from_f64(w: &[f64], b: &[f64], in_channels: usize, dtype: DType) -> Result<Self> {
+        Ok(Self {
+            weight: Buf::new(w, dtype)?,
+            bias: Buf::new(b, dtype)?,
+            in_channels,
+        })
+    }
+
+    /// A convolution followed by an eval batch norm, folded into one.
+    pub(crate) fn folded(
+        conv: &VarBuilder,
+        bn: &VarBuilder,
+        in_channels: usize,
+        out_channels: usize,
+    ) -> Result<Self> {
+        let (mut w, mut b) = Self::read(conv, in_channels, out_channels)?;
+        let (s, t) = bn_affine(bn, out_channels)?;
+        fold_rows(&mut w, &mut b, in_channels, &s, &t);
+        Self::from_f64(&w, &b, in_channels, conv.dtype())
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let b = x.dim(0)?;
-        let w = self.weight.broadcast_left(b)?;
-        w.matmul(&x.contiguous()?)?.broadcast_add(&self.bias)
+        dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m.view())))
+    }
+
+    pub(crate) fn run<T: Real>(&self, x: View<T>) -> Mat<T> {
+        kernels::affine(T::slice(&self.weight), T::slice(&self.bias), x)
+    }
+
+    pub(crate) fn in_channels(&self) -> usize {
+        self.in_channels
+    }
+
+    pub(crate) fn dtype(&self) -> DType {
+        self.weight.dtype()
+    }
+
+    pub(crate) fn out_channels(&self) -> usize {
+        match &self.bias {
+            Buf::F32(v) => v.len(),
+            Buf::F64(v) => v.len(),
+        }
+    }
+
+    /// `(W x + b)^T`, `[L, out]`.
+    pub(crate) fn run_t<T: Real>(&self, x: View<T>) -> Mat<T> {
+        kernels::affine_t(T::slice(&self.weight), T::slice(&self.bias), x)
+    }
+}
+
+/// `W <- diag(s) W`, `b <- s b + t` for `W [O, I]` row-major.
+pub(crate) fn fold_rows(w: &mut [f64], b: &mut [f64], inp: usize, s: &[f64], t: &[f64]) {
+    for (o, row) in w.chunks_mut(inp).enumerate() {
+        row.iter_mut().for_each(|v| *v *= s[o]);
+        b[o] = b[o] * s[o] + t[o];
     }
 }
 
@@ -40,37 +166,51 @@ impl Conv1x1 {
 /// one shift per channel.
 #[derive(Debug, Clone)]
 pub struct BatchNorm {
-    scale: Tensor,
-    shift: Tensor,
+    scale: Buf,
+    shift: Buf,
 }
 
 impl BatchNorm {
-    const EPS: f64 = 1e-5;
-
     pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
-        let weight = vb.get(channels, "weight")?;
-        let bias = vb.get(channels, "bias")?;
-        let mean = vb.get(channels, "running_mean")?;
-        let var = vb.get(channels, "running_var")?;
-        let scale = weight.broadcast_div(&(var + Self::EPS)?.sqrt()?)?;
-        let shift = (bias - (mean * &scale)?)?;
+        let (s, t) = bn_affine(&vb, channels)?;
         Ok(Self {
-            scale: scale.reshape((1, channels, 1))?,
-            shift: shift.reshape((1, channels, 1))?,
+            scale: Buf::new(&s, vb.dtype())?,
+            shift: Buf::new(&t, vb.dtype())?,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+        dispatch!(self.scale.dtype(), T => per_pair::<T>(x, |m| {
+            let mut m = m.clone();
+            self.apply(&mut m, false);
+            m
+        }))
+    }
+
+    /// In place on `[C, L]`, optionally followed by ReLU.
+    pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>, relu: bool) {
+        kernels::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
+    }
+
+    /// Instance norm (eps) of each row, then this batch norm, optionally ReLU.
+    pub(crate) fn after_instance_norm<T: Real>(&self, x: &mut Mat<T>, eps: f64, relu: bool) {
+        kernels::norm_rows(x, eps, T::slice(&self.scale), T::slice(&self.shift), relu);
+    }
+
+    pub(crate) fn scale<T: Real>(&self) -> &[T] {
+        T::slice(&self.scale)
+    }
+
+    pub(crate) fn shift<T: Real>(&self) -> &[T] {
+        T::slice(&self.shift)
     }
 }
 
 /// A 1x1 convolution followed by batch norm: the `(conv, BN)` pairs of the checkpoint's
-/// sequences (`attq.0`/`attq.1`, `local_att.0`/`.1`, ...).
+/// sequences (`attq.0`/`attq.1`, `local_att.0`/`.1`, ...), folded into one convolution.
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     conv: Conv1x1,
-    bn: BatchNorm,
 }
 
 impl ConvBn {
@@ -82,13 +222,24 @@ impl ConvBn {
         out_channels: usize,
     ) -> Result<Self> {
         Ok(Self {
-            conv: Conv1x1::new(conv, in_channels, out_channels)?,
-            bn: BatchNorm::new(bn, out_channels)?,
+            conv: Conv1x1::folded(&conv, &bn, in_channels, out_channels)?,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.bn.forward(&self.conv.forward(x)?)
+        self.conv.forward(x)
+    }
+
+    pub(crate) fn run<T: Real>(&self, x: View<T>) -> Mat<T> {
+        self.conv.run(x)
+    }
+
+    pub(crate) fn dtype(&self) -> DType {
+        self.conv.dtype()
+    }
+
+    pub(crate) fn in_channels(&self) -> usize {
+        self.conv.in_channels()
     }
 }
 
@@ -96,54 +247,73 @@ impl ConvBn {
 /// `(b, c)` row is centred and divided by `sqrt(biased variance + eps)`. Instance
 /// statistics are used at inference too (spec, "Primitive layers").
 pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let mean = x.mean_keepdim(D::Minus1)?;
-    let centred = x.broadcast_sub(&mean)?;
-    let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-    centred.broadcast_div(&(var + eps)?.sqrt()?)
+    dispatch!(x.dtype(), T => per_pair::<T>(x, |m| {
+        let mut m = m.clone();
+        let (one, zero) = (vec![<T as WithDType>::from_f64(1.0); m.rows], vec![<T as WithDType>::from_f64(0.0); m.rows]);
+        kernels::norm_rows(&mut m, eps, &one, &zero, false);
+        m
+    }))
 }
 
 /// LayerNorm over the last axis, eps 1e-5, with affine `weight` and `bias`.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
-    weight: Tensor,
-    bias: Tensor,
+    weight: Buf,
+    bias: Buf,
 }
 
 impl LayerNorm {
     const EPS: f64 = 1e-5;
 
     pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
+        let dtype = vb.dtype();
         Ok(Self {
-            weight: vb.get(dim, "weight")?,
-            bias: vb.get(dim, "bias")?,
+            weight: Buf::new(&kernels::values(&vb.get(dim, "weight")?)?, dtype)?,
+            bias: Buf::new(&kernels::values(&vb.get(dim, "bias")?)?, dtype)?,
         })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        instance_norm(x, Self::EPS)?
-            .broadcast_mul(&self.weight)?
-            .broadcast_add(&self.bias)
+        dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| {
+            let mut m = m.clone();
+            self.apply(&mut m);
+            m
+        }))
+    }
+
+    /// In place on the rows of `[L, d]`.
+    pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>) {
+        kernels::layer_norm_rows(x, Self::EPS, T::slice(&self.weight), T::slice(&self.bias));
     }
 }
 
 /// Linear layer on the last axis: `y = x W^T + b`.
 #[derive(Debug, Clone)]
 pub struct Linear {
-    weight_t: Tensor,
-    bias: Tensor,
+    conv: Conv1x1,
 }
 
 impl Linear {
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
+        let w = kernels::values(&vb.get((out_dim, in_dim), "weight")?)?;
+        let b = kernels::values(&vb.get(out_dim, "bias")?)?;
         Ok(Self {
-            weight_t: vb.get((out_dim, in_dim), "weight")?.t()?.contiguous()?,
-            bias: vb.get(out_dim, "bias")?,
+            conv: Conv1x1::from_f64(&w, &b, in_dim, vb.dtype())?,
         })
     }
 
+    /// `x [B, L, in]` -> `[B, L, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.broadcast_matmul(&self.weight_t)?
-            .broadcast_add(&self.bias)
+        dispatch!(self.conv.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
+    }
+
+    pub(crate) fn dtype(&self) -> DType {
+        self.conv.dtype()
+    }
+
+    /// Rows of `x [L, in]` -> `[L, out]`.
+    pub(crate) fn run<T: Real>(&self, x: &Mat<T>) -> Mat<T> {
+        self.conv.run_t(x.view().t())
     }
 }
 
@@ -160,18 +330,9 @@ pub fn top_k(scores: &Tensor, k: usize) -> Result<Tensor> {
 }
 
 /// Indices of the `k` largest entries of `row`, largest first (ties: lower index first).
-pub(crate) fn top_k_row(row: &[f64], k: usize) -> Vec<u32> {
-    let mut idx: Vec<u32> = (0..row.len() as u32).collect();
-    let cmp = |a: &u32, b: &u32| {
-        row[*b as usize]
-            .total_cmp(&row[*a as usize])
-            .then_with(|| a.cmp(b))
-    };
-    if k < idx.len() {
-        idx.select_nth_unstable_by(k, cmp);
-        idx.truncate(k);
-    }
-    idx.sort_unstable_by(cmp);
+pub(crate) fn top_k_row<T: Real>(row: &[T], k: usize) -> Vec<u32> {
+    let mut idx = Vec::with_capacity(row.len());
+    top_k_of(row, k, &mut idx);
     idx
 }
 

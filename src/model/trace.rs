@@ -6,7 +6,9 @@ use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::rc::Rc;
 
-use candle_core::Tensor;
+use candle_core::{Result, Tensor};
+
+use super::kernels::{Mat, Real};
 
 /// A recorder handed down the module tree; each module records under its own scope.
 /// [`Trace::off`] records nothing and costs nothing.
@@ -64,5 +66,58 @@ impl Trace {
             .as_ref()
             .map(|s| s.borrow().clone())
             .unwrap_or_default()
+    }
+
+    /// Records the tensor `make` builds, building it only when recording.
+    pub(crate) fn record_with(
+        &self,
+        name: &str,
+        make: impl FnOnce() -> Result<Tensor>,
+    ) -> Result<()> {
+        if self.is_on() {
+            self.record(name, &make()?);
+        }
+        Ok(())
+    }
+
+    /// Records one pair's matrix as `[1, R, C]`.
+    pub(crate) fn record_mat<T: Real>(&self, name: &str, m: &Mat<T>) -> Result<()> {
+        self.record_with(name, || m.to_tensor())
+    }
+
+    /// Runs `f` for each of `b` pairs. When recording, each pair records into its own
+    /// sink under this scope, and every name is then stacked over the pairs (axis 0) into
+    /// this trace, so the names and batch layout are those of a batched forward.
+    pub(crate) fn per_pair<R>(
+        &self,
+        b: usize,
+        mut f: impl FnMut(usize, &Trace) -> Result<R>,
+    ) -> Result<Vec<R>> {
+        let Some(sink) = &self.sink else {
+            return (0..b).map(|p| f(p, self)).collect();
+        };
+        let mut out = Vec::with_capacity(b);
+        let mut parts = Vec::with_capacity(b);
+        for p in 0..b {
+            let tr = Trace {
+                sink: Some(Rc::default()),
+                prefix: self.prefix.clone(),
+            };
+            out.push(f(p, &tr)?);
+            parts.push(tr.tensors());
+        }
+        if let Some(first) = parts.first() {
+            for name in first.keys() {
+                let ts = parts
+                    .iter()
+                    .map(|m| m.get(name).cloned())
+                    .collect::<Option<Vec<_>>>()
+                    .ok_or_else(|| {
+                        candle_core::Error::Msg(format!("{name} recorded for some pairs only"))
+                    })?;
+                sink.borrow_mut().insert(name.clone(), Tensor::cat(&ts, 0)?);
+            }
+        }
+        Ok(out)
     }
 }
