@@ -321,8 +321,8 @@ impl Gcet {
             Tensor::from_slice(idx, (1, f.cols, self.k), &candle_core::Device::Cpu)
         })?;
         let an = self.structure_pair(f, idx);
-        trace.record_mat("an", &an)?;
         let mx = self.credible_pair(f, idx);
+        trace.record_mat("an", &an)?;
         trace.record_mat("mx", &mx)?;
         self.fuse_pair(&an, &mx, trace)
     }
@@ -442,25 +442,42 @@ impl Gcet {
     }
 
     fn fuse_pair<T: Real>(&self, an: &Mat<T>, mx: &Mat<T>, trace: &Trace) -> Result<Mat<T>> {
-        let ca = self.conv_group1.run_cluster(an);
-        let cm = self.conv_group2.run_cluster(mx);
+        let (ca, cm) = rayon::join(
+            || self.conv_group1.run_cluster(an),
+            || self.conv_group2.run_cluster(mx),
+        );
         trace.record_mat("ca", &ca)?;
         trace.record_mat("cm", &cm)?;
-        let a_self = self.inter1.run(&ca, &ca, &ca);
-        let m_self = self.inter2.run(&cm, &cm, &cm);
-        let a_cross = self.intra1.run(&ca, &cm, &cm);
-        let m_cross = self.intra2.run(&cm, &ca, &ca);
+        // Four small attentions, independent of one another.
+        let ((a_self, m_self), (a_cross, m_cross)) = rayon::join(
+            || {
+                rayon::join(
+                    || self.inter1.run(&ca, &ca, &ca),
+                    || self.inter2.run(&cm, &cm, &cm),
+                )
+            },
+            || {
+                rayon::join(
+                    || self.intra1.run(&ca, &cm, &cm),
+                    || self.intra2.run(&cm, &ca, &ca),
+                )
+            },
+        );
         trace.record_mat("a_self", &a_self)?;
         trace.record_mat("m_self", &m_self)?;
         trace.record_mat("a_cross", &a_cross)?;
         trace.record_mat("m_cross", &m_cross)?;
-        let fa = self.aff1.run(&a_self, &a_cross);
-        let fm = self.aff2.run(&m_self, &m_cross);
+        let (fa, fm) = rayon::join(
+            || self.aff1.run(&a_self, &a_cross),
+            || self.aff2.run(&m_self, &m_cross),
+        );
         trace.record_mat("fa", &fa)?;
         trace.record_mat("fm", &fm)?;
         // Cross wiring (spec): fa is spread with mx's assignment, fm with an's.
-        let up_m = self.conv_group3.run_recover(&fa, mx);
-        let up_a = self.conv_group4.run_recover(&fm, an);
+        let (up_m, up_a) = rayon::join(
+            || self.conv_group3.run_recover(&fa, mx),
+            || self.conv_group4.run_recover(&fm, an),
+        );
         trace.record_mat("up_m", &up_m)?;
         trace.record_mat("up_a", &up_a)?;
         Ok(self.aff3.run(&up_m, &up_a))

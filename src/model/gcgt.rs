@@ -192,13 +192,17 @@ impl Gcgt {
     }
 
     pub(crate) fn run<T: Real>(&self, q: &Mat<T>, v: &Mat<T>, trace: &Trace) -> Result<Mat<T>> {
-        let cq = self.conv_group1.run_cluster(q);
-        let cv = self.conv_group2.run_cluster(v);
+        let (cq, cv) = rayon::join(
+            || self.conv_group1.run_cluster(q),
+            || self.conv_group2.run_cluster(v),
+        );
         trace.record_mat("cq", &cq)?;
         trace.record_mat("cv", &cv)?;
-        let s = self.run_side(&cq);
+        let (s, t) = rayon::join(
+            || self.run_side(&cq),
+            || self.transformer.run(&cq.transpose(), &cv.transpose()),
+        );
         trace.record_mat("side", &s)?;
-        let t = self.transformer.run(&cq.transpose(), &cv.transpose());
         trace.record_mat("transformer", &t)?;
         let mut t = t.transpose();
         kernels::add_assign(&mut t, &cq);
