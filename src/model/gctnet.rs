@@ -129,7 +129,7 @@ impl GctNet {
         trace: &Trace,
     ) -> CandleResult<(DsOutput, DsOutput, Tensor)> {
         let xs = kernels::mats::<T>(x)?;
-        let pairs = trace.per_pair(xs.len(), |p, tr| {
+        let pairs = trace.per_pair_par(xs.len(), |p, tr| {
             let s0 = self.ds_0.run(&xs[p], &tr.scope("ds_0"))?;
             let x1 = second_input_pair(&s0);
             tr.record_mat("ds_1.input", &x1)?;
@@ -242,4 +242,46 @@ fn rows4(x: &Tensor) -> CandleResult<Vec<Vec<Correspondence>>> {
 
 fn row_major(e: &Matrix3<f64>) -> impl Iterator<Item = f64> + '_ {
     (0..3).flat_map(move |i| (0..3).map(move |j| e[(i, j)]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Weights;
+
+    /// A batch without a trace runs its pairs in parallel; with a trace, one by one. Each
+    /// pair must come out bit for bit the same either way, and the same as alone.
+    #[test]
+    fn parallel_pairs_match_serial_and_single() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/testdata/fixture/gctnet-random.safetensors"
+        );
+        let weights = Weights::open(path).expect("fixture");
+        let cfg = weights.config().clone();
+        let net = weights
+            .build(DType::F32, |vb| GctNet::new(vb, &cfg))
+            .expect("net");
+        let (b, n) = (3, 300);
+        let mut state = 7u64;
+        let x: Vec<f32> = (0..b * n * 4)
+            .map(|_| {
+                state = state.wrapping_mul(6364136223846793005).wrapping_add(1);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+            })
+            .collect();
+        let x = Tensor::from_vec(x, (b, n, 4), &candle_core::Device::Cpu).expect("x");
+        let vals = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let par = net.forward(&x, &Trace::off()).expect("parallel");
+        let ser = net.forward(&x, &Trace::recording()).expect("serial");
+        for (p, s) in par.logits.iter().zip(&ser.logits) {
+            assert_eq!(vals(p), vals(s));
+        }
+        assert_eq!(par.essential, ser.essential);
+        let one = net
+            .forward(&x.narrow(0, 1, 1).expect("pair"), &Trace::off())
+            .expect("single");
+        assert_eq!(vals(&one.w2), vals(&par.w2.narrow(0, 1, 1).unwrap()));
+        assert_eq!(one.essential[0], par.essential[1]);
+    }
 }

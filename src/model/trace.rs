@@ -120,4 +120,28 @@ impl Trace {
         }
         Ok(out)
     }
+
+    /// [`Trace::per_pair`], with the pairs run in parallel when nothing is recorded (a
+    /// batch of pairs shares no state; each pair's kernels still split over the pool).
+    pub(crate) fn per_pair_par<R: Send>(
+        &self,
+        b: usize,
+        f: impl Fn(usize, &Trace) -> Result<R> + Sync,
+    ) -> Result<Vec<R>> {
+        use rayon::prelude::*;
+        if self.is_on() || b < 2 {
+            return self.per_pair(b, f);
+        }
+        let prefix = self.prefix.clone();
+        (0..b)
+            .into_par_iter()
+            .map(|p| {
+                let tr = Trace {
+                    sink: None,
+                    prefix: prefix.clone(),
+                };
+                f(p, &tr)
+            })
+            .collect()
+    }
 }
