@@ -26,8 +26,10 @@ use crate::weights::Weights;
 /// comparable with a float64 PyTorch run to about 1e-9.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
+    /// Single precision (the default).
     #[default]
     F32,
+    /// Double precision.
     F64,
 }
 
@@ -77,8 +79,9 @@ pub struct Pruned {
     pub inlier_mask: Vec<bool>,
     /// Per correspondence: symmetric epipolar distance to [`Pruned::essential`].
     pub epipolar_distance: Vec<f64>,
-    /// Per correspondence: the first stage's logits `w0` and `w1` (input order).
+    /// Per correspondence: the first stage's logit `w0` (input order).
     pub w0: Vec<f64>,
+    /// Per correspondence: the first stage's logit `w1` (input order).
     pub w1: Vec<f64>,
     /// Per correspondence: `sigmoid(w1)`, the first stage's inlier probability.
     pub probability: Vec<f64>,
@@ -104,6 +107,7 @@ impl Pruned {
             .collect()
     }
 
+    /// How many correspondences are inliers.
     pub fn num_inliers(&self) -> usize {
         self.inlier_mask.iter().filter(|&&m| m).count()
     }
@@ -226,6 +230,7 @@ impl Pruner {
         self
     }
 
+    /// The decision options in use.
     pub fn options(&self) -> &Options {
         &self.options
     }

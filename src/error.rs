@@ -5,59 +5,115 @@ use std::path::PathBuf;
 use crate::geometry::GeometryError;
 
 /// Everything that can go wrong while opening a weights file. Each variant names the file
-/// and, where there is one, the tensor at fault.
+/// (`file`) and, where there is one, the tensor at fault (`key`).
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
+    /// The file cannot be opened or mapped.
     #[error("{file}: cannot read the file: {source}")]
     Io {
+        /// The weights file.
         file: PathBuf,
+        /// What the operating system said.
         #[source]
         source: std::io::Error,
     },
+    /// The safetensors header or layout is broken (truncated file, bad JSON, ...).
     #[error("{file}: not a valid safetensors file: {reason}")]
-    Corrupt { file: PathBuf, reason: String },
+    Corrupt {
+        /// The weights file.
+        file: PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
+    /// A valid safetensors file without the converter's metadata, or with a configuration
+    /// this engine cannot run.
     #[error(
         "{file}: not a gctnet weights file: {reason} (convert checkpoints with convert/convert.py)"
     )]
-    NotGctnet { file: PathBuf, reason: String },
+    NotGctnet {
+        /// The weights file.
+        file: PathBuf,
+        /// Which metadata entry is missing or wrong.
+        reason: String,
+    },
+    /// A tensor the network needs is absent.
     #[error("{file}: missing tensor `{key}`")]
-    MissingKey { file: PathBuf, key: String },
+    MissingKey {
+        /// The weights file.
+        file: PathBuf,
+        /// The checkpoint key, e.g. `ds_0.gc.inter1.gamma`.
+        key: String,
+    },
+    /// A tensor has another shape than the configuration implies.
     #[error("{file}: tensor `{key}` has shape {got:?}, expected {expected:?}")]
     ShapeMismatch {
+        /// The weights file.
         file: PathBuf,
+        /// The checkpoint key.
         key: String,
+        /// The shape the network needs.
         expected: Vec<usize>,
+        /// The shape in the file.
         got: Vec<usize>,
     },
+    /// A tensor is not stored as a float type.
     #[error(
         "{file}: tensor `{key}` has dtype {dtype}, expected a float type (f32, f16, bf16, f64)"
     )]
     BadDtype {
+        /// The weights file.
         file: PathBuf,
+        /// The checkpoint key.
         key: String,
+        /// The stored dtype.
         dtype: String,
     },
+    /// The file holds a tensor the network does not use (another architecture?).
     #[error("{file}: unexpected tensor `{key}` (is this a checkpoint of another architecture?)")]
-    UnexpectedKey { file: PathBuf, key: String },
+    UnexpectedKey {
+        /// The weights file.
+        file: PathBuf,
+        /// The unused key.
+        key: String,
+    },
+    /// A tensor holds a NaN or an infinity.
     #[error("{file}: tensor `{key}` holds a non-finite value")]
-    NonFinite { file: PathBuf, key: String },
+    NonFinite {
+        /// The weights file.
+        file: PathBuf,
+        /// The checkpoint key.
+        key: String,
+    },
 }
 
 /// Problems with the correspondences handed to the network.
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
+    /// Not `[B, N, 4]` (the shape that was given).
     #[error("expected correspondences of shape [B, N, 4] (x1, y1, x2, y2), got {0:?}")]
     BadShape(Vec<usize>),
+    /// Not f32 or f64 (the dtype that was given).
     #[error("expected f32 or f64 correspondences, got {0}")]
     BadDtype(String),
+    /// Fewer correspondences than the network's minimum.
     #[error("{got} correspondences given, GCT-Net needs at least {min} (two halvings must leave 8 for the eight-point step, and kNN uses k = 9)")]
-    TooFewPoints { got: usize, min: usize },
+    TooFewPoints {
+        /// How many were given.
+        got: usize,
+        /// [`crate::Config::min_points`].
+        min: usize,
+    },
+    /// A NaN or infinite coordinate.
     #[error("correspondence {index} of pair {pair} holds a non-finite value ({value})")]
     NonFinite {
+        /// The pair within the batch.
         pair: usize,
+        /// The correspondence within the pair.
         index: usize,
+        /// The offending value.
         value: f64,
     },
+    /// Any other malformed input (the message says what).
     #[error("{0}")]
     Other(String),
 }
@@ -66,27 +122,37 @@ pub enum InputError {
 #[derive(Debug, thiserror::Error)]
 #[error("{file}: {reason}")]
 pub struct DataError {
+    /// The file.
     pub file: PathBuf,
+    /// What is wrong.
     pub reason: String,
 }
 
 /// The library's top-level error.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// The weights file is unusable.
     #[error(transparent)]
     Weights(#[from] WeightsError),
+    /// The correspondences are unusable.
     #[error(transparent)]
     Input(#[from] InputError),
+    /// A data file is unusable.
     #[error(transparent)]
     Data(#[from] DataError),
+    /// The geometry after the network failed for one pair (e.g. a degenerate system).
     #[error("pair {pair}: {source}")]
     Geometry {
+        /// The pair within the batch.
         pair: usize,
+        /// What the geometry reported.
         #[source]
         source: GeometryError,
     },
+    /// A tensor operation failed (an internal error).
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
 }
 
+/// `Result` with the library's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;

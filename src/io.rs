@@ -11,18 +11,26 @@ use crate::error::DataError;
 /// The element values of an array, in the file's own type.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ArrayData {
+    /// `float32`
     F32(Vec<f32>),
+    /// `float64`
     F64(Vec<f64>),
+    /// `int64`
     I64(Vec<i64>),
+    /// `int32`
     I32(Vec<i32>),
+    /// `uint8`
     U8(Vec<u8>),
+    /// `bool`
     Bool(Vec<bool>),
 }
 
 /// An n-dimensional array in C (row-major) order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Array {
+    /// The dimensions, outermost first.
     pub shape: Vec<usize>,
+    /// The values, row-major.
     pub data: ArrayData,
 }
 
@@ -62,6 +70,7 @@ impl Array {
         }
     }
 
+    /// Whether the elements are floats.
     pub fn is_float(&self) -> bool {
         matches!(self.data, ArrayData::F32(_) | ArrayData::F64(_))
     }

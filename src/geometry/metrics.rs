@@ -122,8 +122,11 @@ pub fn map_at(errors: &[(f64, f64)], max_degrees: u32) -> f64 {
 /// Precision, recall and F1 of a predicted inlier mask against labels.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prf {
+    /// True positives over predicted positives.
     pub precision: f64,
+    /// True positives over labelled positives.
     pub recall: f64,
+    /// Harmonic mean of the two.
     pub f1: f64,
 }
 

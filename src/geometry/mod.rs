@@ -50,26 +50,50 @@ pub enum GeometryError {
     /// Fewer usable points than the method needs (for the eight-point solve, points
     /// with a non-zero weight).
     #[error("too few points: needed at least {needed}, got {got}")]
-    TooFewPoints { needed: usize, got: usize },
+    TooFewPoints {
+        /// The method's minimum.
+        needed: usize,
+        /// How many were usable.
+        got: usize,
+    },
     /// Two inputs that must have one entry per correspondence differ in length.
     #[error(
         "length mismatch: {what} has {got} entries, expected {expected} (one per correspondence)"
     )]
     LengthMismatch {
+        /// The array at fault.
         what: &'static str,
+        /// The number of correspondences.
         expected: usize,
+        /// Its length.
         got: usize,
     },
     /// A NaN or infinity in an input array.
     #[error("non-finite value in {array} at index {index}")]
-    NonFinite { array: &'static str, index: usize },
+    NonFinite {
+        /// The array at fault.
+        array: &'static str,
+        /// The entry at fault.
+        index: usize,
+    },
     /// A weight below zero; the eight-point system needs `w >= 0`.
     #[error("negative weight {value} at index {index}")]
-    NegativeWeight { index: usize, value: f64 },
+    NegativeWeight {
+        /// The entry at fault.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
     /// Every weight is zero, so the eight-point system is empty.
     #[error("all {count} weights are zero")]
-    AllWeightsZero { count: usize },
+    AllWeightsZero {
+        /// How many weights there were.
+        count: usize,
+    },
     /// A decomposition (eigen, SVD) did not converge or produced unusable values.
     #[error("degenerate input: {what}")]
-    Degenerate { what: String },
+    Degenerate {
+        /// What failed.
+        what: String,
+    },
 }

@@ -24,7 +24,9 @@ pub const EVALUATION_MIN_POINTS: usize = 5;
 /// A relative pose: a point `X1` in camera 1 maps to `X2 = r X1 + t` in camera 2.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pose {
+    /// Rotation from camera 1 to camera 2.
     pub r: Matrix3<f64>,
+    /// Translation (unit length when recovered from E).
     pub t: Vector3<f64>,
 }
 
