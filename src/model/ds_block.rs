@@ -70,7 +70,13 @@ impl DsBlock {
 
     /// `x [B, N, Cin]` (channels last, as the checkpoint's `[B, 1, N, Cin]`).
     pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<DsOutput> {
-        let (b, _n, cin) = x.dims3()?;
+        let (b, n, cin) = x.dims3()?;
+        if n < self.gc.k() || Config::count(n, self.sample_rate) == 0 {
+            candle_core::bail!(
+                "DS block: {n} points, but the kNN needs {} and GCGT at least one sample",
+                self.gc.k()
+            );
+        }
         if cin != self.conv.in_channels() {
             candle_core::bail!(
                 "DS block: {cin} input channels, expected {}",

@@ -284,4 +284,40 @@ mod tests {
         assert_eq!(vals(&one.w2), vals(&par.w2.narrow(0, 1, 1).unwrap()));
         assert_eq!(one.essential[0], par.essential[1]);
     }
+
+    /// The block-level entry points answer bad shapes with errors, not panics.
+    #[test]
+    fn blocks_reject_bad_shapes() {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/testdata/fixture/gctnet-random.safetensors"
+        );
+        let weights = Weights::open(path).expect("fixture");
+        let cfg = weights.config().clone();
+        let net = weights
+            .build(DType::F32, |vb| GctNet::new(vb, &cfg))
+            .expect("net");
+        let dev = candle_core::Device::Cpu;
+        let c = cfg.channels;
+        let t = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).expect("zeros");
+        assert!(net.linear.forward(&t(&[1, c + 1, 10])).is_err());
+        assert!(net.ds_0.res_module1.forward(&t(&[1, c - 1, 10])).is_err());
+        let gc = &net.ds_0.gc;
+        assert!(gc
+            .inter1
+            .forward(&t(&[1, c, 8]), &t(&[1, c, 9]), &t(&[1, c, 9]))
+            .is_err());
+        assert!(gc.aff1.forward(&t(&[1, c, 8]), &t(&[1, c, 9])).is_err());
+        assert!(gc
+            .conv_group1
+            .recover(&t(&[1, c, 7]), &t(&[1, c, 20]))
+            .is_err());
+        assert!(net.ds_0.forward(&t(&[1, 5, 4]), &Trace::off()).is_err());
+        assert!(net.ds_0.forward(&t(&[1, 50, 6]), &Trace::off()).is_err());
+        let f = t(&[1, c, 20]);
+        let bad = Tensor::from_vec(vec![20u32; 20 * cfg.k], (1, 20, cfg.k), &dev).unwrap();
+        assert!(gc.forward_with_neighbours(&f, &bad, &Trace::off()).is_err());
+        // And a well-shaped call still works.
+        assert!(net.ds_0.res_module1.forward(&t(&[2, c, 10])).is_ok());
+    }
 }

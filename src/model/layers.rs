@@ -205,12 +205,13 @@ impl Interaction {
         for t in [n1, n2, n3] {
             expect_channels("Interaction", t, self.channels)?;
         }
-        if n2.dims() != n3.dims() || n1.dim(0)? != n2.dim(0)? {
+        // The residual adds the output (one column per query) to the values (one per key).
+        if n1.dims() != n2.dims() || n2.dims() != n3.dims() {
             candle_core::bail!(
-                "Interaction: keys {:?} and values {:?} must match, queries {:?} share the batch",
+                "Interaction: queries {:?}, keys {:?} and values {:?} must have one shape",
+                n1.dims(),
                 n2.dims(),
-                n3.dims(),
-                n1.dims()
+                n3.dims()
             );
         }
         dispatch!(self.gamma.dtype(), T => {

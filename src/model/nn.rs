@@ -56,6 +56,26 @@ pub(crate) fn per_pair2<T: Real>(
     stack(&out)
 }
 
+/// Checks that axis `axis` of the rank-3 `x` has length `want`.
+pub(crate) fn expect_dim(what: &str, x: &Tensor, axis: usize, want: usize) -> Result<()> {
+    let dims = x.dims3()?;
+    let got = [dims.0, dims.1, dims.2][axis];
+    if got != want {
+        candle_core::bail!(
+            "{what}: axis {axis} is {got}, expected {want} ({:?})",
+            x.dims()
+        );
+    }
+    Ok(())
+}
+
+fn buf_len(b: &Buf) -> usize {
+    match b {
+        Buf::F32(v) => v.len(),
+        Buf::F64(v) => v.len(),
+    }
+}
+
 /// Eval batch norm as one scale and one shift per channel, in f64:
 /// `(x - running_mean) / sqrt(running_var + 1e-5) * weight + bias`.
 pub(crate) fn bn_affine(vb: &VarBuilder, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
@@ -125,6 +145,7 @@ impl Conv1x1 {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        expect_dim("1x1 convolution", x, 1, self.in_channels)?;
         dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m.view())))
     }
 
@@ -141,10 +162,7 @@ impl Conv1x1 {
     }
 
     pub(crate) fn out_channels(&self) -> usize {
-        match &self.bias {
-            Buf::F32(v) => v.len(),
-            Buf::F64(v) => v.len(),
-        }
+        buf_len(&self.bias)
     }
 
     /// `(W x + b)^T`, `[L, out]`.
@@ -180,6 +198,7 @@ impl BatchNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        expect_dim("batch norm", x, 1, buf_len(&self.scale))?;
         dispatch!(self.scale.dtype(), T => per_pair::<T>(x, |m| {
             let mut m = m.clone();
             self.apply(&mut m, false);
@@ -274,6 +293,7 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        expect_dim("layer norm", x, 2, buf_len(&self.weight))?;
         dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| {
             let mut m = m.clone();
             self.apply(&mut m);
@@ -304,6 +324,7 @@ impl Linear {
 
     /// `x [B, L, in]` -> `[B, L, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        expect_dim("linear", x, 2, self.conv.in_channels)?;
         dispatch!(self.conv.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
     }
 
