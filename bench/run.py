@@ -235,8 +235,10 @@ def main(argv=None) -> int:
         subprocess.run(
             ["cargo", "build", "--release", "--bin", "gct-infer"], cwd=REPO, check=True
         )
-    # Both engines see the same pinned thread count; OpenMP does not spin after work.
-    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads), OMP_WAIT_POLICY="PASSIVE")
+    # Both engines see the same pinned thread count and otherwise their defaults (an
+    # OMP_WAIT_POLICY=PASSIVE, for one, slowed PyTorch by ~25% at N = 2000).
+    env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
+    env.pop("OMP_WAIT_POLICY", None)
     env.pop("RAYON_NUM_THREADS", None)
     env.pop("CANDLE_NUM_THREADS", None)
     info = machine()
