@@ -1,4 +1,20 @@
 //! gctnet: GCT-Net inference in Rust.
+//!
+//! GCT-Net (Guo et al., "Graph Context Transformation Learning for Progressive
+//! Correspondence Pruning", AAAI 2024) tells inliers from outliers among putative two-view
+//! matches and estimates the essential matrix. This crate runs a converted checkpoint
+//! with no Python at run time.
+//!
+//! - [`Pruner`] (in [`api`]): load once, prune many; what a matcher calls.
+//! - [`model`]: the network, one module per block family of the architecture spec.
+//! - [`geometry`]: eight-point, epipolar distances, pose with OpenCV `recoverPose`
+//!   semantics, pose-error metrics; f64, no candle.
+//! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.
+//!
+//! ```text
+//! cargo run --release -- testdata/motorcycle/pairs.npy
+//! ```
+#![warn(missing_docs)]
 pub mod api;
 pub mod error;
 pub mod geometry;

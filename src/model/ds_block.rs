@@ -28,19 +28,28 @@ pub struct DsOutput {
     pub x_kept: Tensor,
     /// `w0` and `w1` of the kept points, in `keep` order, `[B, N']`.
     pub w0_kept: Tensor,
+    /// `w1` of the kept points, in `keep` order (the sorted top values), `[B, N']`.
     pub w1_kept: Tensor,
     /// GCGT's output features of the kept points, `[B, C, N']`.
     pub features_kept: Tensor,
 }
 
 #[derive(Debug, Clone)]
+/// One DS block (`ds_0` or `ds_1`).
 pub struct DsBlock {
+    /// The embedding: conv Cin -> C, BN (ReLU applied by `forward`).
     pub conv: ConvBn,
+    /// The ResNet blocks before GCET.
     pub res_module1: ResNetStack,
+    /// GCET.
     pub gc: Gcet,
+    /// The ResNet blocks after GCET.
     pub res_module2: ResNetStack,
+    /// GCGT.
     pub gsg: Gcgt,
+    /// The `w0` head, conv C -> 1.
     pub linear_0: Conv1x1,
+    /// The `w1` head, conv C -> 1.
     pub linear_1: Conv1x1,
     keep_rate: f64,
     sample_rate: f64,

@@ -90,10 +90,12 @@ pub struct Graph {
 }
 
 impl Graph {
+    /// The point features `[B, C, N]` the graph was built on.
     pub fn features(&self) -> &Tensor {
         &self.features
     }
 
+    /// The neighbour lists, `u32 [B, N, k]`, nearest first.
     pub fn neighbours(&self) -> &Tensor {
         &self.neighbours
     }
@@ -221,23 +223,38 @@ pub struct Gcet {
     /// `mlp1.left.0` and `mlp1.right.0`, per point.
     mlp1_left0: EdgeConv,
     mlp1_right0: EdgeConv,
+    /// ResNetBlock(2C, C) after the (1,3) convolutions: gives `an`.
     pub change1: ResNetBlock,
+    /// ResNetBlock(2C, 2C) over the edges, before the max over neighbours.
     pub mlp1: ResNetBlock,
+    /// ResNetBlock(2C, C) after the max: gives `mx`.
     pub change2: ResNetBlock,
+    /// Cluster assignment of `an`.
     pub conv_group1: ConvGroup,
+    /// Cluster assignment of `mx`.
     pub conv_group2: ConvGroup,
+    /// Recovers `fa` with `mx`'s assignment.
     pub conv_group3: ConvGroup,
+    /// Recovers `fm` with `an`'s assignment.
     pub conv_group4: ConvGroup,
+    /// Self-attention of the structure clusters.
     pub inter1: Interaction,
+    /// Self-attention of the credible clusters.
     pub inter2: Interaction,
+    /// Structure clusters attending to the credible ones.
     pub intra1: Interaction,
+    /// Credible clusters attending to the structure ones.
     pub intra2: Interaction,
+    /// Fuses `a_self` and `a_cross` into `fa`.
     pub aff1: Aff,
+    /// Fuses `m_self` and `m_cross` into `fm`.
     pub aff2: Aff,
+    /// Fuses `up_m` and `up_a`: GCET's output.
     pub aff3: Aff,
 }
 
 impl Gcet {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let c = cfg.channels;
         let m = cfg.gcet_clusters;

@@ -31,6 +31,7 @@ pub struct TransformerLayer {
 }
 
 impl TransformerLayer {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, d: usize, heads: usize) -> Result<Self> {
         let att = vb.pp("attention");
         let proj = att.pp("attention");
@@ -118,9 +119,13 @@ impl TransformerLayer {
 /// GCGT(C, M).
 #[derive(Debug, Clone)]
 pub struct Gcgt {
+    /// The transformer layer: all points' clusters attend to the sample's.
     pub transformer: TransformerLayer,
+    /// Cluster assignment of all points (`cq`).
     pub conv_group1: ConvGroup,
+    /// Cluster assignment of the guiding sample (`cv`).
     pub conv_group2: ConvGroup,
+    /// Recover assignment over all points.
     pub conv_group3: ConvGroup,
     conv1_bn: BatchNorm,
     conv1_conv: Conv1x1,
@@ -128,11 +133,14 @@ pub struct Gcgt {
     conv2_conv: Conv1x1,
     conv3_bn: BatchNorm,
     conv3_conv: Conv1x1,
+    /// Fuses the transformer output with the side path.
     pub aff1: Aff,
+    /// Fuses the recovered features with the input.
     pub aff2: Aff,
 }
 
 impl Gcgt {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let c = cfg.channels;
         let m = cfg.gcgt_clusters;

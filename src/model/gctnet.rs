@@ -34,9 +34,13 @@ pub struct ForwardOutput {
 }
 
 #[derive(Debug, Clone)]
+/// The whole network.
 pub struct GctNet {
+    /// The first DS block (4 input channels).
     pub ds_0: DsBlock,
+    /// The second DS block (6 input channels).
     pub ds_1: DsBlock,
+    /// The eight-point head, conv C -> 2 (mask and weight logits).
     pub linear: Conv1x1,
     config: Config,
     dtype: DType,
@@ -55,6 +59,7 @@ impl GctNet {
         })
     }
 
+    /// The architecture configuration.
     pub fn config(&self) -> &Config {
         &self.config
     }

@@ -38,6 +38,7 @@ pub struct ResNetBlock {
 }
 
 impl ResNetBlock {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize, pre: bool) -> Result<Self> {
         let right = if pre {
             Some(Conv1x1::new(
@@ -92,6 +93,7 @@ pub struct ResNetStack {
 }
 
 impl ResNetStack {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, blocks: usize) -> Result<Self> {
         let blocks = (0..blocks)
             .map(|i| ResNetBlock::new(vb.pp(i), channels, channels, false))
@@ -99,6 +101,7 @@ impl ResNetStack {
         Ok(Self { blocks })
     }
 
+    /// Applies the module.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.blocks.iter().try_fold(x.clone(), |h, b| b.forward(&h))
     }
@@ -120,6 +123,7 @@ pub struct Aff {
 }
 
 impl Aff {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
         let l = vb.pp("local_att");
@@ -185,6 +189,7 @@ pub struct Interaction {
 }
 
 impl Interaction {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
         let seq = |name: &str, out: usize| {
@@ -253,6 +258,7 @@ pub struct ConvGroup {
 }
 
 impl ConvGroup {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
         Ok(Self {
             bn: BatchNorm::new(vb.pp(1), channels)?,

@@ -107,6 +107,7 @@ pub struct Conv1x1 {
 }
 
 impl Conv1x1 {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize) -> Result<Self> {
         let (w, b) = Self::read(&vb, in_channels, out_channels)?;
         Self::from_f64(&w, &b, in_channels, vb.dtype())
@@ -144,6 +145,7 @@ impl Conv1x1 {
         Self::from_f64(&w, &b, in_channels, conv.dtype())
     }
 
+    /// Applies the module.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         expect_dim("1x1 convolution", x, 1, self.in_channels)?;
         dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m.view())))
@@ -189,6 +191,7 @@ pub struct BatchNorm {
 }
 
 impl BatchNorm {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize) -> Result<Self> {
         let (s, t) = bn_affine(&vb, channels)?;
         Ok(Self {
@@ -197,6 +200,7 @@ impl BatchNorm {
         })
     }
 
+    /// Applies the module.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         expect_dim("batch norm", x, 1, buf_len(&self.scale))?;
         dispatch!(self.scale.dtype(), T => per_pair::<T>(x, |m| {
@@ -245,6 +249,7 @@ impl ConvBn {
         })
     }
 
+    /// Applies the module.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.conv.forward(x)
     }
@@ -284,6 +289,7 @@ pub struct LayerNorm {
 impl LayerNorm {
     const EPS: f64 = 1e-5;
 
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
         let dtype = vb.dtype();
         Ok(Self {
@@ -292,6 +298,7 @@ impl LayerNorm {
         })
     }
 
+    /// Applies the module.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         expect_dim("layer norm", x, 2, buf_len(&self.weight))?;
         dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| {
@@ -314,6 +321,7 @@ pub struct Linear {
 }
 
 impl Linear {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
         let w = kernels::values(&vb.get((out_dim, in_dim), "weight")?)?;
         let b = kernels::values(&vb.get(out_dim, "bias")?)?;
