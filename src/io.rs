@@ -117,28 +117,32 @@ pub fn parse_npy(bytes: impl Read) -> Result<Array, String> {
     Ok(Array { shape, data })
 }
 
+/// Runs `$body` with `$v` bound to the array's values as a typed slice.
+macro_rules! with_values {
+    ($array:expr, $v:ident => $body:expr) => {
+        match &$array.data {
+            ArrayData::F32($v) => $body,
+            ArrayData::F64($v) => $body,
+            ArrayData::I64($v) => $body,
+            ArrayData::I32($v) => $body,
+            ArrayData::U8($v) => $body,
+            ArrayData::Bool($v) => $body,
+        }
+    };
+}
+
 /// Writes one array as `.npy` into any writer.
 pub fn write_npy_to<W: Write + Seek>(w: W, array: &Array) -> std::io::Result<()> {
     let shape: Vec<u64> = array.shape.iter().map(|&d| d as u64).collect();
-    macro_rules! put {
-        ($v:expr, $t:ty) => {{
-            let mut out = npyz::WriteOptions::new()
-                .default_dtype()
-                .shape(&shape)
-                .writer(w)
-                .begin_nd()?;
-            out.extend($v.iter().copied())?;
-            out.finish()
-        }};
-    }
-    match &array.data {
-        ArrayData::F32(v) => put!(v, f32),
-        ArrayData::F64(v) => put!(v, f64),
-        ArrayData::I64(v) => put!(v, i64),
-        ArrayData::I32(v) => put!(v, i32),
-        ArrayData::U8(v) => put!(v, u8),
-        ArrayData::Bool(v) => put!(v, bool),
-    }
+    with_values!(array, v => {
+        let mut out = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(w)
+            .begin_nd()?;
+        out.extend(v.iter().copied())?;
+        out.finish()
+    })
 }
 
 /// Writes one array as a `.npy` file.
@@ -159,27 +163,17 @@ pub fn write_npz(path: impl AsRef<Path>, arrays: &[(String, Array)]) -> Result<(
     let mut zip = npyz::npz::NpzWriter::new(std::io::BufWriter::new(file));
     for (name, array) in arrays {
         let shape: Vec<u64> = array.shape.iter().map(|&d| d as u64).collect();
-        macro_rules! put {
-            ($v:expr, $t:ty) => {{
-                let mut out = zip
-                    .array::<$t>(name, Default::default())
-                    .map_err(|e| fail(path, format!("cannot add `{name}`: {e}")))?
-                    .default_dtype()
-                    .shape(&shape)
-                    .begin_nd()
-                    .map_err(io)?;
-                out.extend($v.iter().copied()).map_err(io)?;
-                out.finish().map_err(io)?;
-            }};
-        }
-        match &array.data {
-            ArrayData::F32(v) => put!(v, f32),
-            ArrayData::F64(v) => put!(v, f64),
-            ArrayData::I64(v) => put!(v, i64),
-            ArrayData::I32(v) => put!(v, i32),
-            ArrayData::U8(v) => put!(v, u8),
-            ArrayData::Bool(v) => put!(v, bool),
-        }
+        with_values!(array, v => {
+            let mut out = zip
+                .array(name, Default::default())
+                .map_err(|e| fail(path, format!("cannot add `{name}`: {e}")))?
+                .default_dtype()
+                .shape(&shape)
+                .begin_nd()
+                .map_err(io)?;
+            out.extend(v.iter().copied()).map_err(io)?;
+            out.finish().map_err(io)?;
+        })
     }
     Ok(())
 }

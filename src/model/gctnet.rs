@@ -254,19 +254,23 @@ mod tests {
     use super::*;
     use crate::Weights;
 
-    /// A batch without a trace runs its pairs in parallel; with a trace, one by one. Each
-    /// pair must come out bit for bit the same either way, and the same as alone.
-    #[test]
-    fn parallel_pairs_match_serial_and_single() {
+    fn fixture_net() -> GctNet {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/testdata/fixture/gctnet-random.safetensors"
         );
         let weights = Weights::open(path).expect("fixture");
         let cfg = weights.config().clone();
-        let net = weights
+        weights
             .build(DType::F32, |vb| GctNet::new(vb, &cfg))
-            .expect("net");
+            .expect("net")
+    }
+
+    /// A batch without a trace runs its pairs in parallel; with a trace, one by one. Each
+    /// pair must come out bit for bit the same either way, and the same as alone.
+    #[test]
+    fn parallel_pairs_match_serial_and_single() {
+        let net = fixture_net();
         let (b, n) = (3, 300);
         let mut state = 7u64;
         let x: Vec<f32> = (0..b * n * 4)
@@ -293,15 +297,8 @@ mod tests {
     /// The block-level entry points answer bad shapes with errors, not panics.
     #[test]
     fn blocks_reject_bad_shapes() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/testdata/fixture/gctnet-random.safetensors"
-        );
-        let weights = Weights::open(path).expect("fixture");
-        let cfg = weights.config().clone();
-        let net = weights
-            .build(DType::F32, |vb| GctNet::new(vb, &cfg))
-            .expect("net");
+        let net = fixture_net();
+        let cfg = net.config().clone();
         let dev = candle_core::Device::Cpu;
         let c = cfg.channels;
         let t = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &dev).expect("zeros");
