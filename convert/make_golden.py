@@ -92,7 +92,10 @@ SETS = {
     "b1_n2000": {"batch": 1, "n": 2000, "outlier_ratios": [0.75]},
 }
 CALIBRATION = {"batch": 4, "n": 1000, "outlier_ratios": [0.5, 0.65, 0.8, 0.9]}
-SENSITIVITY_SEEDS = 8
+# The reference's own float32 noise is heavy-tailed (one flipped kNN slot can move E and
+# the distances a lot), so its maximum needs many draws: with 8 seeds the Rust f32 test's
+# thresholds sat near the median of the distribution (max ed 2.5 of 8 draws, 22.9 of 32).
+SENSITIVITY_SEEDS = 32
 F32_NOISE = 1e-7
 F64_NOISE = 1e-13
 

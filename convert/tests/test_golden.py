@@ -122,7 +122,9 @@ def test_manifest_header(manifest):
     assert all(k in documented for k in sens["max"])
     for k in sens["max"]:
         assert sens["max"][k] == max(r[k] for r in sens["per_seed"])
-        assert 0 <= sens["max"][k] < 10
+        # ed's relative error is heavy-tailed (a changed E can put a point near an
+        # epipole, where ed explodes), so it gets a looser sanity bound.
+        assert 0 <= sens["max"][k] < (100 if k == "ed" else 10)
 
 
 def test_fixture_metadata_and_f16_copy(manifest):
