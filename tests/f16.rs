@@ -67,3 +67,69 @@ fn f16_weights_run_end_to_end() {
         out.epipolar_distance[0].len()
     );
 }
+
+/// bf16 files (`convert.py --dtype bf16`) load too and compute in f32. The file is made
+/// here from the f32 fixture, rounding each tensor to bf16.
+#[test]
+fn bf16_weights_load_and_run() {
+    use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+    let bytes = std::fs::read(common::fixture("gctnet-random.safetensors")).expect("fixture");
+    let st = SafeTensors::deserialize(&bytes).expect("parses");
+    let (_, meta) = SafeTensors::read_metadata(&bytes).expect("header");
+    let mut metadata = meta.metadata().clone().unwrap_or_default();
+    metadata.insert("dtype".into(), "bf16".into());
+    let converted: Vec<(String, Vec<usize>, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(name, v)| {
+            let data: Vec<u8> = v
+                .data()
+                .chunks_exact(4)
+                .flat_map(|c| {
+                    half::bf16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_le_bytes()
+                })
+                .collect();
+            (name, v.shape().to_vec(), data)
+        })
+        .collect();
+    let views: Vec<(String, TensorView)> = converted
+        .iter()
+        .map(|(n, s, d)| {
+            (
+                n.clone(),
+                TensorView::new(Dtype::BF16, s.clone(), d).expect("view"),
+            )
+        })
+        .collect();
+    let path = std::env::temp_dir().join(format!(
+        "gctnet-test-{}-bf16.safetensors",
+        std::process::id()
+    ));
+    std::fs::write(
+        &path,
+        safetensors::serialize(views, Some(metadata)).expect("serialize"),
+    )
+    .expect("write");
+
+    let w = Weights::open(&path).expect("bf16 opens");
+    let gamma = w
+        .raw_tensor("ds_0.gc.inter1.gamma")
+        .expect("read")
+        .expect("present");
+    assert_eq!(gamma.dtype(), DType::BF16);
+    let cfg = w.config().clone();
+    let net = w
+        .build(DType::F32, |vb| gctnet::GctNet::new(vb, &cfg))
+        .expect("builds in f32");
+    let golden = Golden::new("f32", "b2_n256");
+    let out = net.forward(&golden.input(), &Trace::off()).expect("runs");
+    assert!(out
+        .epipolar_distance
+        .iter()
+        .flatten()
+        .all(|d| d.is_finite()));
+    let w1 = values(&out.logits[1]);
+    let err = rel_err(&w1, &golden.array("ds_0.w1").to_f64());
+    println!("bf16 weights: ds_0.w1 moves {err:.2e} from the f32 golden (information)");
+    assert!(w1.iter().all(|v| v.is_finite()));
+}
