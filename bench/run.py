@@ -63,44 +63,31 @@ def run_json(cmd: list, env: dict) -> dict:
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
+def timing_args(inp: Path, weights: Path, threads: int, runs: int) -> list:
+    """The flags both timing programs take: same input, weights, threads and loop."""
+    return [
+        "--input",
+        str(inp),
+        "--weights",
+        str(weights),
+        "--threads",
+        str(threads),
+        "--warmup",
+        "1",
+        "--runs",
+        str(runs),
+    ]
+
+
 def rust(inp: Path, weights: Path, threads: int, runs: int, env: dict) -> dict:
-    return run_json(
-        [
-            str(BIN),
-            "bench",
-            "--input",
-            str(inp),
-            "--weights",
-            str(weights),
-            "--threads",
-            str(threads),
-            "--warmup",
-            "1",
-            "--runs",
-            str(runs),
-            "--json",
-        ],
-        env,
-    )
+    cmd = [str(BIN), "bench", *timing_args(inp, weights, threads, runs), "--json"]
+    return run_json(cmd, env)
 
 
 def torch_ref(inp: Path, weights: Path, threads: int, runs: int, env: dict) -> dict:
+    script = str(REPO / "bench" / "torch_forward.py")
     return run_json(
-        [
-            sys.executable,
-            str(REPO / "bench" / "torch_forward.py"),
-            "--input",
-            str(inp),
-            "--weights",
-            str(weights),
-            "--threads",
-            str(threads),
-            "--warmup",
-            "1",
-            "--runs",
-            str(runs),
-        ],
-        env,
+        [sys.executable, script, *timing_args(inp, weights, threads, runs)], env
     )
 
 

@@ -97,6 +97,15 @@ CALIBRATION = {"batch": 4, "n": 1000, "outlier_ratios": [0.5, 0.65, 0.8, 0.9]}
 # thresholds sat near the median of the distribution (max ed 2.5 of 8 draws, 22.9 of 32).
 SENSITIVITY_SEEDS = 32
 F32_NOISE = 1e-7
+# The network's discrete choices, by trace name: what "frozen" reruns force.
+DISCRETE_CHOICES = (
+    "ds_0.gc.knn",
+    "ds_0.sample",
+    "ds_0.keep",
+    "ds_1.gc.knn",
+    "ds_1.sample",
+    "ds_1.keep",
+)
 F64_NOISE = 1e-13
 
 # Meaning of every golden name; "{s}" is ds_0 or ds_1. Shapes are PyTorch's.
@@ -470,17 +479,7 @@ def sensitivity(
     model: GCTNet, x: torch.Tensor, base: dict, noise: float, seeds: list
 ) -> dict:
     """Rerun ``model`` on x + noise * N(0,1) per seed, free and with choices frozen."""
-    forced = {
-        k: base[k]
-        for k in (
-            "ds_0.gc.knn",
-            "ds_0.sample",
-            "ds_0.keep",
-            "ds_1.gc.knn",
-            "ds_1.sample",
-            "ds_1.keep",
-        )
-    }
+    forced = {k: base[k] for k in DISCRETE_CHOICES}
     free, frozen = [], []
     x64 = x.double().numpy()
     for seed in seeds:

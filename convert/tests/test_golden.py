@@ -19,14 +19,7 @@ TESTDATA = REPO_ROOT / "testdata"
 MANIFEST = TESTDATA / "golden" / "manifest.json"
 F32 = TESTDATA / "fixture" / "gctnet-random.safetensors"
 F16 = TESTDATA / "fixture" / "gctnet-random-f16.safetensors"
-CHOICES = (
-    "ds_0.gc.knn",
-    "ds_0.sample",
-    "ds_0.keep",
-    "ds_1.gc.knn",
-    "ds_1.sample",
-    "ds_1.keep",
-)
+CHOICES = make_golden.DISCRETE_CHOICES
 
 pytestmark = pytest.mark.skipif(
     not MANIFEST.exists(), reason="run convert/make_golden.py"
