@@ -545,6 +545,15 @@ def _top_indices(values: Tensor, count: int) -> Tensor:
     return torch.sort(values, dim=-1, descending=True, stable=True)[1][:, :count]
 
 
+def _choose(forced: dict, name: str, scores: Tensor, count: int) -> Tensor:
+    """The ``count`` largest ``scores`` per row, or the forced indices under ``name``."""
+    idx = forced.get(name)
+    if idx is None:
+        return _top_indices(scores, count)
+    b, n = scores.shape
+    return _check_indices(name, idx, (b, count), n)
+
+
 class DSBlock(nn.Module):
     """Spec, Blocks / DS block: one pruning module (keys ``ds_0``, ``ds_1``)."""
 
@@ -591,21 +600,13 @@ class DSBlock(nn.Module):
 
         w0 = self.linear_0(h).view(b, n)
         _put(trace, f"{prefix}.w0", w0)
-        sample = forced.get(f"{prefix}.sample")
-        if sample is None:
-            sample = _top_indices(w0, n_sample)
-        else:
-            sample = _check_indices(f"{prefix}.sample", sample, (b, n_sample), n)
+        sample = _choose(forced, f"{prefix}.sample", w0, n_sample)
         _put(trace, f"{prefix}.sample", sample)
 
         h = self.gsg(h, _gather_points(h, sample), trace, f"{prefix}.gsg")
         w1 = self.linear_1(h).view(b, n)
         _put(trace, f"{prefix}.w1", w1)
-        keep = forced.get(f"{prefix}.keep")
-        if keep is None:
-            keep = _top_indices(w1, n_keep)
-        else:
-            keep = _check_indices(f"{prefix}.keep", keep, (b, n_keep), n)
+        keep = _choose(forced, f"{prefix}.keep", w1, n_keep)
         _put(trace, f"{prefix}.keep", keep)
 
         return DSOutput(
