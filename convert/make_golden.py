@@ -97,6 +97,19 @@ CALIBRATION = {"batch": 4, "n": 1000, "outlier_ratios": [0.5, 0.65, 0.8, 0.9]}
 # thresholds sat near the median of the distribution (max ed 2.5 of 8 draws, 22.9 of 32).
 SENSITIVITY_SEEDS = 32
 F32_NOISE = 1e-7
+# What the float32 sensitivity keeps of each of its reruns (save_sensitivity_runs).
+SENSITIVITY_RUN_SET = "b1_n2000_noise"
+SENSITIVITY_RUN_NAMES = (
+    "x",
+    "ds_0.w0",
+    "ds_0.w1",
+    "ds_1.w0",
+    "ds_1.w1",
+    "ds_0.keep",
+    "ds_1.keep",
+    "E",
+    "ed",
+)
 # The network's discrete choices, by trace name: what "frozen" reruns force.
 DISCRETE_CHOICES = (
     "ds_0.gc.knn",
@@ -174,8 +187,13 @@ SENSITIVITY_DESCRIPTION = {
     "then rounded to float32)",
     "seeds": "numpy PCG64 seeds of the noise draws, one rerun each",
     "per_seed": "one entry per seed with the keys below",
-    "max": "maximum of each key over the seeds; Rust float32 end-to-end tests read "
-    "their thresholds from here",
+    "max": "maximum of each key over the seeds",
+    "median, p75": "median and 75th percentile (numpy's linear interpolation) of each "
+    "key over the seeds",
+    "use": "the Rust float32 end-to-end test runs the engine on the same perturbed "
+    "inputs (golden/f32/b1_n2000_noise), measures each key against the reference's "
+    "output on that input, and requires the median over the seeds to stay at or below "
+    "max",
     "frozen": "the same measurement with the unperturbed run's discrete choices (kNN "
     "lists, samples, keeps) forced: what block-level float32 tests may expect",
     "ds_0.w0, ds_0.w1, ds_1.w0, ds_1.w1": "relative error max|a-b| / max|b| of that "
@@ -476,21 +494,33 @@ def _rel_by_index(
 
 
 def sensitivity(
-    model: GCTNet, x: torch.Tensor, base: dict, noise: float, seeds: list
+    model: GCTNet, x: torch.Tensor, base: dict, noise: float, seeds: list, runs=None
 ) -> dict:
-    """Rerun ``model`` on x + noise * N(0,1) per seed, free and with choices frozen."""
+    """Rerun ``model`` on x + noise * N(0,1) per seed, free and with choices frozen.
+
+    If ``runs`` is a list, each free run's (perturbed input, trace) is appended to it.
+    """
     forced = {k: base[k] for k in DISCRETE_CHOICES}
     free, frozen = [], []
     x64 = x.double().numpy()
     for seed in seeds:
         z = np.random.default_rng(seed).standard_normal(x64.shape)
         xp = torch.from_numpy((x64 + noise * z).astype(x.numpy().dtype))
-        free.append({"seed": seed, **compare(run_traced(model, xp), base)})
+        trace = run_traced(model, xp)
+        if runs is not None:
+            runs.append((xp, trace))
+        free.append({"seed": seed, **compare(trace, base)})
         frozen.append({"seed": seed, **compare(run_traced(model, xp, forced), base)})
 
     def summary(rows):
         keys = [k for k in rows[0] if k != "seed"]
-        return {"per_seed": rows, "max": {k: max(r[k] for r in rows) for k in keys}}
+        column = {k: np.array([r[k] for r in rows]) for k in keys}
+        return {
+            "per_seed": rows,
+            "max": {k: float(v.max()) for k, v in column.items()},
+            "median": {k: float(np.percentile(v, 50)) for k, v in column.items()},
+            "p75": {k: float(np.percentile(v, 75)) for k, v in column.items()},
+        }
 
     return {
         "noise": noise,
@@ -498,6 +528,38 @@ def sensitivity(
         **summary(free),
         "frozen": summary(frozen),
     }
+
+
+def save_sensitivity_runs(out_dir: Path, runs: list) -> list:
+    """The perturbed inputs of the float32 sensitivity and the reference's outputs on
+    them, stacked over seeds, so that an engine can be run on the same inputs and its
+    distance to the reference compared with the reference's own noise sensitivity."""
+    entries = []
+    for name in SENSITIVITY_RUN_NAMES:
+        parts = [(xp if name == "x" else trace[name]).detach() for xp, trace in runs]
+        arr = np.ascontiguousarray(torch.cat(parts, 0).numpy())
+        rel = Path("testdata/golden/f32") / SENSITIVITY_RUN_SET / f"{name}.npy"
+        path = out_dir / "f32" / SENSITIVITY_RUN_SET / f"{name}.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, arr, allow_pickle=False)
+        entries.append(
+            {
+                "path": rel.as_posix(),
+                "set": SENSITIVITY_RUN_SET,
+                "precision": "f32",
+                "name": name,
+                "shape": list(arr.shape),
+                "dtype": str(arr.dtype),
+                "meaning": "one row per f32_sensitivity seed (in seed order): "
+                + (
+                    "the perturbed b1_n2000 input [S,1,N,4]"
+                    if name == "x"
+                    else "the reference's output on that row's perturbed input; "
+                    + meaning_of(name)
+                ),
+            }
+        )
+    return entries
 
 
 def _stat_row(name: str, t: torch.Tensor) -> dict:
@@ -717,9 +779,11 @@ def main(argv=None) -> int:
 
     x2000 = torch.from_numpy(inputs["b1_n2000"][0])
     seeds = [args.seed * 1000 + i for i in range(1, args.sensitivity_seeds + 1)]
+    f32_runs = []
     f32_sens = sensitivity(
-        model32, x2000, traces[("f32", "b1_n2000")], F32_NOISE, seeds
+        model32, x2000, traces[("f32", "b1_n2000")], F32_NOISE, seeds, f32_runs
     )
+    files += save_sensitivity_runs(golden_dir, f32_runs)
     f64_sens = sensitivity(
         model64, x2000.double(), traces[("f64", "b1_n2000")], F64_NOISE, seeds
     )

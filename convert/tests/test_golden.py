@@ -246,3 +246,38 @@ def test_logits_are_not_saturated():
                 (g[k].abs() > 4.6).double().mean()
             )  # sigmoid outside [0.01, 0.99]
             assert frac < 0.1, (p, k, frac)
+
+
+def test_sensitivity_runs_are_the_manifests_draws(manifest):
+    """The stored perturbed inputs regenerate from the seeds, and the stored reference
+    outputs on them give the manifest's per-seed metrics (the distribution the Rust
+    float32 end-to-end test compares with)."""
+    sens = manifest["f32_sensitivity"]
+    runs = golden("f32", make_golden.SENSITIVITY_RUN_SET)
+    assert set(runs) == set(make_golden.SENSITIVITY_RUN_NAMES)
+    base = golden("f32", "b1_n2000")
+    x64 = base["x"].double().numpy()
+    assert runs["x"].shape[0] == len(sens["seeds"]) == len(sens["per_seed"])
+    for s, (seed, row) in enumerate(zip(sens["seeds"], sens["per_seed"])):
+        z = np.random.default_rng(seed).standard_normal(x64.shape)
+        xp = (x64 + sens["noise"] * z).astype(np.float32)
+        assert np.array_equal(runs["x"][s : s + 1].numpy(), xp), seed
+        run = {k: v[s : s + 1] for k, v in runs.items()}
+        for k in ("ds_0.w0", "ds_0.w1", "ds_1.w0", "ds_1.w1", "ed"):
+            assert make_golden._rel(run[k], base[k]) == pytest.approx(row[k], rel=1e-6)
+        e = min(
+            make_golden._rel(run["E"], base["E"]),
+            make_golden._rel(-run["E"], base["E"]),
+        )
+        assert e == pytest.approx(row["E"], rel=1e-6)
+        flips = (run["ed"] < make_golden.INLIER_THRESHOLD) != (
+            base["ed"] < make_golden.INLIER_THRESHOLD
+        )
+        assert float(flips.double().mean()) == pytest.approx(row["inlier_flip"])
+        keep = make_golden._set_diff(run["ds_0.keep"], base["ds_0.keep"])
+        assert keep == pytest.approx(row["ds_0.keep"])
+    for q, pct in (("median", 50), ("p75", 75)):
+        for k, v in sens[q].items():
+            assert v == pytest.approx(
+                np.percentile([r[k] for r in sens["per_seed"]], pct)
+            )
