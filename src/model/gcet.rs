@@ -16,7 +16,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::kernels::{self, matmul_into_with, moments, top_k_of, Mat, Real, View};
+use super::kernels::{self, matmul_into_with, moments, simd, top_k_of, Mat, Real, View};
 use super::layers::{expect_channels, Aff, ConvGroup, Interaction, ResNetBlock, IN_EPS};
 use super::nn::{dispatch, fold_rows, Conv1x1};
 use super::{Config, Trace};
@@ -69,10 +69,15 @@ pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
             let mut idx = Vec::with_capacity(n);
             for (r, (drow, orow)) in d.chunks_mut(n).zip(out.chunks_mut(k)).enumerate() {
                 let xi = xx[i0 + r];
-                for (v, &xj) in drow.iter_mut().zip(&xx) {
-                    *v = (-xj - two * *v) - xi;
-                }
-                top_k_of(drow, k, &mut idx);
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (v, &xj) in drow.iter_mut().zip(&xx) {
+                            *v = (-xj - two * *v) - xi;
+                        }
+                        top_k_of(drow, k, &mut idx);
+                    },
+                );
                 orow.copy_from_slice(&idx);
             }
         });
@@ -386,13 +391,19 @@ impl Gcet {
             .for_each(|(oc, rows)| {
                 let p = centre.row(oc);
                 let q = [nb.row(oc), nb.row(o + oc), nb.row(2 * o + oc)];
-                for (g, row) in rows.chunks_mut(n).enumerate() {
-                    for (i, v) in row.iter_mut().enumerate() {
-                        let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
-                        let s = q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
-                        *v = (p[i] - s).maxv(T::zero());
-                    }
-                }
+                simd(
+                    #[inline(always)]
+                    || {
+                        for (g, row) in rows.chunks_mut(n).enumerate() {
+                            for (i, v) in row.iter_mut().enumerate() {
+                                let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
+                                let s =
+                                    q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
+                                *v = (p[i] - s).maxv(T::zero());
+                            }
+                        }
+                    },
+                )
             });
         let mut an = self.conv3.run(y.view());
         kernels::relu(&mut an);
@@ -411,17 +422,22 @@ impl Gcet {
         let mut h = Mat::zeros(o, nk);
         h.data.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
             let (pr, qr) = (p.row(oc), q.row(oc));
-            for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
-                for (v, &j) in out.iter_mut().zip(nb) {
-                    *v = pi - qr[j as usize];
-                }
-            }
-            let (mean, var) = moments(row);
-            let den = (var + eps).sqrt();
-            let (s, t) = (s2[oc], t2[oc]);
-            for v in row.iter_mut() {
-                *v = ((*v - mean) / den * s + t).maxv(T::zero());
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
+                        for (v, &j) in out.iter_mut().zip(nb) {
+                            *v = pi - qr[j as usize];
+                        }
+                    }
+                    let (mean, var) = moments(row);
+                    let den = (var + eps).sqrt();
+                    let (s, t) = (s2[oc], t2[oc]);
+                    for v in row.iter_mut() {
+                        *v = ((*v - mean) / den * s + t).maxv(T::zero());
+                    }
+                },
+            )
         });
         let z = self.mlp1.conv4.run(h.view());
         drop(h);
@@ -432,19 +448,25 @@ impl Gcet {
         let mut mx = Mat::zeros(o, n);
         mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
             let zr = z.row(oc);
-            let (mean, var) = moments(zr);
-            let den = (var + eps).sqrt();
             let (rr, sr) = (r.row(oc), s.row(oc));
             let (sc, sh) = (s6[oc], t6[oc]);
-            for (((m, zs), nb), &ri) in out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
-            {
-                let mut best = T::zero();
-                for (&z, &j) in zs.iter().zip(nb) {
-                    let y = (z - mean) / den * sc + sh;
-                    best = best.maxv(y + (ri - sr[j as usize]));
-                }
-                *m = best;
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    let (mean, var) = moments(zr);
+                    let den = (var + eps).sqrt();
+                    for (((m, zs), nb), &ri) in
+                        out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
+                    {
+                        let mut best = T::zero();
+                        for (&z, &j) in zs.iter().zip(nb) {
+                            let y = (z - mean) / den * sc + sh;
+                            best = best.maxv(y + (ri - sr[j as usize]));
+                        }
+                        *m = best;
+                    }
+                },
+            )
         });
         self.change2.run(&mx)
     }

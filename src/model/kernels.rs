@@ -25,11 +25,11 @@ pub trait Real: WithDType + std::ops::Neg<Output = Self> + std::iter::Sum {
 }
 
 macro_rules! real {
-    ($t:ty, $variant:ident) => {
+    ($t:ty, $variant:ident, $exp:path) => {
         impl Real for $t {
             #[inline(always)]
             fn exp(self) -> Self {
-                <$t>::exp(self)
+                $exp(self)
             }
             #[inline(always)]
             fn sqrt(self) -> Self {
@@ -58,8 +58,79 @@ macro_rules! real {
         }
     };
 }
-real!(f32, F32);
-real!(f64, F64);
+real!(f32, F32, exp_f32);
+real!(f64, F64, f64::exp);
+
+/// `e^x` in f32 without a library call, so that loops over it vectorise (softmax and
+/// sigmoid evaluate ~9 million of them per N = 2000 forward pass). Cody and Waite's
+/// reduction `x = n ln 2 + r`, `|r| <= ln 2 / 2`, and Cephes' degree-6 polynomial for
+/// `e^r`; within 2 ulp of the exact value (tested). Below `ln(2^-126)` it returns 0 and
+/// above 88.37 infinity, where the exact result is a subnormal or within 1.4x of
+/// `f32::MAX`: in a softmax (arguments <= 0) and a sigmoid those are the same answer.
+/// f64 keeps the library's `exp`, which its 1e-9 parity with PyTorch is measured against.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LO: f32 = -87.336_55;
+    const HI: f32 = 88.37;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding and subtracting it rounds to the nearest integer.
+    const ROUND: f32 = 12_582_912.0;
+    let xc = x.clamp(LO, HI);
+    let t = xc * std::f32::consts::LOG2_E + ROUND;
+    let n = t - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.500_000_06;
+    let y = p * (r * r) + r + 1.0;
+    // 2^n from the integer in t's low mantissa bits (a float-to-int cast would not
+    // vectorise: Rust's saturating `as` is per lane).
+    let two_n = f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23);
+    let e = y * two_n;
+    if x < LO {
+        0.0
+    } else if x > HI {
+        f32::INFINITY
+    } else {
+        e
+    }
+}
+
+/// Runs `f` compiled for the CPU's widest vector unit (AVX-512 or AVX2), chosen at run
+/// time: the crate is built for baseline x86-64, where the element-wise loops get 128-bit
+/// vectors. The closure is inlined into a `#[target_feature]` function, so the loops in it
+/// are vectorised for that unit. Numerics do not change: Rust never contracts `a * b + c`
+/// into an FMA, and every reduction here fixes its own order.
+#[inline(always)]
+pub fn simd<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F (and so AVX2 and FMA).
+            return unsafe { with_avx512(f) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU has AVX2 and FMA.
+            return unsafe { with_avx2(f) };
+        }
+    }
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,avx512dq,avx512bw,avx2,fma")]
+unsafe fn with_avx512<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn with_avx2<R>(f: impl FnOnce() -> R) -> R {
+    f()
+}
 
 /// A parameter in the network's dtype.
 #[derive(Debug, Clone)]
@@ -331,20 +402,34 @@ pub fn affine_t<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
     out
 }
 
+/// Element-wise `f(a, b)` into `a`, in parallel chunks.
+#[inline(always)]
+fn zip_apply<T: Real>(a: &mut [T], b: &[T], f: impl Fn(T, T) -> T + Sync) {
+    debug_assert_eq!(a.len(), b.len());
+    const CHUNK: usize = 1 << 14;
+    a.par_chunks_mut(CHUNK)
+        .zip(b.par_chunks(CHUNK))
+        .for_each(|(a, b)| {
+            simd(
+                #[inline(always)]
+                || {
+                    for (x, &y) in a.iter_mut().zip(b) {
+                        *x = f(*x, y);
+                    }
+                },
+            )
+        });
+}
+
 /// `relu(a + b)` into `a`.
 pub fn add_relu<T: Real>(a: &mut Mat<T>, b: &Mat<T>) {
-    debug_assert_eq!(a.data.len(), b.data.len());
-    a.data
-        .par_iter_mut()
-        .with_min_len(4096)
-        .zip(b.data.par_iter())
-        .for_each(|(x, &y)| *x = (*x + y).maxv(T::zero()));
+    zip_apply(&mut a.data, &b.data, |x, y| (x + y).maxv(T::zero()));
 }
 
 /// Mean, then mean of squared deviations, of one row (PyTorch's biased variance). The
 /// sums accumulate in f64: a running f32 sum over the N * k edges of `mlp1` loses about
 /// `sqrt(N k)` ulps, which is enough to flip float32's downstream discrete choices.
-#[inline]
+#[inline(always)]
 pub fn moments<T: Real>(row: &[T]) -> (T, T) {
     let n = row.len() as f64;
     let mean = T::from_f64(sum_f64(row, |v| v.to_f64()) / n);
@@ -357,7 +442,7 @@ pub fn moments<T: Real>(row: &[T]) -> (T, T) {
 
 /// `sum f(v)` in f64 over eight interleaved partial sums, so the adds vectorise instead
 /// of waiting on one another.
-#[inline]
+#[inline(always)]
 pub fn sum_f64<T: Copy>(row: &[T], f: impl Fn(T) -> f64) -> f64 {
     let mut acc = [0f64; 8];
     let chunks = row.chunks_exact(8);
@@ -382,12 +467,17 @@ pub fn norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, scale: &[T], shift: &[T], re
     rows_mut(&mut x.data, cols)
         .zip(scale.par_iter().zip(shift.par_iter()))
         .for_each(|(r, (&s, &t))| {
-            let (mean, var) = moments(r);
-            let den = (var + eps).sqrt();
-            for v in r.iter_mut() {
-                let y = (*v - mean) / den * s + t;
-                *v = if relu { y.maxv(T::zero()) } else { y };
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    let (mean, var) = moments(r);
+                    let den = (var + eps).sqrt();
+                    for v in r.iter_mut() {
+                        let y = (*v - mean) / den * s + t;
+                        *v = if relu { y.maxv(T::zero()) } else { y };
+                    }
+                },
+            )
         });
 }
 
@@ -397,10 +487,15 @@ pub fn scale_rows<T: Real>(x: &mut Mat<T>, scale: &[T], shift: &[T], relu: bool)
     rows_mut(&mut x.data, cols)
         .zip(scale.par_iter().zip(shift.par_iter()))
         .for_each(|(r, (&s, &t))| {
-            for v in r.iter_mut() {
-                let y = *v * s + t;
-                *v = if relu { y.maxv(T::zero()) } else { y };
-            }
+            simd(
+                #[inline(always)]
+                || {
+                    for v in r.iter_mut() {
+                        let y = *v * s + t;
+                        *v = if relu { y.maxv(T::zero()) } else { y };
+                    }
+                },
+            )
         });
 }
 
@@ -409,44 +504,72 @@ pub fn layer_norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, weight: &[T], bias: &[
     let eps = T::from_f64(eps);
     let cols = x.cols;
     rows_mut(&mut x.data, cols).for_each(|r| {
-        let (mean, var) = moments(r);
-        let den = (var + eps).sqrt();
-        for ((v, &w), &b) in r.iter_mut().zip(weight).zip(bias) {
-            *v = (*v - mean) / den * w + b;
-        }
+        simd(
+            #[inline(always)]
+            || {
+                let (mean, var) = moments(r);
+                let den = (var + eps).sqrt();
+                for ((v, &w), &b) in r.iter_mut().zip(weight).zip(bias) {
+                    *v = (*v - mean) / den * w + b;
+                }
+            },
+        )
     });
 }
 
-/// Softmax of each row, `exp(x - max) / sum`.
+/// The largest entry of `row` (exact in any order, so taken over 16 interleaved lanes).
+#[inline(always)]
+pub fn max_of<T: Real>(row: &[T]) -> T {
+    let mut acc = [T::neg_infinity_(); 16];
+    let chunks = row.chunks_exact(16);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = if v > *a { v } else { *a };
+        }
+    }
+    rest.iter()
+        .chain(&acc)
+        .copied()
+        .fold(T::neg_infinity_(), T::maxv)
+}
+
+/// Softmax of one row, `exp(x - max) / sum`.
+#[inline(always)]
+pub fn softmax_row<T: Real>(r: &mut [T]) {
+    let max = max_of(r);
+    for v in r.iter_mut() {
+        *v = (*v - max).exp();
+    }
+    let sum = T::from_f64(sum_f64(r, |v| v.to_f64()));
+    for v in r.iter_mut() {
+        *v /= sum;
+    }
+}
+
+/// Softmax of each row.
 pub fn softmax_rows<T: Real>(x: &mut Mat<T>) {
     let cols = x.cols;
     rows_mut(&mut x.data, cols).for_each(|r| {
-        let max = r.iter().copied().fold(T::neg_infinity_(), T::maxv);
-        for v in r.iter_mut() {
-            *v = (*v - max).exp();
-        }
-        let sum = T::from_f64(sum_f64(r, |v| v.to_f64()));
-        for v in r.iter_mut() {
-            *v /= sum;
-        }
+        simd(
+            #[inline(always)]
+            || softmax_row(r),
+        )
     });
 }
 
 pub fn relu<T: Real>(x: &mut Mat<T>) {
-    x.data
-        .par_iter_mut()
-        .with_min_len(4096)
-        .for_each(|v| *v = v.maxv(T::zero()));
+    x.data.par_chunks_mut(1 << 14).for_each(|c| {
+        simd(
+            #[inline(always)]
+            || c.iter_mut().for_each(|v| *v = v.maxv(T::zero())),
+        )
+    });
 }
 
 /// `a += b` element-wise.
 pub fn add_assign<T: Real>(a: &mut Mat<T>, b: &Mat<T>) {
-    debug_assert_eq!(a.data.len(), b.data.len());
-    a.data
-        .par_iter_mut()
-        .with_min_len(4096)
-        .zip(b.data.par_iter())
-        .for_each(|(x, &y)| *x += y);
+    zip_apply(&mut a.data, &b.data, |x, y| x + y);
 }
 
 /// Row means `[R, C]` -> `[R, 1]`.
@@ -455,12 +578,18 @@ pub fn row_means<T: Real>(x: &Mat<T>) -> Mat<T> {
     let data = x
         .data
         .par_chunks(x.cols.max(1))
-        .map(|r| T::from_f64(sum_f64(r, |v| v.to_f64()) / n))
+        .map(|r| {
+            simd(
+                #[inline(always)]
+                || T::from_f64(sum_f64(r, |v| v.to_f64()) / n),
+            )
+        })
         .collect();
     Mat::from_vec(x.rows, 1, data)
 }
 
 /// The `k` largest entries of `row`, largest first, ties by lower index.
+#[inline(always)]
 pub fn top_k_of<T: Real>(row: &[T], k: usize, idx: &mut Vec<u32>) {
     idx.clear();
     if k == 0 {
@@ -485,19 +614,39 @@ pub fn top_k_of<T: Real>(row: &[T], k: usize, idx: &mut Vec<u32>) {
 /// Small k (the kNN's 9): one scan keeping the best k in order. Entries are visited by
 /// increasing index, so a later entry displaces a kept one only when strictly larger,
 /// which keeps the lower index first among equals.
+#[inline(always)]
 fn top_k_small<T: Real>(row: &[T], k: usize, idx: &mut Vec<u32>) {
     let mut vals: Vec<T> = Vec::with_capacity(k + 1);
-    for (i, &v) in row.iter().enumerate() {
-        if vals.len() == k && v.total_order(&vals[k - 1]) != Ordering::Greater {
-            continue;
+    const LANES: usize = 16;
+    for (c, chunk) in row.chunks(LANES).enumerate() {
+        // Once k values are kept, a chunk whose entries all lie strictly below the k-th
+        // (a vectorised test) holds nothing that the exact scan would keep.
+        if vals.len() == k {
+            let kth = vals[k - 1];
+            let mut any = false;
+            for &v in chunk {
+                // Negated on purpose: a NaN is not "below" and takes the exact path.
+                #[allow(clippy::neg_cmp_op_on_partial_ord)]
+                {
+                    any |= !(v < kth);
+                }
+            }
+            if !any {
+                continue;
+            }
         }
-        // After every kept value that is >= v.
-        let at = vals.partition_point(|u| u.total_order(&v) != Ordering::Less);
-        vals.insert(at, v);
-        idx.insert(at, i as u32);
-        if vals.len() > k {
-            vals.pop();
-            idx.pop();
+        for (o, &v) in chunk.iter().enumerate() {
+            if vals.len() == k && v.total_order(&vals[k - 1]) != Ordering::Greater {
+                continue;
+            }
+            // After every kept value that is >= v.
+            let at = vals.partition_point(|u| u.total_order(&v) != Ordering::Less);
+            vals.insert(at, v);
+            idx.insert(at, (c * LANES + o) as u32);
+            if vals.len() > k {
+                vals.pop();
+                idx.pop();
+            }
         }
     }
 }
@@ -510,5 +659,56 @@ trait NegInf {
 impl<T: Real> NegInf for T {
     fn neg_infinity_() -> Self {
         T::from_f64(f64::NEG_INFINITY)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Distance in units in the last place between two finite positive f32.
+    fn ulps(a: f32, b: f32) -> u32 {
+        a.to_bits().abs_diff(b.to_bits())
+    }
+
+    #[test]
+    fn exp_f32_is_within_two_ulp_of_the_exact_value() {
+        let (lo, hi) = (-87.336_55f32, 88.37f32);
+        let steps = 1 << 21;
+        let mut worst = (0, 0.0f32);
+        for i in 0..=steps {
+            let x = lo + (hi - lo) * (i as f32 / steps as f32);
+            let exact = (x as f64).exp() as f32;
+            let d = ulps(exp_f32(x), exact);
+            if d > worst.0 {
+                worst = (d, x);
+            }
+        }
+        assert!(worst.0 <= 2, "{} ulp at x = {}", worst.0, worst.1);
+        assert_eq!(exp_f32(0.0), 1.0);
+        assert_eq!(exp_f32(-1000.0), 0.0);
+        assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_f32(100.0), f32::INFINITY);
+    }
+
+    #[test]
+    fn softmax_and_max_match_the_plain_formula() {
+        let row: Vec<f32> = (0..1000)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.3)
+            .collect();
+        assert_eq!(max_of(&row), row.iter().copied().fold(f32::MIN, f32::max));
+        let mut s = row.clone();
+        simd(|| softmax_row(&mut s));
+        let m = row.iter().copied().fold(f32::MIN, f32::max) as f64;
+        let z: f64 = row.iter().map(|&v| (v as f64 - m).exp()).sum();
+        for (&p, &v) in s.iter().zip(&row) {
+            let want = (v as f64 - m).exp() / z;
+            // f32 rounds `v - max` (up to half an ulp of 30, 1e-6 in the exponent) before
+            // the exp's own 2 ulp and the division's half ulp.
+            assert!(
+                (p as f64 - want).abs() <= 4e-6 * want + 1e-30,
+                "{p} vs {want}"
+            );
+        }
     }
 }

@@ -166,10 +166,15 @@ impl Aff {
             .zip(r.data.par_chunks(cols.max(1)))
             .zip(global.data.par_iter())
             .for_each(|(((o, x), r), &g)| {
-                for ((o, &x), &r) in o.iter_mut().zip(x).zip(r) {
-                    let w = T::one() / (T::one() + (-(*o + g)).exp());
-                    *o = (x * w + r * (T::one() - w)) * two;
-                }
+                kernels::simd(
+                    #[inline(always)]
+                    || {
+                        for ((o, &x), &r) in o.iter_mut().zip(x).zip(r) {
+                            let w = T::one() / (T::one() + (-(*o + g)).exp());
+                            *o = (x * w + r * (T::one() - w)) * two;
+                        }
+                    },
+                )
             });
         local
     }
