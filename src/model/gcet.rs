@@ -16,7 +16,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::kernels::{self, matmul_into_with, moments, simd, top_k_of, Mat, Real, View};
+use super::kernels::{self, matmul_into_with, moments, simd, top_k_of, Mat, Real, Scratch, View};
 use super::layers::{expect_channels, Aff, ConvGroup, Interaction, ResNetBlock, IN_EPS};
 use super::nn::{dispatch, fold_rows, Conv1x1};
 use super::{Config, Trace};
@@ -58,7 +58,7 @@ pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
         .for_each(|(bi, out)| {
             let i0 = bi * BLOCK;
             let rows = out.len() / k;
-            let mut d = vec![T::zero(); rows * n];
+            let mut d = Scratch::<T>::new(rows * n);
             matmul_into_with(
                 &mut d,
                 View::dense(&ft.data[i0 * c..(i0 + rows) * c], rows, c),
@@ -342,9 +342,9 @@ impl Gcet {
         trace.record_with("knn", || {
             Tensor::from_slice(idx, (1, f.cols, self.k), &candle_core::Device::Cpu)
         })?;
-        let an = self.structure_pair(f, idx);
-        let mx = self.credible_pair(f, idx);
+        let an = self.structure_pair(f, idx, trace);
         trace.record_mat("an", &an)?;
+        let mx = self.credible_pair(f, idx, trace);
         trace.record_mat("mx", &mx)?;
         self.fuse_pair(&an, &mx, trace)
     }
@@ -357,7 +357,7 @@ impl Gcet {
             let out = (0..g.features.dim(0)?)
                 .map(|p| {
                     let (f, idx) = g.pair::<T>(p)?;
-                    Ok(self.structure_pair(&f, &idx))
+                    Ok(self.structure_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
             kernels::stack(&out)
@@ -372,55 +372,57 @@ impl Gcet {
             let out = (0..g.features.dim(0)?)
                 .map(|p| {
                     let (f, idx) = g.pair::<T>(p)?;
-                    Ok(self.credible_pair(&f, &idx))
+                    Ok(self.credible_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
             kernels::stack(&out)
         })
     }
 
-    fn structure_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32]) -> Mat<T> {
+    /// `trace` only marks the sub-steps' times (their names are not golden names).
+    fn structure_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32], trace: &Trace) -> Mat<T> {
         let (n, k) = (f.cols, self.k);
         let (centre, nb) = self.conv0.products(f);
+        trace.mark("conv.0");
         let o = centre.rows;
         // y[o * 3 + g, i] = relu(centre[o, i] - sum_t nb[t * O + o, idx[i, 3g + t]]).
-        let mut y = Mat::zeros(o * 3, n);
-        y.data
-            .par_chunks_mut(3 * n)
-            .enumerate()
-            .for_each(|(oc, rows)| {
-                let p = centre.row(oc);
-                let q = [nb.row(oc), nb.row(o + oc), nb.row(2 * o + oc)];
-                simd(
-                    #[inline(always)]
-                    || {
-                        for (g, row) in rows.chunks_mut(n).enumerate() {
-                            for (i, v) in row.iter_mut().enumerate() {
-                                let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
-                                let s =
-                                    q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
-                                *v = (p[i] - s).maxv(T::zero());
-                            }
+        let mut y = Scratch::<T>::new(o * 3 * n);
+        y.par_chunks_mut(3 * n).enumerate().for_each(|(oc, rows)| {
+            let p = centre.row(oc);
+            let q = [nb.row(oc), nb.row(o + oc), nb.row(2 * o + oc)];
+            simd(
+                #[inline(always)]
+                || {
+                    for (g, row) in rows.chunks_mut(n).enumerate() {
+                        for (i, v) in row.iter_mut().enumerate() {
+                            let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
+                            let s = q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
+                            *v = (p[i] - s).maxv(T::zero());
                         }
-                    },
-                )
-            });
-        let mut an = self.conv3.run(y.view());
+                    }
+                },
+            )
+        });
+        trace.mark("conv.0.edges");
+        let mut an = self.conv3.run(View::dense(&y, o * 3, n));
         kernels::relu(&mut an);
+        trace.mark("conv.3");
         self.change1.run(&an)
     }
 
-    fn credible_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32]) -> Mat<T> {
+    /// `trace` only marks the sub-steps' times (their names are not golden names).
+    fn credible_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32], trace: &Trace) -> Mat<T> {
         let (n, k) = (f.cols, self.k);
         let nk = n * k;
         let (p, q) = self.mlp1_left0.products(f);
+        trace.mark("mlp1.left0");
         let o = p.rows;
         let bn2 = &self.mlp1.bn2;
         let (s2, t2) = (bn2.scale::<T>(), bn2.shift::<T>());
         let eps = T::from_f64(IN_EPS);
         // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges.
-        let mut h = Mat::zeros(o, nk);
-        h.data.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
+        let mut h = Scratch::<T>::new(o * nk);
+        h.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
             let (pr, qr) = (p.row(oc), q.row(oc));
             simd(
                 #[inline(always)]
@@ -431,36 +433,39 @@ impl Gcet {
                         }
                     }
                     let (mean, var) = moments(row);
-                    let den = (var + eps).sqrt();
-                    let (s, t) = (s2[oc], t2[oc]);
+                    let (a, t) = (s2[oc] / (var + eps).sqrt(), t2[oc]);
                     for v in row.iter_mut() {
-                        *v = ((*v - mean) / den * s + t).maxv(T::zero());
+                        *v = ((*v - mean) * a + t).maxv(T::zero());
                     }
                 },
             )
         });
-        let z = self.mlp1.conv4.run(h.view());
+        trace.mark("mlp1.in1");
+        let mut z = Scratch::<T>::new(o * nk);
+        self.mlp1.conv4.run_into(View::dense(&h, o, nk), &mut z);
         drop(h);
+        trace.mark("mlp1.left4");
         let (r, s) = self.mlp1_right0.products(f);
+        trace.mark("mlp1.right0");
         let bn6 = &self.mlp1.bn6;
         let (s6, t6) = (bn6.scale::<T>(), bn6.shift::<T>());
         // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
         let mut mx = Mat::zeros(o, n);
         mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
-            let zr = z.row(oc);
+            let zr = &z[oc * nk..(oc + 1) * nk];
             let (rr, sr) = (r.row(oc), s.row(oc));
             let (sc, sh) = (s6[oc], t6[oc]);
             simd(
                 #[inline(always)]
                 || {
                     let (mean, var) = moments(zr);
-                    let den = (var + eps).sqrt();
+                    let a = sc / (var + eps).sqrt();
                     for (((m, zs), nb), &ri) in
                         out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
                     {
                         let mut best = T::zero();
                         for (&z, &j) in zs.iter().zip(nb) {
-                            let y = (z - mean) / den * sc + sh;
+                            let y = (z - mean) * a + sh;
                             best = best.maxv(y + (ri - sr[j as usize]));
                         }
                         *m = best;
@@ -468,6 +473,7 @@ impl Gcet {
                 },
             )
         });
+        trace.mark("mlp1.max");
         self.change2.run(&mx)
     }
 

@@ -102,7 +102,9 @@ impl GctNet {
         trace.record("x", &x);
         let (s0, s1, w2) = dispatch!(self.dtype, T => self.forward_pairs::<T>(&x, trace))?;
         let essential = Self::essential(&s1.x_kept, &w2)?;
+        trace.mark("eight_point");
         let epipolar_distance = Self::verify(&x, &essential)?;
+        trace.mark("verify");
         if trace.is_on() {
             Self::record_eight_point(&s1.x_kept, &w2, trace)?;
             let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();

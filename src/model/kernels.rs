@@ -5,9 +5,10 @@
 //!
 //! Why not candle ops: each candle op allocates and makes one pass, and its element-wise
 //! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
-//! than the arithmetic (bench/README.md, "Profile"). The kernels here keep the spec's
-//! operation order (two-pass statistics, `(x - mean) / sqrt(var + eps)`) so float64
-//! agrees with the reference to 1e-9.
+//! than the arithmetic (bench/README.md, "Profile"). Normalisations use two-pass
+//! statistics accumulated in f64, then `(x - mean) * (scale / sqrt(var + eps))` (PyTorch's
+//! kernels also multiply by the inverse deviation), so float64 agrees with the reference
+//! to 1e-9.
 
 use std::cmp::Ordering;
 
@@ -22,6 +23,8 @@ pub trait Real: WithDType + std::ops::Neg<Output = Self> + std::iter::Sum {
     fn maxv(self, other: Self) -> Self;
     fn total_order(&self, other: &Self) -> Ordering;
     fn slice(b: &Buf) -> &[Self];
+    /// This thread's pool of [`Scratch`] buffers (`None` while the thread shuts down).
+    fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R>;
 }
 
 macro_rules! real {
@@ -46,6 +49,13 @@ macro_rules! real {
             #[inline(always)]
             fn total_order(&self, other: &Self) -> Ordering {
                 <$t>::total_cmp(self, other)
+            }
+            fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R> {
+                thread_local! {
+                    static POOL: std::cell::RefCell<Vec<Vec<$t>>> =
+                        const { std::cell::RefCell::new(Vec::new()) };
+                }
+                POOL.try_with(|p| f(&mut p.borrow_mut())).ok()
             }
             fn slice(b: &Buf) -> &[Self] {
                 match b {
@@ -162,6 +172,64 @@ impl Buf {
 /// Reads a parameter tensor as f64 values (its shape is checked by the builder).
 pub fn values(t: &Tensor) -> Result<Vec<f64>> {
     t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()
+}
+
+/// A large scratch buffer (the `[2C, N k]` edge matrices of GCET, the kNN's distance
+/// blocks), taken from and given back to a small per-thread pool. Fresh allocations of
+/// that size are new pages to the kernel, and faulting them in cost ~4 % of a forward pass
+/// at N = 2000; reused buffers are already mapped. Buffers above 64 MiB are not kept, and
+/// the pool holds at most four, so a thread keeps at most 256 MiB after a forward pass.
+pub struct Scratch<T: Real> {
+    buf: Vec<T>,
+}
+
+impl<T: Real> Scratch<T> {
+    const POOLED: usize = 4;
+    const MAX_BYTES: usize = 64 << 20;
+
+    /// `len` elements, whatever values an earlier user left (callers overwrite them).
+    pub fn new(len: usize) -> Self {
+        let mut buf = T::with_pool(|pool| {
+            let fits = (0..pool.len())
+                .filter(|&i| pool[i].capacity() >= len)
+                .min_by_key(|&i| pool[i].capacity());
+            let largest = (0..pool.len()).max_by_key(|&i| pool[i].capacity());
+            fits.or(largest).map(|i| pool.swap_remove(i))
+        })
+        .flatten()
+        .unwrap_or_default();
+        buf.resize(len, T::zero());
+        Self { buf }
+    }
+}
+
+impl<T: Real> std::ops::Deref for Scratch<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.buf
+    }
+}
+
+impl<T: Real> std::ops::DerefMut for Scratch<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        &mut self.buf
+    }
+}
+
+impl<T: Real> Drop for Scratch<T> {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        if buf.capacity() * std::mem::size_of::<T>() > Self::MAX_BYTES {
+            return;
+        }
+        T::with_pool(|pool| {
+            pool.push(buf);
+            if pool.len() > Self::POOLED {
+                let smallest = (0..pool.len()).min_by_key(|&i| pool[i].capacity());
+                smallest.map(|i| pool.swap_remove(i));
+            }
+        });
+    }
 }
 
 /// A row-major matrix of one pair: features are `[C, N]`.
@@ -382,14 +450,18 @@ fn rows_mut<T: Send>(data: &mut [T], cols: usize) -> rayon::slice::ChunksMut<'_,
 /// `y = w x + b` for `w [O, I]`, `x [I, L]`: the bias is written first and the product
 /// accumulated onto it.
 pub fn affine<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
-    let o = bias.len();
+    let mut out = Mat::zeros(bias.len(), x.cols);
+    affine_into(&mut out.data, w, bias, x);
+    out
+}
+
+/// [`affine`] into `dst`, a dense `[O, L]` slice.
+pub fn affine_into<T: Real>(dst: &mut [T], w: &[T], bias: &[T], x: View<T>) {
     let l = x.cols;
-    let mut out = Mat::zeros(o, l);
-    rows_mut(&mut out.data, l)
+    rows_mut(dst, l)
         .zip(bias.par_iter())
         .for_each(|(r, &b)| r.fill(b));
-    matmul_into(&mut out.data, View::dense(w, o, x.rows), x, true);
-    out
+    matmul_into(dst, View::dense(w, bias.len(), x.rows), x, true);
 }
 
 /// `y = (w x)^T + b` for `w [O, I]`, `x [I, L]`: `[L, O]`, the bias added to every row.
@@ -440,12 +512,12 @@ pub fn moments<T: Real>(row: &[T]) -> (T, T) {
     (mean, T::from_f64(var))
 }
 
-/// `sum f(v)` in f64 over eight interleaved partial sums, so the adds vectorise instead
+/// `sum f(v)` in f64 over 32 interleaved partial sums, so the adds vectorise instead
 /// of waiting on one another.
 #[inline(always)]
 pub fn sum_f64<T: Copy>(row: &[T], f: impl Fn(T) -> f64) -> f64 {
-    let mut acc = [0f64; 8];
-    let chunks = row.chunks_exact(8);
+    let mut acc = [0f64; 32];
+    let chunks = row.chunks_exact(32);
     let rest = chunks.remainder();
     for c in chunks {
         for (a, &v) in acc.iter_mut().zip(c) {
@@ -459,7 +531,8 @@ pub fn sum_f64<T: Copy>(row: &[T], f: impl Fn(T) -> f64) -> f64 {
     total
 }
 
-/// Instance norm of each row (`(x - mean) / sqrt(var + eps)`), then the per-row affine
+/// Instance norm of each row (`(x - mean) / sqrt(var + eps)`, computed as a product with
+/// the folded scale), then the per-row affine
 /// `scale, shift` (an eval batch norm) and an optional ReLU, in one pass.
 pub fn norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, scale: &[T], shift: &[T], relu: bool) {
     let eps = T::from_f64(eps);
@@ -471,9 +544,9 @@ pub fn norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, scale: &[T], shift: &[T], re
                 #[inline(always)]
                 || {
                     let (mean, var) = moments(r);
-                    let den = (var + eps).sqrt();
+                    let a = s / (var + eps).sqrt();
                     for v in r.iter_mut() {
-                        let y = (*v - mean) / den * s + t;
+                        let y = (*v - mean) * a + t;
                         *v = if relu { y.maxv(T::zero()) } else { y };
                     }
                 },
@@ -508,9 +581,9 @@ pub fn layer_norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, weight: &[T], bias: &[
             #[inline(always)]
             || {
                 let (mean, var) = moments(r);
-                let den = (var + eps).sqrt();
+                let inv = T::one() / (var + eps).sqrt();
                 for ((v, &w), &b) in r.iter_mut().zip(weight).zip(bias) {
-                    *v = (*v - mean) / den * w + b;
+                    *v = (*v - mean) * inv * w + b;
                 }
             },
         )

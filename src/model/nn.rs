@@ -155,6 +155,11 @@ impl Conv1x1 {
         kernels::affine(T::slice(&self.weight), T::slice(&self.bias), x)
     }
 
+    /// [`Conv1x1::run`] into `dst`, a dense `[out, L]` slice.
+    pub(crate) fn run_into<T: Real>(&self, x: View<T>, dst: &mut [T]) {
+        kernels::affine_into(dst, T::slice(&self.weight), T::slice(&self.bias), x)
+    }
+
     pub(crate) fn in_channels(&self) -> usize {
         self.in_channels
     }

@@ -1,20 +1,26 @@
 //! The inspection path: a forward pass can record named intermediate tensors, under the
 //! names of the golden manifest (`ds_0.gc.an`, `ds_1.gsg.cq`, ...), so tests compare each
-//! layer and not only the end.
+//! layer and not only the end; or only the time at which each of them is ready, which is
+//! a per-block profile (`gct-infer bench --profile`).
 
 use std::cell::RefCell;
 use std::collections::BTreeMap;
 use std::rc::Rc;
+use std::time::{Duration, Instant};
 
 use candle_core::{Result, Tensor};
 
 use super::kernels::{Mat, Real};
+
+/// The times at which named steps were ready, in order.
+type Marks = Rc<RefCell<Vec<(String, Instant)>>>;
 
 /// A recorder handed down the module tree; each module records under its own scope.
 /// [`Trace::off`] records nothing and costs nothing.
 #[derive(Clone, Default)]
 pub struct Trace {
     sink: Option<Rc<RefCell<BTreeMap<String, Tensor>>>>,
+    clock: Option<Marks>,
     prefix: String,
 }
 
@@ -28,7 +34,36 @@ impl Trace {
     pub fn recording() -> Self {
         Self {
             sink: Some(Rc::default()),
-            prefix: String::new(),
+            ..Self::default()
+        }
+    }
+
+    /// A trace that records when each named intermediate is ready, not its value; a batch
+    /// then runs its pairs one after another.
+    pub fn timing() -> Self {
+        Self {
+            clock: Some(Rc::new(RefCell::new(vec![(String::new(), Instant::now())]))),
+            ..Self::default()
+        }
+    }
+
+    /// With [`Trace::timing`]: each name in the order reached, with the time since the
+    /// previous one (or since the trace was made), i.e. what computing it took.
+    pub fn timings(&self) -> Vec<(String, Duration)> {
+        let Some(clock) = &self.clock else {
+            return Vec::new();
+        };
+        let marks = clock.borrow();
+        marks
+            .windows(2)
+            .map(|w| (w[1].0.clone(), w[1].1 - w[0].1))
+            .collect()
+    }
+
+    /// Notes that `scope.name` is ready (timing traces only).
+    pub(crate) fn mark(&self, name: &str) {
+        if let Some(clock) = &self.clock {
+            clock.borrow_mut().push((self.name(name), Instant::now()));
         }
     }
 
@@ -41,6 +76,7 @@ impl Trace {
     pub fn scope(&self, name: &str) -> Self {
         Self {
             sink: self.sink.clone(),
+            clock: self.clock.clone(),
             prefix: self.name(name),
         }
     }
@@ -58,6 +94,7 @@ impl Trace {
         if let Some(sink) = &self.sink {
             sink.borrow_mut().insert(self.name(name), t.clone());
         }
+        self.mark(name);
     }
 
     /// Everything recorded so far, by full name.
@@ -76,6 +113,8 @@ impl Trace {
     ) -> Result<()> {
         if self.is_on() {
             self.record(name, &make()?);
+        } else {
+            self.mark(name);
         }
         Ok(())
     }
@@ -101,6 +140,7 @@ impl Trace {
         for p in 0..b {
             let tr = Trace {
                 sink: Some(Rc::default()),
+                clock: self.clock.clone(),
                 prefix: self.prefix.clone(),
             };
             out.push(f(p, &tr)?);
@@ -129,7 +169,7 @@ impl Trace {
         f: impl Fn(usize, &Trace) -> Result<R> + Sync,
     ) -> Result<Vec<R>> {
         use rayon::prelude::*;
-        if self.is_on() || b < 2 {
+        if self.is_on() || self.clock.is_some() || b < 2 {
             return self.per_pair(b, f);
         }
         let prefix = self.prefix.clone();
@@ -137,8 +177,8 @@ impl Trace {
             .into_par_iter()
             .map(|p| {
                 let tr = Trace {
-                    sink: None,
                     prefix: prefix.clone(),
+                    ..Trace::default()
                 };
                 f(p, &tr)
             })

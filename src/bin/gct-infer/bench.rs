@@ -35,6 +35,10 @@ pub struct BenchArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Also time each block (the golden manifest's names) over as many extra runs, and
+    /// print their medians in forward order.
+    #[arg(long)]
+    profile: bool,
 }
 
 /// Deterministic uniform values in [-1, 1) (a 64-bit LCG), so runs are repeatable.
@@ -97,6 +101,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         quantile(&times, 0.25),
         quantile(&times, 0.75),
     );
+    let profile = if args.profile {
+        block_profile(&pruner, &x, args.runs)?
+    } else {
+        Vec::new()
+    };
     let threads = args
         .model
         .threads
@@ -111,6 +120,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 "median_ms": median, "p25_ms": p25, "p75_ms": p75,
                 "min_ms": times[0], "max_ms": times[times.len() - 1],
                 "times_ms": times, "peak_rss_mib": peak,
+                "profile": profile.iter().map(|(name, ms)| json!({"name": name, "median_ms": ms})).collect::<Vec<_>>(),
             })
         );
     } else {
@@ -123,6 +133,37 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             args.warmup,
             peak.map_or("unknown".to_string(), |m| format!("{m:.0} MiB")),
         );
+        let total: f64 = profile.iter().map(|(_, ms)| ms).sum();
+        // Steps finished together with the one before them (after a join) show ~0.
+        for (name, ms) in profile.iter().filter(|(_, ms)| *ms >= 0.005) {
+            println!("  {name:<24} {ms:>8.2} ms  {:>5.1} %", 100.0 * ms / total);
+        }
     }
     Ok(())
+}
+
+/// Median time of each traced step over `runs` forward passes with a timing trace, in the
+/// order the forward pass reaches them. A step's time is from the previous step's end, so
+/// `ds_0.gc.knn` is the kNN and `ds_0.gc.an` the structure context.
+fn block_profile(pruner: &gctnet::Pruner, x: &Tensor, runs: usize) -> Result<Vec<(String, f64)>> {
+    let mut order: Vec<String> = Vec::new();
+    let mut samples: std::collections::HashMap<String, Vec<f64>> = Default::default();
+    for _ in 0..runs {
+        let trace = Trace::timing();
+        pruner.forward(x, &trace)?;
+        for (name, d) in trace.timings() {
+            if !samples.contains_key(&name) {
+                order.push(name.clone());
+            }
+            samples.entry(name).or_default().push(d.as_secs_f64() * 1e3);
+        }
+    }
+    Ok(order
+        .into_iter()
+        .map(|name| {
+            let mut v = samples.remove(&name).unwrap_or_default();
+            v.sort_by(f64::total_cmp);
+            (name, quantile(&v, 0.5))
+        })
+        .collect())
 }
