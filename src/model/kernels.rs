@@ -450,9 +450,15 @@ fn rows_mut<T: Send>(data: &mut [T], cols: usize) -> rayon::slice::ChunksMut<'_,
 /// `y = w x + b` for `w [O, I]`, `x [I, L]`: the bias is written first and the product
 /// accumulated onto it.
 pub fn affine<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
-    let mut out = Mat::zeros(bias.len(), x.cols);
-    affine_into(&mut out.data, w, bias, x);
-    out
+    let (o, l) = (bias.len(), x.cols);
+    // Built from the bias directly: a zeroed buffer would be written twice (calloc's
+    // memset on reused memory was ~4 % of a forward pass).
+    let mut data = Vec::with_capacity(o * l);
+    for &b in bias {
+        data.extend(std::iter::repeat_n(b, l));
+    }
+    matmul_into(&mut data, View::dense(w, o, x.rows), x, true);
+    Mat::from_vec(o, l, data)
 }
 
 /// [`affine`] into `dst`, a dense `[O, L]` slice.
@@ -468,10 +474,12 @@ pub fn affine_into<T: Real>(dst: &mut [T], w: &[T], bias: &[T], x: View<T>) {
 pub fn affine_t<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
     let o = bias.len();
     let l = x.cols;
-    let mut out = Mat::zeros(l, o);
-    rows_mut(&mut out.data, o).for_each(|r| r.copy_from_slice(bias));
-    matmul_into(&mut out.data, x.t(), View::dense(w, o, x.rows).t(), true);
-    out
+    let mut data = Vec::with_capacity(l * o);
+    for _ in 0..l {
+        data.extend_from_slice(bias);
+    }
+    matmul_into(&mut data, x.t(), View::dense(w, o, x.rows).t(), true);
+    Mat::from_vec(l, o, data)
 }
 
 /// Element-wise `f(a, b)` into `a`, in parallel chunks.
