@@ -90,7 +90,10 @@ impl TransformerLayer {
                 false,
                 false,
             );
-            s.iter_mut().for_each(|v| *v /= scale);
+            kernels::simd(
+                #[inline(always)]
+                || s.iter_mut().for_each(|v| *v /= scale),
+            );
             let mut s = Mat::from_vec(l, lk, s);
             kernels::softmax_rows(&mut s);
             let mut o = vec![T::zero(); l * dh];

@@ -484,7 +484,7 @@ pub fn affine_t<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
 
 /// Element-wise `f(a, b)` into `a`, in parallel chunks.
 #[inline(always)]
-fn zip_apply<T: Real>(a: &mut [T], b: &[T], f: impl Fn(T, T) -> T + Sync) {
+pub fn zip_apply<T: Real>(a: &mut [T], b: &[T], f: impl Fn(T, T) -> T + Sync) {
     debug_assert_eq!(a.len(), b.len());
     const CHUNK: usize = 1 << 14;
     a.par_chunks_mut(CHUNK)

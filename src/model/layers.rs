@@ -245,11 +245,7 @@ impl Interaction {
         let o = matmul(v.view(), a.view().t());
         let mut o = self.conv.run(o.view());
         let gamma = T::slice(&self.gamma)[0];
-        o.data
-            .par_iter_mut()
-            .with_min_len(4096)
-            .zip(n3.data.par_iter())
-            .for_each(|(o, &n)| *o = n + o.maxv(T::zero()) * gamma);
+        kernels::zip_apply(&mut o.data, &n3.data, |o, n| n + o.maxv(T::zero()) * gamma);
         o
     }
 }
