@@ -700,23 +700,27 @@ fn top_k_small<T: Real>(row: &[T], k: usize, idx: &mut Vec<u32>) {
     let mut vals: Vec<T> = Vec::with_capacity(k + 1);
     const LANES: usize = 16;
     for (c, chunk) in row.chunks(LANES).enumerate() {
-        // Once k values are kept, a chunk whose entries all lie strictly below the k-th
-        // (a vectorised test) holds nothing that the exact scan would keep.
-        if vals.len() == k {
+        // Once k values are kept, only entries that are not strictly below the k-th can
+        // enter: a vectorised test marks them, and the exact scan visits just those
+        // (usually none, or one, of the 16).
+        let mut mask: u32 = if vals.len() == k {
             let kth = vals[k - 1];
-            let mut any = false;
-            for &v in chunk {
+            let mut m = 0;
+            for (o, &v) in chunk.iter().enumerate() {
                 // Negated on purpose: a NaN is not "below" and takes the exact path.
                 #[allow(clippy::neg_cmp_op_on_partial_ord)]
                 {
-                    any |= !(v < kth);
+                    m |= u32::from(!(v < kth)) << o;
                 }
             }
-            if !any {
-                continue;
-            }
-        }
-        for (o, &v) in chunk.iter().enumerate() {
+            m
+        } else {
+            (1u32 << chunk.len()) - 1
+        };
+        while mask != 0 {
+            let o = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            let v = chunk[o];
             if vals.len() == k && v.total_order(&vals[k - 1]) != Ordering::Greater {
                 continue;
             }
