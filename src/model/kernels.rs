@@ -776,6 +776,67 @@ mod tests {
         assert_eq!(exp_f32(100.0), f32::INFINITY);
     }
 
+    /// The claim behind `simd`: compiling a kernel for AVX-512 or AVX2 changes its speed,
+    /// not its values. Each kernel runs once per instruction set this CPU has and once in
+    /// baseline code, and every output bit must agree.
+    #[test]
+    fn vector_units_do_not_change_values() {
+        let row: Vec<f32> = (0..3001)
+            .map(|i| ((i * 7919 % 4093) as f32 / 97.0 - 21.0).sin() * 30.0)
+            .collect();
+        // Inlined into each `#[target_feature]` wrapper, as in the forward pass.
+        #[inline(always)]
+        fn kernel(r: &[f32]) -> Vec<f32> {
+            let mut s = r.to_vec();
+            softmax_row(&mut s);
+            let (mean, var) = moments(r);
+            let mut top = Vec::new();
+            top_k_of(r, 9, &mut top);
+            s.extend([mean, var, max_of(r), exp_f32(r[7])]);
+            s.extend(top.iter().map(|&i| i as f32));
+            s.extend(r.iter().map(|&v| exp_f32(v)));
+            s
+        }
+        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        let plain = bits(kernel(&row));
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F.
+                assert_eq!(
+                    bits(unsafe {
+                        with_avx512(
+                            #[inline(always)]
+                            || kernel(&row),
+                        )
+                    }),
+                    plain
+                );
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the CPU has AVX2 and FMA.
+                assert_eq!(
+                    bits(unsafe {
+                        with_avx2(
+                            #[inline(always)]
+                            || kernel(&row),
+                        )
+                    }),
+                    plain
+                );
+            }
+        }
+        assert_eq!(
+            bits(simd(
+                #[inline(always)]
+                || kernel(&row)
+            )),
+            plain
+        );
+    }
+
     #[test]
     fn softmax_and_max_match_the_plain_formula() {
         let row: Vec<f32> = (0..1000)
