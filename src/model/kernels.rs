@@ -451,14 +451,31 @@ fn rows_mut<T: Send>(data: &mut [T], cols: usize) -> rayon::slice::ChunksMut<'_,
 /// accumulated onto it.
 pub fn affine<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
     let (o, l) = (bias.len(), x.cols);
-    // Built from the bias directly: a zeroed buffer would be written twice (calloc's
-    // memset on reused memory was ~4 % of a forward pass).
-    let mut data = Vec::with_capacity(o * l);
-    for &b in bias {
-        data.extend(std::iter::repeat_n(b, l));
-    }
+    let mut data = filled(o, l, |r, row| {
+        row.iter_mut().for_each(|v| _ = v.write(bias[r]))
+    });
     matmul_into(&mut data, View::dense(w, o, x.rows), x, true);
     Mat::from_vec(o, l, data)
+}
+
+/// A new `rows x cols` buffer whose rows `fill(r, row)` writes, in parallel, without
+/// zeroing it first (calloc's memset on reused memory, then a second write, was ~4 % of a
+/// forward pass). `fill` must write every element of its row.
+fn filled<T: Real>(
+    rows: usize,
+    cols: usize,
+    fill: impl Fn(usize, &mut [std::mem::MaybeUninit<T>]) + Sync,
+) -> Vec<T> {
+    let len = rows * cols;
+    let mut data = Vec::with_capacity(len);
+    data.spare_capacity_mut()[..len]
+        .par_chunks_mut(cols.max(1))
+        .enumerate()
+        .for_each(|(r, row)| fill(r, row));
+    // SAFETY: the capacity is `len`, and every row of it was written by `fill` (all callers
+    // write each element of their row).
+    unsafe { data.set_len(len) };
+    data
 }
 
 /// [`affine`] into `dst`, a dense `[O, L]` slice.
@@ -474,10 +491,9 @@ pub fn affine_into<T: Real>(dst: &mut [T], w: &[T], bias: &[T], x: View<T>) {
 pub fn affine_t<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
     let o = bias.len();
     let l = x.cols;
-    let mut data = Vec::with_capacity(l * o);
-    for _ in 0..l {
-        data.extend_from_slice(bias);
-    }
+    let mut data = filled(l, o, |_, row| {
+        row.iter_mut().zip(bias).for_each(|(v, &b)| _ = v.write(b))
+    });
     matmul_into(&mut data, x.t(), View::dense(w, o, x.rows).t(), true);
     Mat::from_vec(l, o, data)
 }
