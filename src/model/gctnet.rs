@@ -296,6 +296,52 @@ mod tests {
         assert_eq!(one.essential[0], par.essential[1]);
     }
 
+    /// A timing trace marks every block in forward order, from the input to the
+    /// verification, and changes no value.
+    #[test]
+    fn timing_trace_marks_every_block_in_order() {
+        let net = fixture_net();
+        let n = 300;
+        let x: Vec<f32> = (0..n * 4)
+            .map(|i| ((i * 37 % 101) as f32 / 50.0) - 1.0)
+            .collect();
+        let x = Tensor::from_vec(x, (1, n, 4), &candle_core::Device::Cpu).expect("x");
+        let start = std::time::Instant::now();
+        let trace = Trace::timing();
+        let timed = net.forward(&x, &trace).expect("timed");
+        let elapsed = start.elapsed();
+        let plain = net.forward(&x, &Trace::off()).expect("plain");
+        assert_eq!(timed.essential, plain.essential);
+        let steps = trace.timings();
+        let names: Vec<&str> = steps.iter().map(|(n, _)| n.as_str()).collect();
+        let at = |name: &str| {
+            names
+                .iter()
+                .position(|n| *n == name)
+                .unwrap_or_else(|| panic!("{name} not marked: {names:?}"))
+        };
+        let order = [
+            "x",
+            "ds_0.conv",
+            "ds_0.res_module1",
+            "ds_0.gc.knn",
+            "ds_0.gc.mlp1.left4",
+            "ds_0.gc",
+            "ds_0.gsg",
+            "ds_0.keep",
+            "ds_1.gc",
+            "ds_1.keep",
+            "w2",
+            "eight_point",
+            "verify",
+        ];
+        assert!(order.windows(2).all(|w| at(w[0]) < at(w[1])));
+        assert_eq!(names.last(), Some(&"verify"));
+        let total: std::time::Duration = steps.iter().map(|(_, d)| *d).sum();
+        assert!(total <= elapsed);
+        assert!(Trace::off().timings().is_empty());
+    }
+
     /// The block-level entry points answer bad shapes with errors, not panics.
     #[test]
     fn blocks_reject_bad_shapes() {
