@@ -556,30 +556,46 @@ pub fn sum_f64<T: Copy>(row: &[T], f: impl Fn(T) -> f64) -> f64 {
 }
 
 /// Instance norm of each row (`(x - mean) / sqrt(var + eps)`, computed as a product with
-/// the folded scale), then the per-row affine
-/// `scale, shift` (an eval batch norm) and an optional ReLU, in one pass.
+/// the folded scale), then the per-row affine `scale, shift` (an eval batch norm) and an
+/// optional ReLU, in one pass.
 pub fn norm_rows<T: Real>(x: &mut Mat<T>, eps: f64, scale: &[T], shift: &[T], relu: bool) {
     let eps = T::from_f64(eps);
-    let cols = x.cols;
-    rows_mut(&mut x.data, cols)
-        .zip(scale.par_iter().zip(shift.par_iter()))
-        .for_each(|(r, (&s, &t))| {
-            simd(
-                #[inline(always)]
-                || {
-                    let (mean, var) = moments(r);
-                    let a = s / (var + eps).sqrt();
-                    for v in r.iter_mut() {
-                        let y = (*v - mean) * a + t;
-                        *v = if relu { y.maxv(T::zero()) } else { y };
-                    }
-                },
-            )
-        });
+    centred_affine_rows(
+        x,
+        scale,
+        shift,
+        relu,
+        #[inline(always)]
+        |r, s| {
+            let (mean, var) = moments(r);
+            (mean, s / (var + eps).sqrt())
+        },
+    );
 }
 
 /// Per-row `x * scale + shift`, optional ReLU.
 pub fn scale_rows<T: Real>(x: &mut Mat<T>, scale: &[T], shift: &[T], relu: bool) {
+    // `(v - 0) * s + t` is `v * s + t` exactly.
+    centred_affine_rows(
+        x,
+        scale,
+        shift,
+        relu,
+        #[inline(always)]
+        |_, s| (T::zero(), s),
+    );
+}
+
+/// Each row becomes `(x - m) * a + shift[r]` (then ReLU if asked), `(m, a)` being
+/// `centre(row, scale[r])` (an `#[inline(always)]` closure, so that it is vectorised too).
+#[inline(always)]
+fn centred_affine_rows<T: Real>(
+    x: &mut Mat<T>,
+    scale: &[T],
+    shift: &[T],
+    relu: bool,
+    centre: impl Fn(&[T], T) -> (T, T) + Sync,
+) {
     let cols = x.cols;
     rows_mut(&mut x.data, cols)
         .zip(scale.par_iter().zip(shift.par_iter()))
@@ -587,8 +603,9 @@ pub fn scale_rows<T: Real>(x: &mut Mat<T>, scale: &[T], shift: &[T], relu: bool)
             simd(
                 #[inline(always)]
                 || {
+                    let (m, a) = centre(r, s);
                     for v in r.iter_mut() {
-                        let y = *v * s + t;
+                        let y = (*v - m) * a + t;
                         *v = if relu { y.maxv(T::zero()) } else { y };
                     }
                 },
