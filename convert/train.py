@@ -25,6 +25,7 @@ OUT/log.jsonl holds one JSON object per logged iteration / validation.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import math
@@ -229,6 +230,22 @@ def join_parts(part_dir: pathlib.Path, stem: str, out: pathlib.Path) -> pathlib.
     return out
 
 
+# Outlier-ratio range at the start of a curriculum; it widens linearly to the
+# generator's full range (SyntheticConfig.outlier_ratio) over --curriculum iterations.
+CURRICULUM_START = (0.3, 0.6)
+
+
+def curriculum_config(it: int, length: int) -> synthetic.SyntheticConfig:
+    """The data of iteration `it`: easy pairs (fewer outliers) first, so that the
+    scores learn to rank before they must find a few inliers among many."""
+    full = synthetic.SyntheticConfig()
+    if length <= 0 or it >= length:
+        return full
+    f = it / length
+    lo, hi = (a + f * (b - a) for a, b in zip(CURRICULUM_START, full.outlier_ratio))
+    return dataclasses.replace(full, outlier_ratio=(lo, hi))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         description="Train GCT-Net on synthetic two-view pairs."
@@ -258,6 +275,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="with --time-budget: also switch L_e on after this fraction of the budget",
+    )
+    p.add_argument(
+        "--curriculum",
+        type=int,
+        default=0,
+        help="iterations over which the outlier-ratio range widens from easy to the "
+        "full range (0 = full range from the start)",
     )
     p.add_argument("--val-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=50)
@@ -332,7 +356,9 @@ def main(argv=None) -> dict:
     while it < args.iterations:
         if args.time_budget and time.time() - t0 > args.time_budget:
             break
-        batch = synthetic.generate(args.batch_size, args.n, generator)
+        batch = synthetic.generate(
+            args.batch_size, args.n, generator, curriculum_config(it, args.curriculum)
+        )
         elapsed = time.time() - t0
         if (
             args.ess_warmup_frac > 0

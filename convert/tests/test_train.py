@@ -203,3 +203,14 @@ def test_opencv_baseline_solves_the_bundled_pair():
 
     m = evaluate.evaluate_opencv("RANSAC", evaluate.motorcycle_dataset())
     assert m["mAP@5"] == 1.0 and m["err_q_median"] < 1.0
+
+
+def test_curriculum_widens_the_outlier_range_to_the_full_one():
+    full = synthetic.SyntheticConfig().outlier_ratio
+    assert train.curriculum_config(0, 0).outlier_ratio == full
+    assert train.curriculum_config(0, 100).outlier_ratio == train.CURRICULUM_START
+    mid = train.curriculum_config(50, 100).outlier_ratio
+    assert mid == pytest.approx(
+        tuple((a + b) / 2 for a, b in zip(train.CURRICULUM_START, full))
+    )
+    assert train.curriculum_config(100, 100).outlier_ratio == full
