@@ -269,9 +269,10 @@ impl Pruner {
     }
 
     /// Prunes several pairs with the same number of matches in one batched forward pass.
+    /// An empty batch is an error ([`InputError::EmptyBatch`]), as for [`Pruner::forward`].
     pub fn prune_batch(&self, pairs: &[Vec<Correspondence>]) -> Result<Vec<Pruned>> {
         let Some(first) = pairs.first() else {
-            return Ok(Vec::new());
+            return Err(InputError::EmptyBatch.into());
         };
         let n = first.len();
         if let Some((i, p)) = pairs.iter().enumerate().find(|(_, p)| p.len() != n) {

@@ -8,7 +8,7 @@ use crate::geometry::GeometryError;
 /// (`file`) and, where there is one, the tensor at fault (`key`).
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
-    /// The file cannot be opened or mapped.
+    /// The file cannot be opened or read.
     #[error("{file}: cannot read the file: {source}")]
     Io {
         /// The weights file.
@@ -16,6 +16,12 @@ pub enum WeightsError {
         /// What the operating system said.
         #[source]
         source: std::io::Error,
+    },
+    /// The path names a directory, not a file.
+    #[error("{file}: is a directory, not a safetensors weights file")]
+    IsDirectory {
+        /// The path given.
+        file: PathBuf,
     },
     /// The safetensors header or layout is broken (truncated file, bad JSON, ...).
     #[error("{file}: not a valid safetensors file: {reason}")]
@@ -35,6 +41,15 @@ pub enum WeightsError {
         file: PathBuf,
         /// Which metadata entry is missing or wrong.
         reason: String,
+    },
+    /// The converter's `config` entry holds a value outside its range.
+    #[error("{file}: metadata `config`: {source}")]
+    BadConfig {
+        /// The weights file.
+        file: PathBuf,
+        /// Which key, and why.
+        #[source]
+        source: ConfigError,
     },
     /// A tensor the network needs is absent.
     #[error("{file}: missing tensor `{key}`")]
@@ -86,6 +101,18 @@ pub enum WeightsError {
     },
 }
 
+/// A [`crate::Config`] value outside the range the network can run with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("`{key}` = {value}: {reason}")]
+pub struct ConfigError {
+    /// The configuration key, e.g. `keep_rate`.
+    pub key: &'static str,
+    /// Its value, as written.
+    pub value: String,
+    /// The range it must lie in, or what it breaks.
+    pub reason: String,
+}
+
 /// Problems with the correspondences handed to the network.
 #[derive(Debug, thiserror::Error)]
 pub enum InputError {
@@ -113,9 +140,61 @@ pub enum InputError {
         /// The offending value.
         value: f64,
     },
+    /// A batch of no pairs.
+    #[error("the batch holds no pairs (B = 0)")]
+    EmptyBatch,
+    /// A finite value that the network's f32 arithmetic cannot hold (|x| > f32::MAX).
+    #[error("correspondence {index} of pair {pair} holds {value:e}, beyond the f32 range (|x| <= 3.4e38) the network computes in")]
+    OutOfF32Range {
+        /// The pair within the batch.
+        pair: usize,
+        /// The correspondence within the pair.
+        index: usize,
+        /// The offending value.
+        value: f64,
+    },
+    /// A coordinate far outside the camera-normalised range
+    /// ([`crate::model::PIXEL_LIKE_MAGNITUDE`]): pixel coordinates, most likely.
+    #[error("correspondence {index} of pair {pair} has coordinate {shown}, far outside the camera-normalised range (|x| <= {limit}, a 179 degree field of view): {hint}", limit = crate::model::PIXEL_LIKE_MAGNITUDE, shown = short(*.value), hint = not_normalised_hint(*.value))]
+    NotNormalised {
+        /// The pair within the batch.
+        pair: usize,
+        /// The correspondence holding the largest magnitude of the pair.
+        index: usize,
+        /// That coordinate.
+        value: f64,
+    },
+    /// Input from which no essential matrix can be determined (too few distinct points,
+    /// or a coordinate that never varies).
+    #[error("pair {pair} is degenerate: {reason}")]
+    Degenerate {
+        /// The pair within the batch.
+        pair: usize,
+        /// What is degenerate about it.
+        reason: String,
+    },
     /// Any other malformed input (the message says what).
     #[error("{0}")]
     Other(String),
+}
+
+/// A value as written, or in exponent form beyond a million.
+fn short(value: f64) -> String {
+    if value.abs() < 1e6 {
+        value.to_string()
+    } else {
+        format!("{value:e}")
+    }
+}
+
+/// Pixel coordinates of real images stay below a million; beyond that the values are
+/// neither pixels nor normalised.
+fn not_normalised_hint(value: f64) -> &'static str {
+    if value.abs() <= 1e6 {
+        "these look like pixel coordinates; normalise them with the intrinsics first (x = K^-1 [u, v, 1])"
+    } else {
+        "larger than even pixel coordinates of any image"
+    }
 }
 
 /// A data file (`.npy` / `.npz`) that cannot be read or written as asked.
@@ -141,7 +220,7 @@ pub enum Error {
     #[error(transparent)]
     Data(#[from] DataError),
     /// The geometry after the network failed for one pair (e.g. a degenerate system).
-    #[error("pair {pair}: {source}")]
+    #[error("pair {pair}: the geometry on the network's output failed: {source}")]
     Geometry {
         /// The pair within the batch.
         pair: usize,

@@ -4,7 +4,7 @@
 use std::io::{Read, Seek, Write};
 use std::path::Path;
 
-use npyz::{TypeChar, WriterBuilder};
+use npyz::{TypeChar, TypeStr, WriterBuilder};
 
 use crate::error::DataError;
 
@@ -83,25 +83,73 @@ fn fail(file: &Path, reason: impl Into<String>) -> DataError {
     }
 }
 
-/// Reads a `.npy` file of a numeric or boolean type, C order.
-pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, DataError> {
-    let path = path.as_ref();
-    let bytes = std::fs::read(path).map_err(|e| fail(path, format!("cannot read: {e}")))?;
-    parse_npy(&bytes[..]).map_err(|reason| fail(path, reason))
+/// The numpy name of a plain dtype (`float16`, `int8`, ...), or its type string.
+fn numpy_name(ts: &TypeStr) -> String {
+    let bits = ts.size_field() * 8;
+    match ts.type_char() {
+        TypeChar::Bool if bits == 8 => "bool".into(),
+        TypeChar::Float => format!("float{bits}"),
+        TypeChar::Int => format!("int{bits}"),
+        TypeChar::Uint => format!("uint{bits}"),
+        TypeChar::Complex => format!("complex{bits}"),
+        _ => format!("`{ts}`"),
+    }
 }
 
-/// Parses `.npy` bytes; the error is a sentence without the file name.
-pub fn parse_npy(bytes: impl Read) -> Result<Array, String> {
-    let npy = npyz::NpyFile::new(bytes).map_err(|e| format!("not a valid .npy file: {e}"))?;
-    if npy.order() == npyz::Order::Fortran {
+/// A parsed header whose shape has been checked against the bytes that follow it.
+struct Checked<'a> {
+    header: npyz::NpyHeader,
+    ts: TypeStr,
+    shape: Vec<usize>,
+    data: &'a [u8],
+}
+
+/// Reads and checks a `.npy` header: C order, a plain dtype, and a shape whose element
+/// count (computed without overflow) fits in the bytes after the header. Nothing is
+/// allocated for the data before this passes, so a crafted header cannot request more
+/// memory than the file holds.
+fn check_header(bytes: &[u8]) -> Result<Checked<'_>, String> {
+    let mut data = bytes;
+    let header = npyz::NpyHeader::from_reader(&mut data)
+        .map_err(|e| format!("not a valid .npy file: {e}"))?;
+    if header.order() == npyz::Order::Fortran {
         return Err("Fortran-ordered array: save it with np.ascontiguousarray first".into());
     }
-    let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
-    let npyz::DType::Plain(ts) = npy.dtype() else {
+    let npyz::DType::Plain(ts) = header.dtype() else {
         return Err("structured dtypes are not supported; expected a plain numeric array".into());
     };
+    let dims = header.shape();
+    let shape: Option<Vec<usize>> = dims.iter().map(|&d| usize::try_from(d).ok()).collect();
+    let bytes_needed = shape.as_ref().and_then(|s| {
+        s.iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .and_then(|n| n.checked_mul(usize::try_from(ts.size_field()).ok()?))
+    });
+    let Some((shape, need)) = shape.zip(bytes_needed) else {
+        return Err(format!(
+            "the header's shape {dims:?} has more elements than any file can hold"
+        ));
+    };
+    if need > data.len() {
+        return Err(format!(
+            "the header's shape {dims:?} of {} needs {need} bytes of data, but the file holds {} after the header (truncated?)",
+            numpy_name(&ts),
+            data.len()
+        ));
+    }
+    Ok(Checked {
+        header,
+        ts,
+        shape,
+        data,
+    })
+}
+
+/// Decodes checked data into the element type of the file.
+fn decode(c: Checked<'_>) -> Result<Array, String> {
     let bad = |e: std::io::Error| format!("cannot decode the data: {e}");
-    let data = match (ts.type_char(), ts.size_field()) {
+    let npy = npyz::NpyFile::with_header(c.header, c.data);
+    let data = match (c.ts.type_char(), c.ts.size_field()) {
         (TypeChar::Float, 4) => ArrayData::F32(npy.into_vec().map_err(bad)?),
         (TypeChar::Float, 8) => ArrayData::F64(npy.into_vec().map_err(bad)?),
         (TypeChar::Int, 8) => ArrayData::I64(npy.into_vec().map_err(bad)?),
@@ -110,11 +158,135 @@ pub fn parse_npy(bytes: impl Read) -> Result<Array, String> {
         (TypeChar::Bool, 1) => ArrayData::Bool(npy.into_vec().map_err(bad)?),
         _ => {
             return Err(format!(
-                "unsupported dtype `{ts}`; expected float32, float64, int32, int64, uint8 or bool"
+                "unsupported dtype {}; expected float32, float64, int32, int64, uint8 or bool",
+                numpy_name(&c.ts)
             ))
         }
     };
-    Ok(Array { shape, data })
+    Ok(Array {
+        shape: c.shape,
+        data,
+    })
+}
+
+fn read_file(path: &Path) -> Result<Vec<u8>, DataError> {
+    std::fs::read(path).map_err(|e| fail(path, format!("cannot read: {e}")))
+}
+
+/// Reads a `.npy` file of a numeric or boolean type, C order.
+pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, DataError> {
+    let path = path.as_ref();
+    parse_npy(&read_file(path)?).map_err(|reason| fail(path, reason))
+}
+
+/// Parses `.npy` bytes; the error is a sentence without the file name.
+pub fn parse_npy(bytes: &[u8]) -> Result<Array, String> {
+    decode(check_header(bytes)?)
+}
+
+/// Reads every array of a `.npz` archive (compressed or not), in archive order, by name
+/// (the entry name without `.npy`). Entries that are not `.npy` files are skipped.
+pub fn read_npz(path: impl AsRef<Path>) -> Result<Vec<(String, Array)>, DataError> {
+    let path = path.as_ref();
+    parse_npz(&read_file(path)?).map_err(|reason| fail(path, reason))
+}
+
+/// Parses `.npz` bytes as [`read_npz`] reads a file; the error is a sentence without the
+/// file name.
+pub fn parse_npz(bytes: &[u8]) -> Result<Vec<(String, Array)>, String> {
+    let mut npz = npyz::npz::NpzArchive::new(std::io::Cursor::new(bytes))
+        .map_err(|e| format!("not a valid .npz archive: {e}"))?;
+    let zip = npz.zip_archive();
+    let mut arrays = Vec::new();
+    for i in 0..zip.len() {
+        let mut entry = zip.by_index(i).map_err(|e| format!("entry {i}: {e}"))?;
+        let Some(name) = npyz::npz::array_name_from_file_name(entry.name()).map(str::to_string)
+        else {
+            continue;
+        };
+        // Read no further than the size the archive declares; the bytes grow as they are
+        // decompressed, so a false size cannot make this allocate ahead of the data.
+        let declared = entry.size();
+        let mut data = Vec::new();
+        (&mut entry)
+            .take(declared)
+            .read_to_end(&mut data)
+            .map_err(|e| format!("array `{name}`: cannot decompress: {e}"))?;
+        if data.len() as u64 != declared {
+            return Err(format!(
+                "array `{name}`: {} of the {declared} bytes the archive declares (truncated?)",
+                data.len()
+            ));
+        }
+        let array = parse_npy(&data).map_err(|r| format!("array `{name}`: {r}"))?;
+        arrays.push((name, array));
+    }
+    Ok(arrays)
+}
+
+/// Reads correspondences for the network: a `.npy` of shape `[N, 4]` (one pair) or
+/// `[B, N, 4]` with `B, N >= 1`, float32 or float64, rows `x1, y1, x2, y2`, every value
+/// finite. Returns one list of rows per pair, in f64.
+pub fn read_correspondences(path: impl AsRef<Path>) -> Result<Vec<Vec<[f64; 4]>>, DataError> {
+    let path = path.as_ref();
+    let bytes = read_file(path)?;
+    let checked = check_header(&bytes).map_err(|r| fail(path, r))?;
+    if !matches!(
+        (checked.ts.type_char(), checked.ts.size_field()),
+        (TypeChar::Float, 4 | 8)
+    ) {
+        return Err(fail(
+            path,
+            format!(
+                "expected float32 or float64 correspondences, got {}",
+                numpy_name(&checked.ts)
+            ),
+        ));
+    }
+    let (b, n) = match checked.shape[..] {
+        [n, 4] => (1, n),
+        [b, n, 4] => (b, n),
+        _ => {
+            return Err(fail(
+                path,
+                format!(
+                    "expected shape [N, 4] or [B, N, 4] (rows x1, y1, x2, y2), got {:?}",
+                    checked.shape
+                ),
+            ))
+        }
+    };
+    if b == 0 {
+        return Err(fail(
+            path,
+            format!("shape {:?} holds no pairs (B = 0)", checked.shape),
+        ));
+    }
+    if n == 0 {
+        return Err(fail(
+            path,
+            format!("shape {:?} holds no correspondences (N = 0)", checked.shape),
+        ));
+    }
+    let v = decode(checked).map_err(|r| fail(path, r))?.to_f64();
+    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+        return Err(fail(
+            path,
+            format!(
+                "value {} at row {} of pair {} is not finite",
+                v[i],
+                (i / 4) % n,
+                i / (4 * n)
+            ),
+        ));
+    }
+    Ok(v.chunks_exact(4 * n)
+        .map(|pair| {
+            pair.chunks_exact(4)
+                .map(|r| [r[0], r[1], r[2], r[3]])
+                .collect()
+        })
+        .collect())
 }
 
 /// Runs `$body` with `$v` bound to the array's values as a typed slice.

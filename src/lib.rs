@@ -23,6 +23,6 @@ pub mod model;
 pub mod weights;
 
 pub use api::{Matches, Options, PoseFrom, Precision, Pruned, Pruner};
-pub use error::{DataError, Error, InputError, Result, WeightsError};
+pub use error::{ConfigError, DataError, Error, InputError, Result, WeightsError};
 pub use model::{Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -1,5 +1,5 @@
 //! Opening converted GCT-Net weights: the safetensors files that `convert/convert.py`
-//! writes. The file is memory-mapped (or borrowed, for embedded weights), its header and
+//! writes. The file is read into memory (or borrowed, for embedded weights), its header and
 //! metadata are checked once, and the network's constructors read tensors by the
 //! checkpoint's own key names through a [`VarBuilder`] whose backend checks every request:
 //! a missing key, a wrong shape or a non-float dtype becomes a [`WeightsError`] naming the
@@ -23,8 +23,10 @@ pub const FORMAT_TAG: &str = "gctnet";
 /// The metadata layout version this crate reads.
 pub const FORMAT_VERSION: &str = "1";
 
+/// The file's bytes. A file is read, not memory-mapped: every tensor is copied out of it
+/// once when the network is built (9 MB in f16, 18 MB in f32), so a map would save no copy,
+/// and reading needs no `unsafe` contract about other processes changing the file.
 enum Buffer {
-    Mapped(memmap2::Mmap),
     Static(&'static [u8]),
     Owned(Vec<u8>),
 }
@@ -32,7 +34,6 @@ enum Buffer {
 impl Buffer {
     fn bytes(&self) -> &[u8] {
         match self {
-            Buffer::Mapped(m) => m,
             Buffer::Static(s) => s,
             Buffer::Owned(v) => v,
         }
@@ -65,18 +66,19 @@ impl std::fmt::Debug for Weights {
 }
 
 impl Weights {
-    /// Memory-maps and validates a safetensors file.
+    /// Reads and validates a safetensors file.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, WeightsError> {
         let path = path.as_ref();
-        let io = |source| WeightsError::Io {
+        if path.is_dir() {
+            return Err(WeightsError::IsDirectory {
+                file: path.to_path_buf(),
+            });
+        }
+        let bytes = std::fs::read(path).map_err(|source| WeightsError::Io {
             file: path.to_path_buf(),
             source,
-        };
-        let file = std::fs::File::open(path).map_err(io)?;
-        // SAFETY: the map is read-only; a file truncated or rewritten by another process
-        // while mapped is outside what this library can guard against, as for any mmap.
-        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
-        Self::from_buffer(path.to_path_buf(), Buffer::Mapped(map))
+        })?;
+        Self::from_buffer(path.to_path_buf(), Buffer::Owned(bytes))
     }
 
     /// The default weights compiled into this crate (README.md, "Bundled weights").
@@ -127,7 +129,12 @@ impl Weights {
                 "metadata `config` is not a valid configuration: {e}"
             ))
         })?;
-        config.validate().map_err(not_ours)?;
+        config
+            .validate()
+            .map_err(|source| WeightsError::BadConfig {
+                file: file.clone(),
+                source,
+            })?;
         let tensors = meta
             .tensors()
             .into_iter()

@@ -127,3 +127,114 @@ fn non_finite_input_is_named() {
         "correspondence 17 of pair 0 holds a non-finite value (inf)"
     );
 }
+
+#[test]
+fn an_empty_batch_is_an_error() {
+    let p = pruner(Precision::F32);
+    assert!(matches!(
+        p.prune_batch(&[]),
+        Err(Error::Input(InputError::EmptyBatch))
+    ));
+    let x = candle_core::Tensor::zeros(
+        (0, 64, 4),
+        candle_core::DType::F32,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let err = p.forward(&x, &gctnet::Trace::off()).unwrap_err();
+    assert_eq!(err.to_string(), "the batch holds no pairs (B = 0)");
+}
+
+#[test]
+fn values_beyond_f32_are_named_in_f32_only() {
+    let mut corr = scene(1, 64);
+    corr[9][3] = -2e39;
+    let err = pruner(Precision::F32).prune(&corr).unwrap_err();
+    assert!(
+        matches!(err, Error::Input(InputError::OutOfF32Range { pair: 0, index: 9, value }) if value == -2e39),
+        "{err:?}"
+    );
+    // In f64 the value is representable, and far outside the normalised range.
+    let err = pruner(Precision::F64).prune(&corr).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            Error::Input(InputError::NotNormalised {
+                pair: 0,
+                index: 9,
+                ..
+            })
+        ),
+        "{err:?}"
+    );
+}
+
+#[test]
+fn pixel_coordinates_are_refused_and_normalised_ones_at_the_limit_pass() {
+    let p = pruner(Precision::F64);
+    let k = Intrinsics {
+        fx: 700.0,
+        fy: 700.0,
+        cx: 320.0,
+        cy: 240.0,
+    };
+    let corr = scene(0, 128);
+    let px: Vec<[f64; 4]> = corr
+        .iter()
+        .map(|c| {
+            let (a, b) = (k.denormalize([c[0], c[1]]), k.denormalize([c[2], c[3]]));
+            [a[0], a[1], b[0], b[1]]
+        })
+        .collect();
+    let max = px.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    let err = p.prune(&px).unwrap_err();
+    match &err {
+        Error::Input(InputError::NotNormalised {
+            pair: 0,
+            index,
+            value,
+        }) => {
+            assert_eq!(value.abs(), max);
+            assert!(px[*index].contains(value));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        err.to_string()
+            .contains("these look like pixel coordinates"),
+        "{err}"
+    );
+    p.prune_pixels(&px, &k, &k).expect("with the intrinsics");
+    // A ray 89 degrees off the axis (|x| = 57) is unusual but normalised: accepted.
+    let mut wide = corr.clone();
+    wide[3][0] = 57.0;
+    p.prune(&wide).expect("a wide-angle coordinate");
+}
+
+#[test]
+fn degenerate_pairs_are_named() {
+    let p = pruner(Precision::F32);
+    let same = vec![[0.25, -0.5, 0.1, 0.3]; 200];
+    let err = p.prune_batch(&[scene(0, 200), same]).unwrap_err();
+    assert!(
+        matches!(&err, Error::Input(InputError::Degenerate { pair: 1, .. })),
+        "{err:?}"
+    );
+    assert_eq!(
+        err.to_string(),
+        "pair 1 is degenerate: every point of image 1 is the same point (0.25, -0.5)"
+    );
+    // Image 2 on a line through the origin at an angle: collinear, not axis-aligned.
+    let mut line = scene(0, 200);
+    for r in &mut line {
+        r[3] = -0.7 * r[2];
+    }
+    let err = p.prune(&line).unwrap_err();
+    assert_eq!(
+        err.to_string(),
+        "pair 0 is degenerate: the points of image 2 lie on one line, which leaves E undetermined"
+    );
+    // Eight distinct points, each repeated, are enough.
+    let eight: Vec<[f64; 4]> = (0..200).map(|i| scene(0, 8)[i % 8]).collect();
+    p.prune(&eight).expect("8 distinct points");
+}

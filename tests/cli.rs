@@ -14,10 +14,32 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_gct-infer"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("gctnet-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp dir");
-    dir.join(name)
+/// A temporary directory for one test's files, deleted when dropped.
+struct Scratch(tempfile::TempDir);
+
+impl Scratch {
+    fn new() -> Self {
+        Self(
+            tempfile::Builder::new()
+                .prefix("gctnet-cli-")
+                .tempdir()
+                .expect("tmp dir"),
+        )
+    }
+
+    fn path(&self, name: &str) -> PathBuf {
+        self.0.path().join(name)
+    }
+
+    fn save(&self, name: &str, shape: Vec<usize>, data: ArrayData) -> PathBuf {
+        let path = self.path(name);
+        write_npy(&path, &Array { shape, data }).expect("write npy");
+        path
+    }
+
+    fn str(&self, name: &str) -> String {
+        self.path(name).display().to_string()
+    }
 }
 
 fn fixture_weights() -> String {
@@ -30,16 +52,10 @@ fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
 
-fn save(name: &str, shape: Vec<usize>, data: ArrayData) -> PathBuf {
-    let path = tmp(name);
-    write_npy(&path, &Array { shape, data }).expect("write npy");
-    path
-}
-
 /// The b2_n256 golden input as a [B, N, 4] file.
-fn golden_input(g: &Golden) -> PathBuf {
+fn golden_input(s: &Scratch, g: &Golden) -> PathBuf {
     let x = g.array("x");
-    save(
+    s.save(
         &format!("x_{}.npy", g.precision),
         vec![x.shape[0], x.shape[2], 4],
         ArrayData::F64(x.to_f64()),
@@ -71,9 +87,10 @@ fn read_npz(path: &Path, name: &str) -> Vec<f64> {
 
 #[test]
 fn npz_output_equals_the_f64_goldens() {
+    let s = Scratch::new();
     let g = Golden::new("f64", "b2_n256");
-    let input = golden_input(&g);
-    let out = tmp("out.npz");
+    let input = golden_input(&s, &g);
+    let out = s.path("out.npz");
     let o = bin()
         .args([
             input.to_str().unwrap(),
@@ -125,7 +142,8 @@ fn npz_output_equals_the_f64_goldens() {
 
 #[test]
 fn json_stdout_and_directory_input() {
-    let dir = tmp("dir");
+    let s = Scratch::new();
+    let dir = s.path("dir");
     std::fs::create_dir_all(&dir).unwrap();
     let pairs = std::fs::read(common::testdata().join("motorcycle/pairs.npy")).unwrap();
     std::fs::write(dir.join("a.npy"), &pairs).unwrap();
@@ -210,19 +228,20 @@ fn fails(args: &[&str], code: i32, needle: &str) {
 
 #[test]
 fn bad_inputs_give_one_line_errors_and_exit_codes() {
+    let s = Scratch::new();
     let w = fixture_weights();
     fails(
         &["/nonexistent/pairs.npy", "--weights", &w],
         1,
         "/nonexistent/pairs.npy: cannot read",
     );
-    let three = save("three.npy", vec![40, 3], ArrayData::F64(vec![0.0; 120]));
+    let three = s.save("three.npy", vec![40, 3], ArrayData::F64(vec![0.0; 120]));
     fails(
         &[three.to_str().unwrap(), "--weights", &w],
         1,
         "expected shape [N, 4] or [B, N, 4] (rows x1, y1, x2, y2), got [40, 3]",
     );
-    let ints = save("ints.npy", vec![40, 4], ArrayData::I64(vec![0; 160]));
+    let ints = s.save("ints.npy", vec![40, 4], ArrayData::I64(vec![0; 160]));
     fails(
         &[ints.to_str().unwrap(), "--weights", &w],
         1,
@@ -230,13 +249,13 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
     );
     let mut v = vec![0.1f64; 160];
     v[4 * 7 + 2] = f64::NAN;
-    let nan = save("nan.npy", vec![40, 4], ArrayData::F64(v));
+    let nan = s.save("nan.npy", vec![40, 4], ArrayData::F64(v));
     fails(
         &[nan.to_str().unwrap(), "--weights", &w],
         1,
         "value NaN at row 7 of pair 0 is not finite",
     );
-    let few = save("few.npy", vec![10, 4], ArrayData::F32(vec![0.1; 40]));
+    let few = s.save("few.npy", vec![10, 4], ArrayData::F32(vec![0.1; 40]));
     fails(
         &[few.to_str().unwrap(), "--weights", &w],
         1,
@@ -244,7 +263,7 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
     );
     let pairs = common::testdata().join("motorcycle/pairs.npy");
     let pairs = pairs.to_str().unwrap();
-    let corrupt = tmp("corrupt.safetensors");
+    let corrupt = s.path("corrupt.safetensors");
     std::fs::write(&corrupt, b"not a safetensors file at all").unwrap();
     fails(
         &[pairs, "--weights", corrupt.to_str().unwrap()],
@@ -319,4 +338,401 @@ fn bench_reports_median_and_spread() {
     assert_eq!(v["batch"], 2);
     assert_eq!(v["times_ms"].as_array().unwrap().len(), 3);
     assert!(v["median_ms"].as_f64().unwrap() > 0.0);
+}
+
+fn motorcycle(name: &str) -> String {
+    common::testdata()
+        .join("motorcycle")
+        .join(name)
+        .display()
+        .to_string()
+}
+
+/// The motorcycle pair's normalised rows, flat.
+fn motorcycle_rows() -> Vec<f64> {
+    gctnet::io::read_npy(motorcycle("pairs.npy"))
+        .expect("pairs")
+        .to_f64()
+}
+
+/// Runs with a 60 s limit (a hang fails the test).
+fn run(args: &[&str]) -> Output {
+    common::run_within(bin().args(args), std::time::Duration::from_secs(60))
+}
+
+#[test]
+fn crafted_npy_headers_are_refused_before_allocating() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    for (i, (shape, needle)) in [
+        // Used to panic with "capacity overflow".
+        (
+            "(4611686018427387904, 0, 4)",
+            "shape [4611686018427387904, 0, 4] holds no correspondences (N = 0)",
+        ),
+        // The element count wraps in 64 bits; used to abort allocating ~100 GB.
+        (
+            "(4294967296, 1073741824, 4)",
+            "the header's shape [4294967296, 1073741824, 4] has more elements than any file can hold",
+        ),
+        (
+            "(1000000000, 4)",
+            "the header's shape [1000000000, 4] of float64 needs 32000000000 bytes of data, but the file holds 64 after the header (truncated?)",
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let path = s.path(&format!("crafted{i}.npy"));
+        let dict = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape}, }}");
+        let bytes = common::npy_with_header(&dict, &[0u8; 64]);
+        std::fs::write(&path, bytes).unwrap();
+        let p = path.display().to_string();
+        fails(&[&p, "--weights", &w], 1, &format!("{p}: {needle}"));
+        fails(&["bench", "--weights", &w, "--input", &p], 1, needle);
+    }
+}
+
+#[test]
+fn empty_batches_are_errors() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    let empty = s.save("empty.npy", vec![0, 64, 4], ArrayData::F64(vec![]));
+    let p = empty.display().to_string();
+    let needle = format!("{p}: shape [0, 64, 4] holds no pairs (B = 0)");
+    fails(&[&p, "--weights", &w], 1, &needle);
+    fails(&["bench", "--weights", &w, "--input", &p], 1, &needle);
+}
+
+#[test]
+fn weights_with_a_config_out_of_range_fail_at_once() {
+    let s = Scratch::new();
+    let bytes = common::rewrite_fixture(|_, m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).unwrap();
+        cfg["keep_rate"] = serde_json::json!(1e-9);
+        m.insert("config".into(), cfg.to_string());
+    });
+    let path = s.path("keep.safetensors");
+    std::fs::write(&path, bytes).unwrap();
+    let p = path.display().to_string();
+    // Used to loop forever in the first forward pass.
+    let o = run(&[&motorcycle("pairs.npy"), "--weights", &p]);
+    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(
+        stderr(&o).trim_end(),
+        format!("error: {p}: metadata `config`: `keep_rate` = 1e-9: with sample_rate = 0.2, no input of up to 4294967295 correspondences keeps 8 for the eight-point step")
+    );
+}
+
+#[test]
+fn values_beyond_f32_are_named_by_row_and_pair() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    let mut v = motorcycle_rows();
+    v[4 * 5 + 1] = 1e39;
+    let big = s.save("big.npy", vec![2000, 4], ArrayData::F64(v));
+    let p = big.display().to_string();
+    fails(
+        &[&p, "--weights", &w],
+        1,
+        &format!("error: {p}: correspondence 5 of pair 0 holds 1e39, beyond the f32 range (|x| <= 3.4e38) the network computes in"),
+    );
+    fails(
+        &[&p, "--weights", &w, "--dtype", "f64"],
+        1,
+        "correspondence 5 of pair 0 has coordinate 1e39, far outside the camera-normalised range (|x| <= 100, a 179 degree field of view): larger than even pixel coordinates of any image",
+    );
+}
+
+#[test]
+fn pixel_coordinates_without_pixels_say_so() {
+    let w = fixture_weights();
+    let px = motorcycle("pairs_px.npy");
+    let o = run(&[&px, "--weights", &w]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.starts_with(&format!("error: {px}: correspondence ")),
+        "{err}"
+    );
+    assert!(
+        err.trim_end().ends_with(
+            "these look like pixel coordinates; normalise them with the intrinsics first (x = K^-1 [u, v, 1]); pass --pixels with --k1 FX,FY,CX,CY --k2 FX,FY,CX,CY or --intrinsics K1K2.npy"
+        ),
+        "{err}"
+    );
+    // The coordinate named is the pair's largest, and it is in the file.
+    let value: f64 = err
+        .split("has coordinate ")
+        .nth(1)
+        .and_then(|r| r.split(',').next())
+        .and_then(|v| v.parse().ok())
+        .expect("value in the message");
+    let rows = gctnet::io::read_npy(&px).unwrap().to_f64();
+    let max = rows.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    assert_eq!(value.abs(), max);
+}
+
+#[test]
+fn geometry_errors_name_the_file_and_pair() {
+    let s = Scratch::new();
+    // A head whose weight logit is -1000 for every correspondence leaves the eight-point
+    // step no weight: exp(-1000) = 0 in f64.
+    let bytes = common::rewrite_fixture(|t, _| {
+        for e in t.iter_mut().filter(|e| e.0.starts_with("linear.")) {
+            e.3.iter_mut().for_each(|b| *b = 0);
+            if e.0 == "linear.bias" {
+                e.3[4..8].copy_from_slice(&(-1000f32).to_le_bytes());
+            }
+        }
+    });
+    let weights = s.path("zero-head.safetensors");
+    std::fs::write(&weights, bytes).unwrap();
+    let input = motorcycle("pairs.npy");
+    fails(
+        &[&input, "--weights", weights.to_str().unwrap()],
+        1,
+        &format!("error: {input}: pair 0: the geometry on the network's output failed: all 500 weights are zero"),
+    );
+}
+
+#[test]
+fn degenerate_inputs_are_refused() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    let good = motorcycle_rows();
+    let n = 2000;
+    let variant = |name: &str, edit: &dyn Fn(usize, &mut [f64])| {
+        let mut v = good.clone();
+        for (i, r) in v.chunks_exact_mut(4).enumerate() {
+            edit(i, r);
+        }
+        s.save(name, vec![n, 4], ArrayData::F64(v))
+            .display()
+            .to_string()
+    };
+    let cases: Vec<(String, &str)> = vec![
+        (
+            variant("zeros.npy", &|_, r| r.fill(0.0)),
+            "pair 0 is degenerate: every point of image 1 is the same point (0, 0)",
+        ),
+        (
+            variant("same.npy", &|_, r| r.copy_from_slice(&[0.1, 0.2, 0.3, 0.4])),
+            "pair 0 is degenerate: every point of image 1 is the same point (0.1, 0.2)",
+        ),
+        (
+            variant("seven.npy", &|i, r| {
+                let k = (i % 7) as f64;
+                r.copy_from_slice(&[0.1 * k, 0.05 * k * k, 0.2 - 0.1 * k, 0.03 * k])
+            }),
+            "pair 0 is degenerate: only 7 distinct points in image 1; the eight-point step needs 8",
+        ),
+        (
+            variant("line.npy", &|_, r| r[1] = 0.5 * r[0] - 0.1),
+            "pair 0 is degenerate: the points of image 1 lie on one line, which leaves E undetermined",
+        ),
+        (
+            variant("flat2.npy", &|_, r| r[3] = 0.25),
+            "pair 0 is degenerate: the points of image 2 lie on one line, which leaves E undetermined",
+        ),
+    ];
+    for (path, needle) in &cases {
+        fails(
+            &[path, "--weights", &w],
+            1,
+            &format!("error: {path}: {needle}"),
+        );
+    }
+    // The pair is named within a batch.
+    let mut batch = good.clone();
+    batch.extend(std::iter::repeat_n(0.5, n * 4));
+    let b = s.save("batch.npy", vec![2, n, 4], ArrayData::F64(batch));
+    fails(
+        &[b.to_str().unwrap(), "--weights", &w],
+        1,
+        "pair 1 is degenerate: every point of image 1 is the same point (0.5, 0.5)",
+    );
+}
+
+#[test]
+fn one_failed_input_does_not_lose_the_others() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    let good = motorcycle("pairs.npy");
+    let nope = s.str("nope.npy");
+    let out = s.path("out.json");
+    let o = run(&[
+        &good,
+        &good,
+        &nope,
+        "--weights",
+        &w,
+        "--json",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    let lines: Vec<&str> = err.trim_end().lines().collect();
+    assert_eq!(lines.len(), 2, "{err}");
+    assert!(
+        lines[0].starts_with(&format!("error: {nope}: cannot read: ")),
+        "{err}"
+    );
+    assert_eq!(
+        lines[1],
+        "error: 1 of 3 inputs failed; the results of the others are complete"
+    );
+    for v in [
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("stdout JSON"),
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).expect("file JSON"),
+    ] {
+        let results = v["results"].as_array().unwrap();
+        assert_eq!(results.len(), 2);
+        assert!(results.iter().all(|r| r["file"] == good.as_str()));
+        assert_eq!(v["failed"][0]["file"], nope.as_str());
+        assert!(v["failed"][0]["error"]
+            .as_str()
+            .unwrap()
+            .starts_with(&format!("{nope}: cannot read")));
+    }
+
+    // The same for a directory holding one bad file, into an NPZ.
+    let dir = s.path("dir");
+    std::fs::create_dir(&dir).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(dir.join("a.npy"), &bytes).unwrap();
+    std::fs::write(dir.join("b.npy"), b"not an array").unwrap();
+    std::fs::write(dir.join("c.npy"), &bytes).unwrap();
+    let npz = s.path("out.npz");
+    let o = run(&[
+        dir.to_str().unwrap(),
+        "--weights",
+        &w,
+        "--quiet",
+        "--output",
+        npz.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.starts_with(&format!(
+            "error: {}: not a valid .npy file",
+            dir.join("b.npy").display()
+        )),
+        "{err}"
+    );
+    assert!(err.contains("1 of 3 inputs failed"), "{err}");
+    assert_eq!(read_npz(&npz, "0/essential"), read_npz(&npz, "1/essential"));
+    assert_eq!(read_npz(&npz, "1/num_inliers").len(), 1);
+}
+
+#[test]
+fn threads_beyond_the_machine_are_capped_with_a_warning() {
+    let available = std::thread::available_parallelism().unwrap().get();
+    let o = run(&[
+        "bench",
+        "--weights",
+        &fixture_weights(),
+        "--n",
+        "64",
+        "--warmup",
+        "0",
+        "--runs",
+        "1",
+        "--threads",
+        "1000",
+        "--json",
+    ]);
+    let err = stderr(&o);
+    assert!(o.status.success(), "{err}");
+    assert_eq!(
+        err.trim_end(),
+        format!("warning: --threads 1000 is more than the {available} this machine runs at once; using {available}")
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["threads"], available);
+}
+
+#[test]
+fn usage_errors_exit_2_and_negative_values_reach_validation() {
+    let s = Scratch::new();
+    let w = fixture_weights();
+    for flag in ["--runs", "--batch", "--n"] {
+        fails(
+            &["bench", "--weights", &w, flag, "0"],
+            2,
+            &format!("invalid value '0' for '{flag} <"),
+        );
+    }
+    let pairs = motorcycle("pairs.npy");
+    fails(
+        &[&pairs, "--threshold", "-1"],
+        2,
+        "--threshold must be a positive number, got -1",
+    );
+    let px = motorcycle("pairs_px.npy");
+    fails(
+        &[
+            &px,
+            "--pixels",
+            "--k1",
+            "-995,1000,320,240",
+            "--k2",
+            "1,1,0,0",
+        ],
+        2,
+        "--k1 `-995,1000,320,240`: focal lengths must be positive and all values finite",
+    );
+    // A negative principal point is legal: the input is normalised with it.
+    let k = [800.0, 810.0, -5.0, -7.5];
+    let px_rows: Vec<f64> = motorcycle_rows()
+        .chunks_exact(2)
+        .flat_map(|p| [k[0] * p[0] + k[2], k[1] * p[1] + k[3]])
+        .collect();
+    let shifted = s.save("shifted.npy", vec![2000, 4], ArrayData::F64(px_rows));
+    let e = |args: &[&str]| -> Vec<f64> {
+        let o = run(&[&["--weights", &w, "--dtype", "f64", "--json"], args].concat());
+        assert!(o.status.success(), "{}", stderr(&o));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["results"][0]["essential"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+            .collect()
+    };
+    let kk = "800,810,-5,-7.5";
+    let from_px = e(&[
+        shifted.to_str().unwrap(),
+        "--pixels",
+        "--k1",
+        kk,
+        "--k2",
+        kk,
+    ]);
+    assert!(rel_err_up_to_sign(&from_px, &e(&[&pairs])) < 1e-6);
+
+    // float16 input: the message lists what correspondences may be, nothing else.
+    let f16 = s.path("half.npy");
+    let dict = "{'descr': '<f2', 'fortran_order': False, 'shape': (40, 4), }";
+    std::fs::write(&f16, common::npy_with_header(dict, &[0u8; 320])).unwrap();
+    let o = run(&[f16.to_str().unwrap(), "--weights", &w]);
+    assert_eq!(
+        stderr(&o).trim_end(),
+        format!(
+            "error: {}: expected float32 or float64 correspondences, got float16",
+            f16.display()
+        )
+    );
+    let dir = s.path("weights-dir");
+    std::fs::create_dir(&dir).unwrap();
+    fails(
+        &[&pairs, "--weights", dir.to_str().unwrap()],
+        1,
+        &format!(
+            "error: {}: is a directory, not a safetensors weights file",
+            dir.display()
+        ),
+    );
 }

@@ -101,10 +101,12 @@ fn bf16_weights_load_and_run() {
             )
         })
         .collect();
-    let path = std::env::temp_dir().join(format!(
-        "gctnet-test-{}-bf16.safetensors",
-        std::process::id()
-    ));
+    // Deleted when `path` is dropped.
+    let path = tempfile::Builder::new()
+        .suffix(".safetensors")
+        .tempfile()
+        .expect("temp file")
+        .into_temp_path();
     std::fs::write(
         &path,
         safetensors::serialize(views, Some(metadata)).expect("serialize"),

@@ -4,44 +4,34 @@
 mod common;
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::Path;
 
 use candle_core::DType;
 use gctnet::{Error, GctNet, Weights, WeightsError};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::Dtype;
+use tempfile::TempPath;
 
 fn fixture_bytes() -> Vec<u8> {
     std::fs::read(common::fixture("gctnet-random.safetensors")).expect("fixture")
 }
 
-/// Rewrites the fixture: `edit` may change the tensor list (name -> (dtype, shape, bytes))
-/// and the metadata.
+/// `bytes` in a temporary `.safetensors` file, deleted when the path is dropped.
+fn temp_file(bytes: &[u8]) -> TempPath {
+    let mut f = tempfile::Builder::new()
+        .prefix("gctnet-test-")
+        .suffix(".safetensors")
+        .tempfile()
+        .expect("temp file");
+    f.write_all(bytes).expect("write");
+    f.into_temp_path()
+}
+
+/// The fixture rewritten by `edit` (see [`common::rewrite_fixture`]) in a temporary file.
 fn rewrite(
-    name: &str,
-    edit: impl FnOnce(&mut Vec<(String, Dtype, Vec<usize>, Vec<u8>)>, &mut HashMap<String, String>),
-) -> PathBuf {
-    let bytes = fixture_bytes();
-    let st = SafeTensors::deserialize(&bytes).expect("fixture parses");
-    let (_, meta) = SafeTensors::read_metadata(&bytes).expect("header");
-    let mut metadata = meta.metadata().clone().unwrap_or_default();
-    let mut tensors: Vec<_> = st
-        .tensors()
-        .into_iter()
-        .map(|(k, v)| (k, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
-        .collect();
-    tensors.sort_by(|a, b| a.0.cmp(&b.0));
-    edit(&mut tensors, &mut metadata);
-    let views: Vec<(String, TensorView)> = tensors
-        .iter()
-        .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).expect("view")))
-        .collect();
-    let out = safetensors::serialize(views, Some(metadata)).expect("serialize");
-    let path = std::env::temp_dir().join(format!(
-        "gctnet-test-{}-{name}.safetensors",
-        std::process::id()
-    ));
-    std::fs::write(&path, out).expect("write");
-    path
+    edit: impl FnOnce(&mut Vec<common::TensorEntry>, &mut HashMap<String, String>),
+) -> TempPath {
+    temp_file(&common::rewrite_fixture(edit))
 }
 
 fn build(path: &Path) -> Result<GctNet, Error> {
@@ -61,7 +51,7 @@ fn fixture_loads_and_every_tensor_is_used() {
 #[test]
 fn missing_key_is_named() {
     let key = "ds_0.gc.inter1.gamma";
-    let path = rewrite("missing", |t, _| t.retain(|e| e.0 != key));
+    let path = rewrite(|t, _| t.retain(|e| e.0 != key));
     let err = build(&path).unwrap_err();
     assert!(
         matches!(&err, Error::Weights(WeightsError::MissingKey { key: k, .. }) if k == key),
@@ -76,7 +66,7 @@ fn missing_key_is_named() {
 #[test]
 fn wrong_shape_is_named() {
     let key = "ds_1.gsg.conv2.2.weight";
-    let path = rewrite("shape", |t, _| {
+    let path = rewrite(|t, _| {
         let e = t.iter_mut().find(|e| e.0 == key).expect("key");
         e.2 = vec![512, 256, 1, 2];
     });
@@ -93,7 +83,7 @@ fn wrong_shape_is_named() {
 #[test]
 fn integer_tensor_is_rejected() {
     let key = "linear.bias";
-    let path = rewrite("dtype", |t, _| {
+    let path = rewrite(|t, _| {
         let e = t.iter_mut().find(|e| e.0 == key).expect("key");
         e.1 = Dtype::I32;
     });
@@ -109,9 +99,8 @@ fn integer_tensor_is_rejected() {
 
 #[test]
 fn unexpected_key_is_named() {
-    let path = rewrite("extra", |t, _| {
-        t.push(("ds_2.conv.0.weight".into(), Dtype::F32, vec![1], vec![0; 4]))
-    });
+    let path =
+        rewrite(|t, _| t.push(("ds_2.conv.0.weight".into(), Dtype::F32, vec![1], vec![0; 4])));
     let err = build(&path).unwrap_err();
     assert_eq!(
         err.to_string(),
@@ -125,7 +114,7 @@ fn unexpected_key_is_named() {
 #[test]
 fn non_finite_weight_is_named() {
     let key = "ds_0.conv.0.bias";
-    let path = rewrite("nan", |t, _| {
+    let path = rewrite(|t, _| {
         let e = t.iter_mut().find(|e| e.0 == key).expect("key");
         e.3[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
     });
@@ -143,11 +132,7 @@ fn non_finite_weight_is_named() {
 fn truncated_file_is_corrupt() {
     let mut bytes = fixture_bytes();
     bytes.truncate(bytes.len() - 1000);
-    let path = std::env::temp_dir().join(format!(
-        "gctnet-test-{}-truncated.safetensors",
-        std::process::id()
-    ));
-    std::fs::write(&path, &bytes).expect("write");
+    let path = temp_file(&bytes);
     let err = Weights::open(&path).unwrap_err();
     assert_eq!(
         err.to_string(),
@@ -162,11 +147,7 @@ fn truncated_file_is_corrupt() {
 fn corrupt_header_is_reported() {
     let mut bytes = fixture_bytes();
     bytes[8] = b'#';
-    let path = std::env::temp_dir().join(format!(
-        "gctnet-test-{}-header.safetensors",
-        std::process::id()
-    ));
-    std::fs::write(&path, &bytes).expect("write");
+    let path = temp_file(&bytes);
     let err = Weights::open(&path).unwrap_err();
     assert!(matches!(err, WeightsError::Corrupt { .. }), "{err:?}");
     let msg = err.to_string();
@@ -181,7 +162,7 @@ fn corrupt_header_is_reported() {
 
 #[test]
 fn file_without_gctnet_metadata_is_refused() {
-    let path = rewrite("meta", |_, m| {
+    let path = rewrite(|_, m| {
         m.remove("format");
     });
     let err = Weights::open(&path).unwrap_err();
@@ -202,4 +183,115 @@ fn missing_file_is_named() {
             .starts_with("/nonexistent/gctnet.safetensors: cannot read the file:"),
         "{err}"
     );
+}
+
+/// The converter's `config` entry with one key set to `value` (JSON).
+fn with_config(key: &str, value: serde_json::Value) -> TempPath {
+    rewrite(|_, m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).expect("config");
+        cfg[key] = value;
+        m.insert("config".into(), cfg.to_string());
+    })
+}
+
+#[test]
+fn config_values_out_of_range_are_named() {
+    use serde_json::json;
+    for (key, value, reason) in [
+        // 1e-9 keeps no correspondence: every forward pass used to search for a minimum N
+        // forever.
+        (
+            "keep_rate",
+            json!(1e-9),
+            "no input of up to 4294967295 correspondences keeps 8",
+        ),
+        ("keep_rate", json!(0.0), "must lie in (0, 1]"),
+        ("keep_rate", json!(1.5), "must lie in (0, 1]"),
+        ("sample_rate", json!(-0.2), "must lie in (0, 1]"),
+        ("k", json!(8), "need k = 9"),
+        ("channels", json!(0), "must lie in 1..=65536"),
+        ("gcgt_clusters", json!(1u64 << 40), "must lie in 1..=65536"),
+        ("heads", json!(3), "must divide channels = 128"),
+        ("res_blocks", json!(0), "must lie in 1..=65536"),
+        (
+            "input_channels",
+            json!([4, 4]),
+            "ds_0 reads (x1, y1, x2, y2)",
+        ),
+    ] {
+        let path = with_config(key, value.clone());
+        let start = std::time::Instant::now();
+        let err = Weights::open(&path).unwrap_err();
+        assert!(start.elapsed().as_secs_f64() < 1.0, "{key}: slow to refuse");
+        assert!(
+            matches!(&err, WeightsError::BadConfig { source, .. } if source.key == key),
+            "{key} = {value}: {err:?}"
+        );
+        let msg = err.to_string();
+        assert!(
+            msg.starts_with(&format!(
+                "{}: metadata `config`: `{key}` = ",
+                path.display()
+            )) && msg.contains(reason),
+            "{key} = {value}: {msg}"
+        );
+    }
+}
+
+#[test]
+fn min_points_ends_for_every_rate() {
+    let base = gctnet::Config::default();
+    assert_eq!(base.min_points(), 32);
+    for keep_rate in [1e-9, 1e-300, 0.0, -1.0, f64::NAN] {
+        let cfg = gctnet::Config {
+            keep_rate,
+            ..base.clone()
+        };
+        assert_eq!(cfg.min_points(), usize::MAX, "keep_rate {keep_rate}");
+    }
+    // The bisection agrees with the definition: the first N that passes every block.
+    for keep_rate in [0.1, 0.25, 0.5, 0.7, 1.0] {
+        for sample_rate in [0.01, 0.2, 1.0] {
+            let cfg = gctnet::Config {
+                keep_rate,
+                sample_rate,
+                ..base.clone()
+            };
+            let first = (1..10_000)
+                .find(|&n| {
+                    let n1 = cfg.kept_after_first(n);
+                    n1 >= 9
+                        && cfg.kept_after_second(n) >= 8
+                        && (n1 as f64 * sample_rate).floor() >= 1.0
+                })
+                .expect("found");
+            assert_eq!(cfg.min_points(), first, "{keep_rate} {sample_rate}");
+        }
+    }
+}
+
+#[test]
+fn a_directory_is_not_a_weights_file() {
+    let dir = tempfile::tempdir().expect("dir");
+    let err = Weights::open(dir.path()).unwrap_err();
+    assert!(matches!(err, WeightsError::IsDirectory { .. }), "{err:?}");
+    assert_eq!(
+        err.to_string(),
+        format!(
+            "{}: is a directory, not a safetensors weights file",
+            dir.path().display()
+        )
+    );
+}
+
+/// The file is read once, not mapped: replacing or truncating it after `open` changes
+/// nothing in the loaded weights.
+#[test]
+fn weights_are_read_not_mapped() {
+    let path = temp_file(&fixture_bytes());
+    let w = Weights::open(&path).expect("opens");
+    std::fs::write(&path, b"").expect("truncate");
+    let cfg = w.config().clone();
+    w.build(DType::F32, |vb| GctNet::new(vb, &cfg))
+        .expect("builds from the bytes read at open");
 }

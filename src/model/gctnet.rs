@@ -14,6 +14,67 @@ use super::{Config, Trace};
 use crate::error::{Error, InputError, Result};
 use crate::geometry::{self, Correspondence};
 
+/// The largest coordinate magnitude accepted as camera-normalised. A normalised
+/// coordinate is the tangent of the angle between a ray and the optical axis
+/// (`(u - cx) / fx`), so `|x| > 100` means a ray 89.4 degrees off the axis: a field of view
+/// of about 179 degrees, which no pinhole camera images. Pixel coordinates exceed it for
+/// every point more than 100 pixels from the image origin, so a pixel-coordinate input of
+/// any image wider than about 100 pixels is caught.
+pub const PIXEL_LIKE_MAGNITUDE: f64 = 100.0;
+
+/// The distinct points each image needs: the eight-point step determines E from 8
+/// correspondences in general position (spec, "Weighted eight-point").
+pub const MIN_DISTINCT_POINTS: usize = 8;
+
+/// Why one pair's rows (`x1, y1, x2, y2`, flat) determine no essential matrix, if they do
+/// not: fewer than [`MIN_DISTINCT_POINTS`] distinct points in an image, or all points of an
+/// image on one line. For points `x1` on a line `l` (`l^T x1 = 0`), `E + a l^T` satisfies
+/// `x2^T E x1 = 0` for every `a`, so E is not determined; a coordinate that never varies is
+/// the axis-aligned case. Collinear means the centred second-moment matrix is singular to
+/// within 1e-12 of its squared trace (a spread across the line below ~1e-6 of the spread
+/// along it).
+pub fn degeneracy(rows: &[f64]) -> Option<String> {
+    for (image, offset) in [(1, 0), (2, 2)] {
+        let points = rows.chunks_exact(4).map(|r| [r[offset], r[offset + 1]]);
+        let mut distinct: Vec<[f64; 2]> = Vec::with_capacity(MIN_DISTINCT_POINTS);
+        for p in points.clone() {
+            if !distinct.contains(&p) {
+                distinct.push(p);
+                if distinct.len() == MIN_DISTINCT_POINTS {
+                    break;
+                }
+            }
+        }
+        if distinct.len() == 1 {
+            let [x, y] = distinct[0];
+            return Some(format!(
+                "every point of image {image} is the same point ({x}, {y})"
+            ));
+        }
+        if distinct.len() < MIN_DISTINCT_POINTS {
+            return Some(format!(
+                "only {} distinct points in image {image}; the eight-point step needs {MIN_DISTINCT_POINTS}",
+                distinct.len()
+            ));
+        }
+        let n = (rows.len() / 4) as f64;
+        let (mx, my) = points
+            .clone()
+            .fold((0.0, 0.0), |(a, b), [x, y]| (a + x / n, b + y / n));
+        let (sxx, syy, sxy) = points.fold((0.0, 0.0, 0.0), |(a, b, c), [x, y]| {
+            let (dx, dy) = (x - mx, y - my);
+            (a + dx * dx, b + dy * dy, c + dx * dy)
+        });
+        let trace = sxx + syy;
+        if sxx * syy - sxy * sxy <= 1e-12 * trace * trace {
+            return Some(format!(
+                "the points of image {image} lie on one line, which leaves E undetermined"
+            ));
+        }
+    }
+    None
+}
+
 /// Everything one forward pass computes, for a batch of `B` pairs of `N` correspondences.
 #[derive(Debug, Clone)]
 pub struct ForwardOutput {
@@ -69,11 +130,16 @@ impl GctNet {
         self.dtype
     }
 
-    /// Checks `x [B, N, 4]`: float, enough points, all finite.
+    /// Checks `x [B, N, 4]`: at least one pair, float, enough points, all finite and
+    /// (when computing in f32) within f32's range, camera-normalised in magnitude
+    /// ([`PIXEL_LIKE_MAGNITUDE`]), and not degenerate ([`degeneracy`]).
     pub fn validate_input(&self, x: &Tensor) -> Result<()> {
         let dims = x.dims();
-        if dims.len() != 3 || dims[2] != 4 || dims[0] == 0 {
+        if dims.len() != 3 || dims[2] != 4 {
             return Err(InputError::BadShape(dims.to_vec()).into());
+        }
+        if dims[0] == 0 {
+            return Err(InputError::EmptyBatch.into());
         }
         if !matches!(x.dtype(), DType::F32 | DType::F64) {
             return Err(InputError::BadDtype(format!("{:?}", x.dtype())).into());
@@ -83,14 +149,36 @@ impl GctNet {
             return Err(InputError::TooFewPoints { got: dims[1], min }.into());
         }
         let values = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-        if let Some(at) = values.iter().position(|v| !v.is_finite()) {
-            let per_pair = dims[1] * 4;
-            return Err(InputError::NonFinite {
-                pair: at / per_pair,
-                index: (at % per_pair) / 4,
-                value: values[at],
+        let per_pair = dims[1] * 4;
+        let at = |i: usize| (i / per_pair, (i % per_pair) / 4, values[i]);
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            let (pair, index, value) = at(i);
+            return Err(InputError::NonFinite { pair, index, value }.into());
+        }
+        if self.dtype == DType::F32 {
+            if let Some(i) = values.iter().position(|v| v.abs() > f32::MAX as f64) {
+                let (pair, index, value) = at(i);
+                return Err(InputError::OutOfF32Range { pair, index, value }.into());
             }
-            .into());
+        }
+        for (pair, rows) in values.chunks_exact(per_pair).enumerate() {
+            let (i, value) = rows
+                .iter()
+                .enumerate()
+                .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))
+                .map(|(i, v)| (i, *v))
+                .unwrap_or((0, 0.0));
+            if value.abs() > PIXEL_LIKE_MAGNITUDE {
+                return Err(InputError::NotNormalised {
+                    pair,
+                    index: i / 4,
+                    value,
+                }
+                .into());
+            }
+            if let Some(reason) = degeneracy(rows) {
+                return Err(InputError::Degenerate { pair, reason }.into());
+            }
         }
         Ok(())
     }

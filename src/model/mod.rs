@@ -19,10 +19,12 @@ pub mod layers;
 pub mod nn;
 mod trace;
 
-pub use gctnet::{ForwardOutput, GctNet};
+pub use gctnet::{ForwardOutput, GctNet, MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 pub use trace::Trace;
 
 use serde::{Deserialize, Serialize};
+
+use crate::error::ConfigError;
 
 /// The architecture hyper-parameters, as the converter records them in the weights file's
 /// `config` metadata entry. The defaults are the paper's (and the released checkpoints').
@@ -71,44 +73,82 @@ impl Default for Config {
     }
 }
 
+/// The largest value accepted for each count in a [`Config`] (channels, clusters, heads,
+/// blocks, reductions): far above the paper's (128 channels, 512 clusters), and small
+/// enough that no product of two of them overflows.
+pub const MAX_CONFIG_COUNT: usize = 1 << 16;
+
+/// The largest `N` [`Config::min_points`] considers; the kept indices are `u32`, so no
+/// input can be larger.
+pub const MAX_POINTS: usize = u32::MAX as usize;
+
 impl Config {
-    /// Checks the values the network's structure depends on.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks every value's range, naming the key at fault: the structure the network
+    /// depends on (GCET's `k = 9`, divisible channel counts, `[4, 6]` input channels) and
+    /// rates for which some input size reaches the eight-point step ([`Config::min_points`]).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fail = |key: &'static str, value: &dyn std::fmt::Debug, reason: String| {
+            Err(ConfigError {
+                key,
+                value: format!("{value:?}"),
+                reason,
+            })
+        };
         // GCET's two (1,3) convolutions, the first with stride 3, reduce exactly 9
         // neighbour columns to one (spec, GCET).
         if self.k != 9 {
-            return Err(format!(
-                "k = {} but GCET's (1,3)/3 then (1,3) convolutions need k = 9",
-                self.k
-            ));
+            return fail(
+                "k",
+                &self.k,
+                "GCET's (1,3)/3 then (1,3) convolutions need k = 9".into(),
+            );
         }
-        for (what, d) in [
+        for (key, v) in [
+            ("channels", self.channels),
+            ("gcet_clusters", self.gcet_clusters),
+            ("gcgt_clusters", self.gcgt_clusters),
+            ("res_blocks", self.res_blocks),
             ("heads", self.heads),
             ("aff_reduction", self.aff_reduction),
             ("attention_reduction", self.attention_reduction),
         ] {
-            if d == 0 || self.channels == 0 || self.channels % d != 0 {
-                return Err(format!(
-                    "channels = {} is not a positive multiple of {what} = {d}",
-                    self.channels
-                ));
+            if !(1..=MAX_CONFIG_COUNT).contains(&v) {
+                return fail(key, &v, format!("must lie in 1..={MAX_CONFIG_COUNT}"));
+            }
+        }
+        for (key, d) in [
+            ("heads", self.heads),
+            ("aff_reduction", self.aff_reduction),
+            ("attention_reduction", self.attention_reduction),
+        ] {
+            if self.channels % d != 0 {
+                return fail(key, &d, format!("must divide channels = {}", self.channels));
             }
         }
         if self.input_channels != [4, 6] {
-            return Err(format!(
-                "input_channels = {:?}, but ds_0 reads (x1, y1, x2, y2) and ds_1 adds two scores: [4, 6]",
-                self.input_channels
-            ));
+            return fail(
+                "input_channels",
+                &self.input_channels,
+                "ds_0 reads (x1, y1, x2, y2) and ds_1 adds two scores: [4, 6]".into(),
+            );
         }
-        if self.gcet_clusters == 0 || self.gcgt_clusters == 0 || self.res_blocks == 0 {
-            return Err("cluster counts and res_blocks must be positive".into());
+        for (key, r) in [
+            ("keep_rate", self.keep_rate),
+            ("sample_rate", self.sample_rate),
+        ] {
+            if !(r > 0.0 && r <= 1.0) {
+                return fail(key, &r, "must lie in (0, 1]".into());
+            }
         }
-        let in_unit = |r: f64| r > 0.0 && r <= 1.0;
-        if !(in_unit(self.keep_rate) && in_unit(self.sample_rate)) {
-            return Err(format!(
-                "keep_rate {} must lie in (0, 1] and sample_rate {} in (0, 1]",
-                self.keep_rate, self.sample_rate
-            ));
+        if self.min_points() == usize::MAX {
+            return fail(
+                "keep_rate",
+                &self.keep_rate,
+                format!(
+                    "with sample_rate = {}, no input of up to {MAX_POINTS} correspondences keeps 8 for the eight-point step",
+                    self.sample_rate
+                ),
+            );
         }
         Ok(())
     }
@@ -128,16 +168,32 @@ impl Config {
         Self::count(self.kept_after_first(n), self.keep_rate)
     }
 
+    /// Whether an input of `n` correspondences passes every block: both DS blocks find
+    /// `k` neighbours, GCGT has at least one guiding sample, and 8 reach the eight-point
+    /// step.
+    fn runs_with(&self, n: usize) -> bool {
+        let n1 = self.kept_after_first(n);
+        n1 >= self.k && self.kept_after_second(n) >= 8 && Self::count(n1, self.sample_rate) >= 1
+    }
+
     /// The smallest N the network accepts: both DS blocks must find `k` neighbours, GCGT
     /// needs at least one guiding sample, and 8 correspondences must reach the eight-point
-    /// step.
+    /// step. `usize::MAX` when no N up to [`MAX_POINTS`] does (rates too small or not
+    /// positive; [`Config::validate`] rejects those). Each condition only grows with N, so
+    /// a bisection finds it in at most 32 steps.
     pub fn min_points(&self) -> usize {
-        (1..)
-            .find(|&n| {
-                let n1 = self.kept_after_first(n);
-                let n2 = self.kept_after_second(n);
-                n1 >= self.k && n2 >= 8 && Self::count(n1, self.sample_rate) >= 1
-            })
-            .expect("some N satisfies the limits")
+        if !self.runs_with(MAX_POINTS) {
+            return usize::MAX;
+        }
+        let (mut lo, mut hi) = (0, MAX_POINTS);
+        while hi - lo > 1 {
+            let mid = lo + (hi - lo) / 2;
+            if self.runs_with(mid) {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+        }
+        hi
     }
 }

@@ -190,3 +190,88 @@ impl Report {
         );
     }
 }
+
+/// One tensor of a rewritten safetensors file: name, dtype, shape, bytes.
+pub type TensorEntry = (String, safetensors::tensor::Dtype, Vec<usize>, Vec<u8>);
+
+/// The f32 fixture's bytes, rewritten: `edit` may change the tensor list (sorted by name)
+/// and the metadata.
+pub fn rewrite_fixture(
+    edit: impl FnOnce(&mut Vec<TensorEntry>, &mut std::collections::HashMap<String, String>),
+) -> Vec<u8> {
+    use safetensors::tensor::{SafeTensors, TensorView};
+    let bytes = std::fs::read(fixture("gctnet-random.safetensors")).expect("fixture");
+    let st = SafeTensors::deserialize(&bytes).expect("fixture parses");
+    let (_, meta) = SafeTensors::read_metadata(&bytes).expect("header");
+    let mut metadata = meta.metadata().clone().unwrap_or_default();
+    let mut tensors: Vec<TensorEntry> = st
+        .tensors()
+        .into_iter()
+        .map(|(k, v)| (k, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
+        .collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    edit(&mut tensors, &mut metadata);
+    let views: Vec<(String, TensorView)> = tensors
+        .iter()
+        .map(|(k, d, s, b)| (k.clone(), TensorView::new(*d, s.clone(), b).expect("view")))
+        .collect();
+    safetensors::serialize(views, Some(metadata)).expect("serialize")
+}
+
+/// A version 1.0 `.npy` file with the header dictionary `dict` (e.g.
+/// `{'descr': '<f8', 'fortran_order': False, 'shape': (2, 4), }`) followed by `data`,
+/// padded as numpy pads it (header a multiple of 64 bytes, ending in a newline).
+pub fn npy_with_header(dict: &str, data: &[u8]) -> Vec<u8> {
+    let mut header = dict.to_string();
+    let unpadded = 10 + header.len() + 1;
+    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend((header.len() as u16).to_le_bytes());
+    out.extend(header.as_bytes());
+    out.extend(data);
+    out
+}
+
+/// Runs `cmd` to completion, killing it and failing the test if it takes longer than
+/// `limit` (a hang).
+pub fn run_within(
+    cmd: &mut std::process::Command,
+    limit: std::time::Duration,
+) -> std::process::Output {
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starts");
+    // Drain the pipes on threads so a full pipe cannot stall the child.
+    let mut out = child.stdout.take().expect("stdout");
+    let mut err = child.stderr.take().expect("stderr");
+    let out = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        std::io::Read::read_to_end(&mut out, &mut v).map(|_| v)
+    });
+    let err = std::thread::spawn(move || {
+        let mut v = Vec::new();
+        std::io::Read::read_to_end(&mut err, &mut v).map(|_| v)
+    });
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = child.try_wait().expect("wait") {
+            break status;
+        }
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{cmd:?} still running after {limit:?}: a hang");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    std::process::Output {
+        status,
+        stdout: out.join().expect("reader").expect("stdout"),
+        stderr: err.join().expect("reader").expect("stderr"),
+    }
+}

@@ -2,32 +2,34 @@
 //! does (warm-up runs first, then repeated runs on the same input), and reports the median
 //! and spread, plus the process's peak resident memory.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::{Device, Tensor};
 use clap::Args;
+use gctnet::io::read_correspondences;
 use gctnet::Trace;
 use serde_json::json;
 
-use super::{load, read_pairs, ModelArgs};
+use super::{load, progress::Ticker, ModelArgs};
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     #[command(flatten)]
     model: ModelArgs,
     /// Correspondences per pair (ignored with --input).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 2000, value_parser = at_least_one())]
     n: usize,
     /// Pairs per forward pass (ignored with --input).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = at_least_one())]
     batch: usize,
     /// Untimed runs first.
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     /// Timed runs.
-    #[arg(long, default_value_t = 10)]
+    #[arg(long, default_value_t = 10, value_parser = at_least_one())]
     runs: usize,
     /// Time this [N, 4] or [B, N, 4] .npy instead of seeded random matches in [-1, 1].
     #[arg(long, value_name = "FILE")]
@@ -39,6 +41,11 @@ pub struct BenchArgs {
     /// print their medians in forward order.
     #[arg(long)]
     profile: bool,
+}
+
+/// A count of at least 1: 0 is a usage error (exit code 2) caught by clap.
+fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
+    clap::builder::RangedU64ValueParser::new().range(1..)
 }
 
 /// Deterministic uniform values in [-1, 1) (a 64-bit LCG), so runs are repeatable.
@@ -69,13 +76,11 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
-    if args.runs == 0 {
-        bail!("--runs must be at least 1");
-    }
     let pruner = load(&args.model)?;
     let (b, n, values) = match &args.input {
         Some(path) => {
-            let pairs = read_pairs(path)?;
+            // At least one pair: an empty batch is refused when read.
+            let pairs = read_correspondences(path)?;
             let n = pairs[0].len();
             let flat: Vec<f64> = pairs
                 .iter()
@@ -86,11 +91,15 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         None => (args.batch, args.n, random_matches(args.batch * args.n * 4)),
     };
     let x = Tensor::from_vec(values, (b, n, 4), &Device::Cpu)?;
-    for _ in 0..args.warmup {
+    let terminal = std::io::stderr().is_terminal();
+    let ticker = |what: String| terminal.then(|| Ticker::on_stderr(format!("B={b} N={n} {what}")));
+    for i in 0..args.warmup {
+        let _t = ticker(format!("warm-up {} of {}", i + 1, args.warmup));
         pruner.forward(&x, &Trace::off())?;
     }
     let mut times = Vec::with_capacity(args.runs);
-    for _ in 0..args.runs {
+    for i in 0..args.runs {
+        let _t = ticker(format!("run {} of {}", i + 1, args.runs));
         let start = Instant::now();
         pruner.forward(&x, &Trace::off())?;
         times.push(start.elapsed().as_secs_f64() * 1e3);
@@ -106,10 +115,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     } else {
         Vec::new()
     };
-    let threads = args
-        .model
-        .threads
-        .unwrap_or_else(rayon::current_num_threads);
+    // After any cap of --threads (see `set_threads`).
+    let threads = rayon::current_num_threads();
     let peak = peak_rss_mib();
     if args.json {
         println!(

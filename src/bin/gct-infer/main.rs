@@ -3,6 +3,7 @@
 
 mod bench;
 mod output;
+mod progress;
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -12,8 +13,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use gctnet::geometry::Intrinsics;
-use gctnet::io::read_npy;
-use gctnet::{Options, PoseFrom, Precision, Pruner, Weights};
+use gctnet::io::{read_correspondences, read_npy};
+use gctnet::{InputError, Options, PoseFrom, Precision, Pruner, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
@@ -67,7 +68,8 @@ struct ModelArgs {
     /// Precision of the forward pass; f64 reproduces a float64 PyTorch run to ~1e-9.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
-    /// Worker threads (matrix products and element-wise kernels). Default: all cores.
+    /// Worker threads (matrix products and element-wise kernels). Default: all cores; more
+    /// than the machine runs at once are capped to that, with a warning.
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
 }
@@ -101,6 +103,7 @@ struct InferArgs {
     #[arg(
         long,
         value_name = "FX,FY,CX,CY",
+        allow_hyphen_values = true,
         requires = "pixels",
         conflicts_with = "intrinsics"
     )]
@@ -109,6 +112,7 @@ struct InferArgs {
     #[arg(
         long,
         value_name = "FX,FY,CX,CY",
+        allow_hyphen_values = true,
         requires = "pixels",
         conflicts_with = "intrinsics"
     )]
@@ -117,7 +121,7 @@ struct InferArgs {
     #[arg(long, value_name = "K1K2.npy", requires = "pixels")]
     intrinsics: Option<PathBuf>,
     /// Inlier threshold on the symmetric epipolar distance.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     threshold: f64,
     /// Which correspondences the pose is recovered from.
     #[arg(long, value_enum, default_value_t = PoseArg::Evaluation)]
@@ -149,7 +153,11 @@ fn main() -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", one_line(&e));
+            // With one input its failure, reported already, says it all.
+            match e.downcast_ref::<InputsFailed>() {
+                Some(f) if f.total == 1 => {}
+                _ => eprintln!("error: {}", one_line(&e)),
+            }
             ExitCode::from(if e.is::<Usage>() { 2 } else { 1 })
         }
     }
@@ -167,10 +175,19 @@ fn one_line(e: &anyhow::Error) -> String {
     parts.join(": ")
 }
 
+/// Sizes the thread pool. More threads than the machine runs at once only contend (1000
+/// threads on 2 cores ran 100x slower), so a larger request is capped with a warning.
 fn set_threads(threads: Option<usize>) -> Result<()> {
-    if let Some(n) = threads {
-        if n == 0 {
+    if let Some(requested) = threads {
+        if requested == 0 {
             usage!("--threads must be at least 1");
+        }
+        let available = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let n = requested.min(available);
+        if n < requested {
+            eprintln!(
+                "warning: --threads {requested} is more than the {available} this machine runs at once; using {available}"
+            );
         }
         // gemm runs on rayon's global pool; candle's element-wise kernels read this.
         std::env::set_var("CANDLE_NUM_THREADS", n.to_string());
@@ -212,11 +229,12 @@ fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
             v.len()
         );
     };
+    // Positive focal lengths, as `Intrinsics::from_matrix` requires of a K file.
     if !(fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
-        || fx == 0.0
-        || fy == 0.0
+        || fx <= 0.0
+        || fy <= 0.0
     {
-        usage!("--{flag} `{s}`: focal lengths must be non-zero and all values finite");
+        usage!("--{flag} `{s}`: focal lengths must be positive and all values finite");
     }
     Ok(Intrinsics { fx, fy, cx, cy })
 }
@@ -251,66 +269,159 @@ fn intrinsics(args: &InferArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
     }
 }
 
-/// Every input file: the named files, and the `.npy` files of named directories (sorted).
-fn input_files(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
+/// The files named, and the `.npy` files of named directories (sorted); a directory that
+/// cannot be listed or holds no `.npy` file is a failed input.
+fn input_files(inputs: &[PathBuf]) -> Vec<(PathBuf, Result<()>)> {
     let mut files = Vec::new();
     for p in inputs {
-        if p.is_dir() {
-            let mut found: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("{}: cannot list the directory", p.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.extension().is_some_and(|x| x == "npy"))
-                .collect();
-            if found.is_empty() {
-                bail!("{}: no .npy files in this directory", p.display());
-            }
-            found.sort();
-            files.extend(found);
-        } else {
-            files.push(p.clone());
+        if !p.is_dir() {
+            files.push((p.clone(), Ok(())));
+            continue;
+        }
+        let listed = std::fs::read_dir(p)
+            .with_context(|| format!("{}: cannot list the directory", p.display()))
+            .map(|entries| {
+                let mut found: Vec<PathBuf> = entries
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|f| f.extension().is_some_and(|x| x == "npy"))
+                    .collect();
+                found.sort();
+                found
+            });
+        match listed {
+            Ok(found) if found.is_empty() => files.push((
+                p.clone(),
+                Err(anyhow::anyhow!(
+                    "{}: no .npy files in this directory",
+                    p.display()
+                )),
+            )),
+            Ok(found) => files.extend(found.into_iter().map(|f| (f, Ok(())))),
+            Err(e) => files.push((p.clone(), Err(e))),
         }
     }
-    Ok(files)
+    files
 }
 
-/// Reads `[N, 4]` or `[B, N, 4]` correspondences as pairs.
-fn read_pairs(path: &Path) -> Result<Vec<Vec<[f64; 4]>>> {
-    let a = read_npy(path)?;
-    if !a.is_float() {
-        bail!(
-            "{}: expected float32 or float64 correspondences, got {}",
-            path.display(),
-            a.dtype_name()
-        );
-    }
-    let (b, n) = match a.shape[..] {
-        [n, 4] => (1, n),
-        [b, n, 4] => (b, n),
-        _ => bail!(
-            "{}: expected shape [N, 4] or [B, N, 4] (rows x1, y1, x2, y2), got {:?}",
-            path.display(),
-            a.shape
-        ),
+/// A library error on one input, with what to do about it on this command line.
+fn with_hint(e: gctnet::Error, args: &InferArgs) -> anyhow::Error {
+    let hint = match &e {
+        gctnet::Error::Input(InputError::NotNormalised { value, .. }) if value.abs() <= 1e6 => {
+            if args.pixels {
+                Some("check the intrinsics given with --k1/--k2 or --intrinsics")
+            } else {
+                Some(
+                    "pass --pixels with --k1 FX,FY,CX,CY --k2 FX,FY,CX,CY or --intrinsics K1K2.npy",
+                )
+            }
+        }
+        _ => None,
     };
-    let v = a.to_f64();
-    if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        bail!(
-            "{}: value {} at row {} of pair {} is not finite",
-            path.display(),
-            v[i],
-            (i / 4) % n.max(1),
-            i / (4 * n.max(1))
-        );
+    match hint {
+        Some(h) => anyhow::anyhow!("{e}; {h}"),
+        None => e.into(),
     }
-    Ok((0..b)
-        .map(|p| {
-            v[p * n * 4..(p + 1) * n * 4]
-                .chunks_exact(4)
-                .map(|r| [r[0], r[1], r[2], r[3]])
-                .collect()
+}
+
+/// Reads, normalises and prunes one input file.
+fn infer_file(
+    file: &Path,
+    args: &InferArgs,
+    k: Option<&(Intrinsics, Intrinsics)>,
+    pruner: &Pruner,
+    show_progress: bool,
+) -> Result<Vec<output::PairOutput>> {
+    let mut pairs = read_correspondences(file)?;
+    if let Some((k1, k2)) = k {
+        for p in &mut pairs {
+            *p = gctnet::geometry::normalize_correspondences(p, k1, k2);
+        }
+    }
+    let ticker = show_progress.then(|| {
+        progress::Ticker::on_stderr(format!(
+            "{}: {} x {} correspondences",
+            file.display(),
+            pairs.len(),
+            pairs[0].len()
+        ))
+    });
+    let start = Instant::now();
+    let pruned = pruner
+        .prune_batch(&pairs)
+        .map_err(|e| with_hint(e, args).context(file.display().to_string()));
+    drop(ticker);
+    let ms = start.elapsed().as_secs_f64() * 1e3 / pairs.len() as f64;
+    Ok(pruned?
+        .into_iter()
+        .enumerate()
+        .map(|(p, r)| output::PairOutput {
+            file: file.to_path_buf(),
+            pair: p,
+            time_ms: ms,
+            pose_from: match args.pose {
+                PoseArg::Evaluation => "evaluation",
+                PoseArg::Inliers => "inliers",
+            },
+            result: r,
         })
         .collect())
 }
+
+/// Every input in turn: a failed input is reported on stderr at once and the others go on.
+/// Returns the results of those that succeeded and the failures.
+fn infer_all(
+    args: &InferArgs,
+    k: Option<&(Intrinsics, Intrinsics)>,
+    pruner: &Pruner,
+) -> (Vec<output::PairOutput>, Vec<output::Failure>) {
+    let files = input_files(&args.inputs);
+    let total = files.len();
+    let terminal = !args.quiet && std::io::stderr().is_terminal();
+    let counter = total > 1 && terminal;
+    let (mut results, mut failures) = (Vec::new(), Vec::new());
+    for (i, (file, listed)) in files.into_iter().enumerate() {
+        if counter {
+            eprint!("\r[{}/{total}] {}\x1b[K", i + 1, file.display());
+        }
+        match listed.and_then(|()| infer_file(&file, args, k, pruner, terminal)) {
+            Ok(r) => results.extend(r),
+            Err(e) => {
+                let message = one_line(&e);
+                if counter {
+                    eprint!("\r\x1b[K");
+                }
+                eprintln!("error: {message}");
+                failures.push(output::Failure {
+                    file,
+                    error: message,
+                });
+            }
+        }
+    }
+    if counter {
+        eprintln!();
+    }
+    (results, failures)
+}
+
+/// One or more inputs failed; each was reported already (exit code 1).
+#[derive(Debug)]
+struct InputsFailed {
+    failed: usize,
+    total: usize,
+}
+
+impl std::fmt::Display for InputsFailed {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} of {} inputs failed; the results of the others are complete",
+            self.failed, self.total
+        )
+    }
+}
+
+impl std::error::Error for InputsFailed {}
 
 fn infer(args: &InferArgs) -> Result<()> {
     if !(args.threshold > 0.0 && args.threshold.is_finite()) {
@@ -330,7 +441,6 @@ fn infer(args: &InferArgs) -> Result<()> {
             );
         }
     }
-    let files = input_files(&args.inputs)?;
     let k = intrinsics(args)?;
     let pruner = load(&args.model)?.with_options(Options {
         threshold: args.threshold,
@@ -339,46 +449,24 @@ fn infer(args: &InferArgs) -> Result<()> {
             PoseArg::Inliers => PoseFrom::Inliers,
         },
     });
-    let progress = files.len() > 1 && !args.quiet && std::io::stderr().is_terminal();
-    let mut results = Vec::new();
-    for (i, file) in files.iter().enumerate() {
-        if progress {
-            eprint!("\r[{}/{}] {}\x1b[K", i + 1, files.len(), file.display());
+    let (results, failures) = infer_all(args, k.as_ref(), &pruner);
+    if !results.is_empty() || failures.is_empty() {
+        if let Some(path) = &args.output {
+            output::write(path, &results, &failures)?;
         }
-        let mut pairs = read_pairs(file)?;
-        if let Some((k1, k2)) = &k {
-            for p in &mut pairs {
-                *p = gctnet::geometry::normalize_correspondences(p, k1, k2);
-            }
-        }
-        let start = Instant::now();
-        let pruned = pruner
-            .prune_batch(&pairs)
-            .with_context(|| file.display().to_string())?;
-        let ms = start.elapsed().as_secs_f64() * 1e3 / pairs.len() as f64;
-        for (p, r) in pruned.into_iter().enumerate() {
-            results.push(output::PairOutput {
-                file: file.clone(),
-                pair: p,
-                time_ms: ms,
-                pose_from: match args.pose {
-                    PoseArg::Evaluation => "evaluation",
-                    PoseArg::Inliers => "inliers",
-                },
-                result: r,
-            });
+        if args.json {
+            println!("{}", output::to_json(&results, &failures)?);
+        } else if !args.quiet {
+            print!("{}", output::summary(&results, pruner.weights()));
         }
     }
-    if progress {
-        eprintln!();
+    if failures.is_empty() {
+        return Ok(());
     }
-    if let Some(path) = &args.output {
-        output::write(path, &results)?;
+    let total = failures.len() + results.iter().filter(|r| r.pair == 0).count();
+    Err(InputsFailed {
+        failed: failures.len(),
+        total,
     }
-    if args.json {
-        println!("{}", output::to_json(&results)?);
-    } else if !args.quiet {
-        print!("{}", output::summary(&results, pruner.weights()));
-    }
-    Ok(())
+    .into())
 }

@@ -19,6 +19,12 @@ pub struct PairOutput {
     pub result: Pruned,
 }
 
+/// An input that produced no result, and why.
+pub struct Failure {
+    pub file: PathBuf,
+    pub error: String,
+}
+
 fn rows(m: &Matrix3<f64>) -> Value {
     json!((0..3)
         .map(|i| (0..3).map(|j| m[(i, j)]).collect::<Vec<_>>())
@@ -54,8 +60,16 @@ fn pair_json(p: &PairOutput) -> Value {
     })
 }
 
-pub fn to_json(results: &[PairOutput]) -> Result<String> {
-    let v = json!({ "results": results.iter().map(pair_json).collect::<Vec<_>>() });
+/// `results` for the inputs that succeeded, `failed` (file and error) for the others.
+pub fn to_json(results: &[PairOutput], failures: &[Failure]) -> Result<String> {
+    let failed: Vec<Value> = failures
+        .iter()
+        .map(|f| json!({ "file": f.file.display().to_string(), "error": f.error }))
+        .collect();
+    let v = json!({
+        "results": results.iter().map(pair_json).collect::<Vec<_>>(),
+        "failed": failed,
+    });
     Ok(serde_json::to_string(&v)?)
 }
 
@@ -120,10 +134,11 @@ fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
     }
 }
 
-/// Writes every result to `.json` or `.npz` (chosen by the extension).
-pub fn write(path: &Path, results: &[PairOutput]) -> Result<()> {
+/// Writes every result to `.json` or `.npz` (chosen by the extension). JSON lists the
+/// failed inputs too; NPZ holds results only (failures are on stderr and in the exit code).
+pub fn write(path: &Path, results: &[PairOutput], failures: &[Failure]) -> Result<()> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("json") => std::fs::write(path, to_json(results)?)
+        Some("json") => std::fs::write(path, to_json(results, failures)?)
             .with_context(|| format!("{}: cannot write", path.display()))?,
         Some("npz") => {
             let mut arrays = Vec::new();
