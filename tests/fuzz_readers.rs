@@ -15,20 +15,21 @@ use std::time::{Duration, Instant};
 use gctnet::io::{parse_npy, parse_npz, write_npy_to, Array, ArrayData};
 use gctnet::Weights;
 
-/// SplitMix64: a small, well-mixed generator, so every run tries the same cases.
-struct Rng(u64);
+/// A seeded generator (fastrand's wyrand), so every run tries the same cases.
+struct Rng(fastrand::Rng);
 
 impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+    fn seeded(seed: u64) -> Self {
+        Self(fastrand::Rng::with_seed(seed))
     }
 
+    fn next(&mut self) -> u64 {
+        self.0.u64(..)
+    }
+
+    /// Uniform in `0..n` (0 when `n` is 0).
     fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
+        self.0.usize(..n.max(1))
     }
 
     fn pick<'a, T>(&mut self, items: &'a [T]) -> &'a T {
@@ -383,7 +384,7 @@ fn in_process(
     let worker = std::thread::spawn(move || {
         let mut tally = Tally::default();
         for i in 0..count {
-            let mut rng = Rng(0x5EED_0000 + i as u64);
+            let mut rng = Rng::seeded(0x5EED_0000 + i as u64);
             let result = catch_unwind(AssertUnwindSafe(|| case(&mut rng, &mut tally)));
             if result.is_err() {
                 let _ = tx.send(Err(i));
@@ -481,7 +482,7 @@ fn mutated_files_through_the_binary() {
     let dir = tempfile::tempdir().expect("dir");
     let seeds = npy_seeds();
     let weights = common::fixture("gctnet-random.safetensors");
-    let mut rng = Rng(0xC11);
+    let mut rng = Rng::seeded(0xC11);
     let (mut inputs, mut runs, mut failed_inputs) = (0, 0, 0);
     let check = |o: &std::process::Output, args: &str| {
         let err = String::from_utf8_lossy(&o.stderr).into_owned();
