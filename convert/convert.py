@@ -11,7 +11,8 @@ Every tensor is checked against the architecture (spec: shared/spec/ARCHITECTURE
 key list testdata/gctnet-state-dict.txt) before anything is written; any
 missing, unexpected or mis-shaped tensor is reported by name and the exit code
 is non-zero, with no output file left behind. ``num_batches_tracked`` is dropped;
-every other tensor keeps its checkpoint name (the Rust loader maps names).
+every other tensor keeps its checkpoint name, the name the Rust modules ask for
+(there is no mapping table).
 """
 
 from __future__ import annotations

@@ -6,9 +6,9 @@
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::cpu::{self, Mat, Real};
 use super::gcet::{knn_pair, Gcet};
 use super::gcgt::Gcgt;
-use super::kernels::{self, Mat, Real};
 use super::layers::ResNetStack;
 use super::nn::{dispatch, top_k_row, Conv1x1, ConvBn};
 use super::{Config, Trace};
@@ -93,7 +93,7 @@ impl DsBlock {
             );
         }
         dispatch!(self.conv.dtype(), T => {
-            let x = kernels::mats::<T>(x)?;
+            let x = cpu::mats::<T>(x)?;
             let out = trace.per_pair(b, |p, tr| self.run(&x[p], tr))?;
             DsPair::stack(&out)
         })
@@ -103,7 +103,7 @@ impl DsBlock {
     pub(crate) fn run<T: Real>(&self, x: &Mat<T>, trace: &Trace) -> Result<DsPair<T>> {
         let n = x.rows;
         let mut h = self.conv.run(x.view().t());
-        kernels::relu(&mut h);
+        cpu::relu(&mut h);
         trace.record_mat("conv", &h)?;
         let h = self.res_module1.run(h);
         trace.record_mat("res_module1", &h)?;
@@ -178,10 +178,10 @@ impl<T: Real> DsPair<T> {
             w1: Self::rows(pairs.iter().map(|p| p.w1.clone()))?,
             sample: Self::rows(pairs.iter().map(|p| p.sample.clone()))?,
             keep: Self::rows(pairs.iter().map(|p| p.keep.clone()))?,
-            x_kept: kernels::stack(&pairs.iter().map(|p| p.x_kept.clone()).collect::<Vec<_>>())?,
+            x_kept: cpu::stack(&pairs.iter().map(|p| p.x_kept.clone()).collect::<Vec<_>>())?,
             w0_kept: Self::rows(pairs.iter().map(|p| p.w0_kept.clone()))?,
             w1_kept: Self::rows(pairs.iter().map(|p| p.w1_kept.clone()))?,
-            features_kept: kernels::stack(
+            features_kept: cpu::stack(
                 &pairs
                     .iter()
                     .map(|p| p.features_kept.clone())

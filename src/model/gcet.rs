@@ -16,9 +16,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::kernels::{self, matmul_into_with, moments, simd, top_k_of, Mat, Real, Scratch, View};
-use super::layers::{expect_channels, Aff, ConvGroup, Interaction, ResNetBlock, IN_EPS};
-use super::nn::{dispatch, fold_rows, Conv1x1};
+use super::cpu::{self, matmul_into_with, simd, top_k_of, Mat, Real, Scratch, View};
+use super::layers::{expect_channels, Aff, ConvGroup, Edges, Interaction, ResNetBlock};
+use super::nn::{dispatch, fold_rows, Conv1x1, EdgeConv};
 use super::{Config, Trace};
 
 /// The `k` nearest neighbours of each point in feature space, nearest first, `u32 [B, N, k]`.
@@ -31,7 +31,7 @@ pub fn knn(f: &Tensor, k: usize) -> Result<Tensor> {
     }
     dispatch!(f.dtype(), T => {
         let mut idx = Vec::with_capacity(b * n * k);
-        for m in kernels::mats::<T>(f)? {
+        for m in cpu::mats::<T>(f)? {
             idx.extend(knn_pair(&m, k));
         }
         Tensor::from_vec(idx, (b, n, k), f.device())
@@ -148,59 +148,6 @@ pub fn graph(f: &Tensor, idx: &Tensor) -> Result<Graph> {
     })
 }
 
-/// A convolution over edge features `[f_i; f_i - f_j]` (input `2C`), as its two per-point
-/// products: `centre = (Wa + Wb) f + b` and `neighbour = Wb f`, for `taps` column taps
-/// (`taps` = 3 for the `(1,3)` kernel, whose neighbour products are stacked by tap).
-#[derive(Debug, Clone)]
-struct EdgeConv {
-    centre: Conv1x1,
-    neighbour: Conv1x1,
-}
-
-impl EdgeConv {
-    /// `w [O, 2C, taps]` row-major (the checkpoint's `[O, 2C, 1, taps]`), `b [O]`, and an
-    /// optional folded batch norm `(s, t)`.
-    fn new(
-        w: &[f64],
-        b: &[f64],
-        c: usize,
-        taps: usize,
-        bn: Option<(Vec<f64>, Vec<f64>)>,
-        dtype: candle_core::DType,
-    ) -> Result<Self> {
-        let o = b.len();
-        let mut centre = vec![0.0; o * c];
-        let mut neighbour = vec![0.0; taps * o * c];
-        for oc in 0..o {
-            for t in 0..taps {
-                for ic in 0..c {
-                    let wa = w[(oc * 2 * c + ic) * taps + t];
-                    let wb = w[(oc * 2 * c + c + ic) * taps + t];
-                    centre[oc * c + ic] += wa + wb;
-                    neighbour[(t * o + oc) * c + ic] = wb;
-                }
-            }
-        }
-        let mut bias = b.to_vec();
-        let mut zero = vec![0.0; taps * o];
-        if let Some((s, sh)) = bn {
-            fold_rows(&mut centre, &mut bias, c, &s, &sh);
-            let s_taps: Vec<f64> = (0..taps).flat_map(|_| s.iter().copied()).collect();
-            let no_shift = vec![0.0; taps * o];
-            fold_rows(&mut neighbour, &mut zero, c, &s_taps, &no_shift);
-        }
-        Ok(Self {
-            centre: Conv1x1::from_f64(&centre, &bias, c, dtype)?,
-            neighbour: Conv1x1::from_f64(&neighbour, &zero, c, dtype)?,
-        })
-    }
-
-    /// The per-point products `([O, N], [taps * O, N])`.
-    fn products<T: Real>(&self, f: &Mat<T>) -> (Mat<T>, Mat<T>) {
-        (self.centre.run(f.view()), self.neighbour.run(f.view()))
-    }
-}
-
 /// Convolution with kernel (1, 3) and stride (1, 3) over `[B, I, N, W]`: output column `g`
 /// reads input columns `3g, 3g + 1, 3g + 2` -> `[B, O, N, W / 3]`. With `W = 3` this is
 /// also the stride-1 (1, 3) convolution.
@@ -209,8 +156,8 @@ impl EdgeConv {
 /// stored `[(I, g), N]`, i.e. row `i * 3 + g`, so that the checkpoint's `[O, I, 1, 3]`
 /// weight is already the `[O, I * 3]` left operand of one matrix product.
 fn conv1x3(vb: &VarBuilder, bn: &VarBuilder, channels: usize) -> Result<Conv1x1> {
-    let w = kernels::values(&vb.get((channels, channels, 1, 3), "weight")?)?;
-    let mut b = kernels::values(&vb.get(channels, "bias")?)?;
+    let w = cpu::values(&vb.get((channels, channels, 1, 3), "weight")?)?;
+    let mut b = cpu::values(&vb.get(channels, "bias")?)?;
     let mut w = w;
     let (s, t) = super::nn::bn_affine(bn, channels)?;
     fold_rows(&mut w, &mut b, channels * 3, &s, &t);
@@ -225,13 +172,10 @@ pub struct Gcet {
     conv0: EdgeConv,
     /// `conv.3` with `conv.4` folded.
     conv3: Conv1x1,
-    /// `mlp1.left.0` and `mlp1.right.0`, per point.
-    mlp1_left0: EdgeConv,
-    mlp1_right0: EdgeConv,
     /// ResNetBlock(2C, C) after the (1,3) convolutions: gives `an`.
     pub change1: ResNetBlock,
     /// ResNetBlock(2C, 2C) over the edges, before the max over neighbours.
-    pub mlp1: ResNetBlock,
+    mlp1: ResNetBlock<Edges>,
     /// ResNetBlock(2C, C) after the max: gives `mx`.
     pub change2: ResNetBlock,
     /// Cluster assignment of `an`.
@@ -266,20 +210,15 @@ impl Gcet {
         let dtype = vb.dtype();
         let conv = vb.pp("conv");
         let c0 = conv.pp(0);
-        let w0 = kernels::values(&c0.get((2 * c, 2 * c, 1, 3), "weight")?)?;
-        let b0 = kernels::values(&c0.get(2 * c, "bias")?)?;
+        let w0 = cpu::values(&c0.get((2 * c, 2 * c, 1, 3), "weight")?)?;
+        let b0 = cpu::values(&c0.get(2 * c, "bias")?)?;
         let bn1 = super::nn::bn_affine(&conv.pp(1), 2 * c)?;
-        let mlp1 = vb.pp("mlp1");
-        let (wl, bl) = Conv1x1::read(&mlp1.pp("left").pp(0), 2 * c, 2 * c)?;
-        let (wr, br) = Conv1x1::read(&mlp1.pp("right").pp(0), 2 * c, 2 * c)?;
         Ok(Self {
             k: cfg.k,
             conv0: EdgeConv::new(&w0, &b0, c, 3, Some(bn1), dtype)?,
             conv3: conv1x3(&conv.pp(3), &conv.pp(4), 2 * c)?,
-            mlp1_left0: EdgeConv::new(&wl, &bl, c, 1, None, dtype)?,
-            mlp1_right0: EdgeConv::new(&wr, &br, c, 1, None, dtype)?,
             change1: ResNetBlock::new(vb.pp("change1"), 2 * c, c, true)?,
-            mlp1: ResNetBlock::new(mlp1, 2 * c, 2 * c, true)?,
+            mlp1: ResNetBlock::on_edges(vb.pp("mlp1"), c)?,
             change2: ResNetBlock::new(vb.pp("change2"), 2 * c, c, true)?,
             conv_group1: ConvGroup::new(vb.pp("conv_group1"), c, m)?,
             conv_group2: ConvGroup::new(vb.pp("conv_group2"), c, m)?,
@@ -300,7 +239,7 @@ impl Gcet {
     }
 
     fn channels(&self) -> usize {
-        self.mlp1_left0.centre.in_channels()
+        self.conv0.in_channels()
     }
 
     /// `f [B, C, N]` -> `[B, C, N]`, computing its own kNN graph.
@@ -324,7 +263,7 @@ impl Gcet {
                 let (f, idx) = g.pair::<T>(p)?;
                 self.run(&f, &idx, tr)
             })?;
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 
@@ -360,7 +299,7 @@ impl Gcet {
                     Ok(self.structure_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 
@@ -375,7 +314,7 @@ impl Gcet {
                     Ok(self.credible_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 
@@ -405,84 +344,25 @@ impl Gcet {
         });
         trace.mark("conv.0.edges");
         let mut an = self.conv3.run(View::dense(&y, o * 3, n));
-        kernels::relu(&mut an);
+        cpu::relu(&mut an);
         trace.mark("conv.3");
         self.change1.run(&an)
     }
 
     /// `trace` only marks the sub-steps' times (their names are not golden names).
     fn credible_pair<T: Real>(&self, f: &Mat<T>, idx: &[u32], trace: &Trace) -> Mat<T> {
-        let (n, k) = (f.cols, self.k);
-        let nk = n * k;
-        let (p, q) = self.mlp1_left0.products(f);
-        trace.mark("mlp1.left0");
-        let o = p.rows;
-        let bn2 = &self.mlp1.bn2;
-        let (s2, t2) = (bn2.scale::<T>(), bn2.shift::<T>());
-        let eps = T::from_f64(IN_EPS);
-        // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges.
-        let mut h = Scratch::<T>::new(o * nk);
-        h.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
-            let (pr, qr) = (p.row(oc), q.row(oc));
-            simd(
-                #[inline(always)]
-                || {
-                    for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
-                        for (v, &j) in out.iter_mut().zip(nb) {
-                            *v = pi - qr[j as usize];
-                        }
-                    }
-                    let (mean, var) = moments(row);
-                    let (a, t) = (s2[oc] / (var + eps).sqrt(), t2[oc]);
-                    for v in row.iter_mut() {
-                        *v = ((*v - mean) * a + t).maxv(T::zero());
-                    }
-                },
-            )
-        });
-        trace.mark("mlp1.in1");
-        let mut z = Scratch::<T>::new(o * nk);
-        self.mlp1.conv4.run_into(View::dense(&h, o, nk), &mut z);
-        drop(h);
-        trace.mark("mlp1.left4");
-        let (r, s) = self.mlp1_right0.products(f);
-        trace.mark("mlp1.right0");
-        let bn6 = &self.mlp1.bn6;
-        let (s6, t6) = (bn6.scale::<T>(), bn6.shift::<T>());
-        // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
-        let mut mx = Mat::zeros(o, n);
-        mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
-            let zr = &z[oc * nk..(oc + 1) * nk];
-            let (rr, sr) = (r.row(oc), s.row(oc));
-            let (sc, sh) = (s6[oc], t6[oc]);
-            simd(
-                #[inline(always)]
-                || {
-                    let (mean, var) = moments(zr);
-                    let a = sc / (var + eps).sqrt();
-                    for (((m, zs), nb), &ri) in
-                        out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
-                    {
-                        let mut best = T::zero();
-                        for (&z, &j) in zs.iter().zip(nb) {
-                            let y = (z - mean) * a + sh;
-                            best = best.maxv(y + (ri - sr[j as usize]));
-                        }
-                        *m = best;
-                    }
-                },
-            )
-        });
-        trace.mark("mlp1.max");
+        let mx = self
+            .mlp1
+            .run_max_over_neighbours(f, idx, self.k, &trace.scope("mlp1"));
         self.change2.run(&mx)
     }
 
     /// Cluster both contexts, attend within and across them, fuse, and recover.
     pub fn fuse(&self, an: &Tensor, mx: &Tensor, trace: &Trace) -> Result<Tensor> {
         dispatch!(self.conv3.dtype(), T => {
-            let (a, m) = (kernels::mats::<T>(an)?, kernels::mats::<T>(mx)?);
+            let (a, m) = (cpu::mats::<T>(an)?, cpu::mats::<T>(mx)?);
             let out = trace.per_pair(a.len(), |p, tr| self.fuse_pair(&a[p], &m[p], tr))?;
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 

@@ -9,7 +9,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::kernels::{self, matmul_into_with, Mat, Real, View};
+use super::cpu::{self, matmul_into_with, Mat, Real, View};
 use super::layers::{expect_channels, Aff, ConvGroup, IN_EPS_GROUP};
 use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, LayerNorm, Linear};
 use super::{Config, Trace};
@@ -90,12 +90,12 @@ impl TransformerLayer {
                 false,
                 false,
             );
-            kernels::simd(
+            cpu::simd(
                 #[inline(always)]
                 || s.iter_mut().for_each(|v| *v /= scale),
             );
             let mut s = Mat::from_vec(l, lk, s);
-            kernels::softmax_rows(&mut s);
+            cpu::softmax_rows(&mut s);
             let mut o = vec![T::zero(); l * dh];
             matmul_into_with(&mut o, s.view(), cols(&v, lk, at, dh, d), false, false);
             o
@@ -108,12 +108,12 @@ impl TransformerLayer {
             }
         }
         let mut s = self.linear.run(&h);
-        kernels::add_assign(&mut s, x);
+        cpu::add_assign(&mut s, x);
         self.norm.apply(&mut s);
         let mut e = self.expand.run(&s);
-        kernels::relu(&mut e);
+        cpu::relu(&mut e);
         let mut ff = self.squeeze.run(&e);
-        kernels::add_assign(&mut ff, &s);
+        cpu::add_assign(&mut ff, &s);
         self.out_norm.apply(&mut ff);
         ff
     }
@@ -178,13 +178,13 @@ impl Gcgt {
         let mut st = self.conv1_conv.run(s.view()).transpose();
         let mut u = st.clone();
         self.conv2_bn.apply(&mut u, true);
-        kernels::add_assign(&mut st, &self.conv2_conv.run(u.view()));
+        cpu::add_assign(&mut st, &self.conv2_conv.run(u.view()));
         // back to [C, M], IN over M
         let mut s = st.transpose();
         self.conv3_bn
             .after_instance_norm(&mut s, IN_EPS_GROUP, true);
         let mut s = self.conv3_conv.run(s.view());
-        kernels::add_assign(&mut s, cq);
+        cpu::add_assign(&mut s, cq);
         s
     }
 
@@ -193,12 +193,12 @@ impl Gcgt {
         expect_channels("GCGT", q, self.conv1_conv.in_channels())?;
         expect_channels("GCGT", v, self.conv1_conv.in_channels())?;
         dispatch!(self.conv1_conv.dtype(), T => {
-            let (q, v) = (kernels::mats::<T>(q)?, kernels::mats::<T>(v)?);
+            let (q, v) = (cpu::mats::<T>(q)?, cpu::mats::<T>(v)?);
             if q.len() != v.len() {
                 candle_core::bail!("GCGT: batch sizes {} and {} differ", q.len(), v.len());
             }
             let out = trace.per_pair(q.len(), |p, tr| self.run(&q[p], &v[p], tr))?;
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 
@@ -216,7 +216,7 @@ impl Gcgt {
         trace.record_mat("side", &s)?;
         trace.record_mat("transformer", &t)?;
         let mut t = t.transpose();
-        kernels::add_assign(&mut t, &cq);
+        cpu::add_assign(&mut t, &cq);
         let f = self.aff1.run(&t, &s);
         let f = self.conv_group3.run_recover(&f, q);
         Ok(self.aff2.run(&f, q))

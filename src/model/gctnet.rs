@@ -7,8 +7,8 @@ use candle_core::{DType, Result as CandleResult, Tensor};
 use candle_nn::VarBuilder;
 use nalgebra::Matrix3;
 
+use super::cpu::{self, Mat, Real};
 use super::ds_block::{DsBlock, DsOutput, DsPair};
-use super::kernels::{self, Mat, Real};
 use super::nn::{dispatch, Conv1x1};
 use super::{Config, Trace};
 use crate::error::{Error, InputError, Result};
@@ -71,28 +71,7 @@ impl GctNet {
 
     /// Checks `x [B, N, 4]`: float, enough points, all finite.
     pub fn validate_input(&self, x: &Tensor) -> Result<()> {
-        let dims = x.dims();
-        if dims.len() != 3 || dims[2] != 4 || dims[0] == 0 {
-            return Err(InputError::BadShape(dims.to_vec()).into());
-        }
-        if !matches!(x.dtype(), DType::F32 | DType::F64) {
-            return Err(InputError::BadDtype(format!("{:?}", x.dtype())).into());
-        }
-        let min = self.config.min_points();
-        if dims[1] < min {
-            return Err(InputError::TooFewPoints { got: dims[1], min }.into());
-        }
-        let values = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-        if let Some(at) = values.iter().position(|v| !v.is_finite()) {
-            let per_pair = dims[1] * 4;
-            return Err(InputError::NonFinite {
-                pair: at / per_pair,
-                index: (at % per_pair) / 4,
-                value: values[at],
-            }
-            .into());
-        }
-        Ok(())
+        validate_input(&self.config, x)
     }
 
     /// The forward pass on `x [B, N, 4]` (rows `x1, y1, x2, y2`, camera-normalised).
@@ -101,32 +80,7 @@ impl GctNet {
         let x = x.to_dtype(self.dtype)?;
         trace.record("x", &x);
         let (s0, s1, w2) = dispatch!(self.dtype, T => self.forward_pairs::<T>(&x, trace))?;
-        let essential = Self::essential(&s1.x_kept, &w2)?;
-        trace.mark("eight_point");
-        let epipolar_distance = Self::verify(&x, &essential)?;
-        trace.mark("verify");
-        if trace.is_on() {
-            Self::record_eight_point(&s1.x_kept, &w2, trace)?;
-            let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();
-            trace.record(
-                "E",
-                &Tensor::from_vec(flat, (essential.len(), 9), x.device())?,
-            );
-            let n = x.dim(1)?;
-            let ed: Vec<f64> = epipolar_distance.concat();
-            trace.record(
-                "ed",
-                &Tensor::from_vec(ed, (essential.len(), n), x.device())?,
-            );
-        }
-        Ok(ForwardOutput {
-            logits: [s0.w0, s0.w1, s1.w0, s1.w1],
-            keep: [s0.keep, s1.keep],
-            sample: [s0.sample, s1.sample],
-            w2,
-            essential,
-            epipolar_distance,
-        })
+        geometric_step(&x, s0, s1, w2, trace)
     }
 
     /// Both DS blocks and the head, pair by pair.
@@ -135,7 +89,7 @@ impl GctNet {
         x: &Tensor,
         trace: &Trace,
     ) -> CandleResult<(DsOutput, DsOutput, Tensor)> {
-        let xs = kernels::mats::<T>(x)?;
+        let xs = cpu::mats::<T>(x)?;
         let pairs = trace.per_pair_par(xs.len(), |p, tr| {
             let s0 = self.ds_0.run(&xs[p], &tr.scope("ds_0"))?;
             let x1 = second_input_pair(&s0);
@@ -152,11 +106,7 @@ impl GctNet {
             p1.push(b);
             w2.push(w);
         }
-        Ok((
-            DsPair::stack(&p0)?,
-            DsPair::stack(&p1)?,
-            kernels::stack(&w2)?,
-        ))
+        Ok((DsPair::stack(&p0)?, DsPair::stack(&p1)?, cpu::stack(&w2)?))
     }
 
     /// `ds_1`'s input `[B, N1, 6]`: the kept coordinates and `relu(tanh(.))` of the kept
@@ -218,6 +168,71 @@ impl GctNet {
             .map(|(c, e)| geometry::symmetric_epipolar_distance(c, e))
             .collect())
     }
+}
+
+/// Checks a network input `x [B, N, 4]` against `config`: float, enough points, all
+/// finite.
+pub(crate) fn validate_input(config: &Config, x: &Tensor) -> Result<()> {
+    let dims = x.dims();
+    if dims.len() != 3 || dims[2] != 4 || dims[0] == 0 {
+        return Err(InputError::BadShape(dims.to_vec()).into());
+    }
+    if !matches!(x.dtype(), DType::F32 | DType::F64) {
+        return Err(InputError::BadDtype(format!("{:?}", x.dtype())).into());
+    }
+    let min = config.min_points();
+    if dims[1] < min {
+        return Err(InputError::TooFewPoints { got: dims[1], min }.into());
+    }
+    let values = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
+    if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+        let per_pair = dims[1] * 4;
+        return Err(InputError::NonFinite {
+            pair: at / per_pair,
+            index: (at % per_pair) / 4,
+            value: values[at],
+        }
+        .into());
+    }
+    Ok(())
+}
+
+/// What follows the network in either backend, on the host in f64: the eight-point step
+/// from the survivors' coordinates and `w2`, and the verification of every correspondence
+/// of `x` (a host tensor), recorded under the golden names when `trace` records.
+pub(crate) fn geometric_step(
+    x: &Tensor,
+    s0: DsOutput,
+    s1: DsOutput,
+    w2: Tensor,
+    trace: &Trace,
+) -> Result<ForwardOutput> {
+    let essential = GctNet::essential(&s1.x_kept, &w2)?;
+    trace.mark("eight_point");
+    let epipolar_distance = GctNet::verify(x, &essential)?;
+    trace.mark("verify");
+    if trace.is_on() {
+        GctNet::record_eight_point(&s1.x_kept, &w2, trace)?;
+        let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();
+        trace.record(
+            "E",
+            &Tensor::from_vec(flat, (essential.len(), 9), x.device())?,
+        );
+        let n = x.dim(1)?;
+        let ed: Vec<f64> = epipolar_distance.concat();
+        trace.record(
+            "ed",
+            &Tensor::from_vec(ed, (essential.len(), n), x.device())?,
+        );
+    }
+    Ok(ForwardOutput {
+        logits: [s0.w0, s0.w1, s1.w0, s1.w1],
+        keep: [s0.keep, s1.keep],
+        sample: [s0.sample, s1.sample],
+        w2,
+        essential,
+        epipolar_distance,
+    })
 }
 
 /// One pair's `ds_1` input `[N1, 6]`, as [`GctNet::second_input`].

@@ -10,8 +10,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::kernels::{self, matmul, Buf, Mat, Real};
-use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, ConvBn};
+use super::cpu::{self, matmul, Buf, Mat, Real, Scratch, View};
+use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, ConvBn, EdgeConv};
+use super::Trace;
 
 /// InstanceNorm eps of the ResNet blocks; `conv_group`s and GCGT's side path use 1e-3.
 pub(crate) const IN_EPS: f64 = 1e-5;
@@ -28,16 +29,47 @@ pub(crate) fn expect_channels(what: &str, x: &Tensor, c: usize) -> Result<()> {
 
 /// ResNetBlock(in, out, pre): keys `right.0`, `left.0` conv, `left.1` IN, `left.2` BN,
 /// `left.3` ReLU, `left.4` conv, `left.5` IN, `left.6` BN.
+///
+/// `I` is what the two input convolutions (`left.0` and the shortcut `right.0`) read:
+/// point features ([`Points`], every block but one), or the edges of a kNN graph
+/// ([`Edges`], GCET's `mlp1`), which are never built (see [`EdgeConv`]).
 #[derive(Debug, Clone)]
-pub struct ResNetBlock {
-    pub(crate) right: Option<Conv1x1>,
-    pub(crate) conv0: Conv1x1,
-    pub(crate) bn2: BatchNorm,
-    pub(crate) conv4: Conv1x1,
-    pub(crate) bn6: BatchNorm,
+pub struct ResNetBlock<I = Points> {
+    input: I,
+    bn2: BatchNorm,
+    conv4: Conv1x1,
+    bn6: BatchNorm,
 }
 
-impl ResNetBlock {
+/// The input convolutions of a ResNet block over point features `[C_in, L]`.
+#[derive(Debug, Clone)]
+pub struct Points {
+    conv0: Conv1x1,
+    right: Option<Conv1x1>,
+}
+
+/// The input convolutions of a ResNet block over the edge features `[f_i; f_i - f_j]` of
+/// a kNN graph of `C`-channel points (input `2C`), each as its two per-point products.
+#[derive(Debug, Clone)]
+pub struct Edges {
+    left0: EdgeConv,
+    right0: EdgeConv,
+}
+
+impl<I> ResNetBlock<I> {
+    /// `left.2`, `left.4`, `left.6`: what follows the first convolution in either form.
+    fn with_input(vb: &VarBuilder, input: I, out_channels: usize) -> Result<Self> {
+        let left = vb.pp("left");
+        Ok(Self {
+            input,
+            bn2: BatchNorm::new(left.pp(2), out_channels)?,
+            conv4: Conv1x1::new(left.pp(4), out_channels, out_channels)?,
+            bn6: BatchNorm::new(left.pp(6), out_channels)?,
+        })
+    }
+}
+
+impl ResNetBlock<Points> {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize, pre: bool) -> Result<Self> {
         let right = if pre {
@@ -56,33 +88,119 @@ impl ResNetBlock {
             }
             None
         };
-        let left = vb.pp("left");
-        Ok(Self {
-            right,
-            conv0: Conv1x1::new(left.pp(0), in_channels, out_channels)?,
-            bn2: BatchNorm::new(left.pp(2), out_channels)?,
-            conv4: Conv1x1::new(left.pp(4), out_channels, out_channels)?,
-            bn6: BatchNorm::new(left.pp(6), out_channels)?,
-        })
+        let conv0 = Conv1x1::new(vb.pp("left").pp(0), in_channels, out_channels)?;
+        Self::with_input(&vb, Points { conv0, right }, out_channels)
     }
 
-    /// `x [B, in, L]` -> `[B, out, L]`; the instance norms run over all of `L` (for GCET's
-    /// `mlp1`, `L = N * k`).
+    /// `x [B, in, L]` -> `[B, out, L]`; the instance norms run over all of `L`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        expect_channels("ResNet block", x, self.conv0.in_channels())?;
-        dispatch!(self.conv0.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
+        expect_channels("ResNet block", x, self.input.conv0.in_channels())?;
+        dispatch!(self.input.conv0.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
     }
 
     pub(crate) fn run<T: Real>(&self, x: &Mat<T>) -> Mat<T> {
-        let mut y = self.conv0.run(x.view());
+        let mut y = self.input.conv0.run(x.view());
         self.bn2.after_instance_norm(&mut y, IN_EPS, true);
         let mut y = self.conv4.run(y.view());
         self.bn6.after_instance_norm(&mut y, IN_EPS, false);
-        match &self.right {
-            Some(right) => kernels::add_relu(&mut y, &right.run(x.view())),
-            None => kernels::add_relu(&mut y, x),
+        match &self.input.right {
+            Some(right) => cpu::add_relu(&mut y, &right.run(x.view())),
+            None => cpu::add_relu(&mut y, x),
         }
         y
+    }
+}
+
+impl ResNetBlock<Edges> {
+    /// ResNetBlock(2C, 2C, pre) over the edges of a kNN graph of `channels`-channel points
+    /// (GCET's `mlp1`), loaded from `vb`.
+    pub fn on_edges(vb: VarBuilder, channels: usize) -> Result<Self> {
+        let c2 = 2 * channels;
+        let dtype = vb.dtype();
+        let edge = |name: &str| {
+            let (w, b) = Conv1x1::read(&vb.pp(name).pp(0), c2, c2)?;
+            EdgeConv::new(&w, &b, channels, 1, None, dtype)
+        };
+        let input = Edges {
+            left0: edge("left")?,
+            right0: edge("right")?,
+        };
+        Self::with_input(&vb, input, c2)
+    }
+
+    /// The block on all `N * k` edges of the graph of `f [C, N]` with neighbour lists `idx
+    /// [N * k]`, then the maximum over each point's `k` edges: `[2C, N]`. The instance norms
+    /// run over all `N * k` edges. Each step is fused with the gather that reads the
+    /// per-point products, so no `[2C, N k]` edge matrix is built except `left.0`'s output
+    /// (normalised in place) and `left.4`'s. `trace` marks the sub-steps' times.
+    pub(crate) fn run_max_over_neighbours<T: Real>(
+        &self,
+        f: &Mat<T>,
+        idx: &[u32],
+        k: usize,
+        trace: &Trace,
+    ) -> Mat<T> {
+        let n = f.cols;
+        let nk = n * k;
+        let (p, q) = self.input.left0.products(f);
+        trace.mark("left0");
+        let o = p.rows;
+        let (s2, t2) = (self.bn2.scale::<T>(), self.bn2.shift::<T>());
+        let eps = T::from_f64(IN_EPS);
+        // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges.
+        let mut h = Scratch::<T>::new(o * nk);
+        h.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
+            let (pr, qr) = (p.row(oc), q.row(oc));
+            cpu::simd(
+                #[inline(always)]
+                || {
+                    for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
+                        for (v, &j) in out.iter_mut().zip(nb) {
+                            *v = pi - qr[j as usize];
+                        }
+                    }
+                    let (mean, var) = cpu::moments(row);
+                    let (a, t) = (s2[oc] / (var + eps).sqrt(), t2[oc]);
+                    for v in row.iter_mut() {
+                        *v = ((*v - mean) * a + t).maxv(T::zero());
+                    }
+                },
+            )
+        });
+        trace.mark("in1");
+        let mut z = Scratch::<T>::new(o * nk);
+        self.conv4.run_into(View::dense(&h, o, nk), &mut z);
+        drop(h);
+        trace.mark("left4");
+        let (r, s) = self.input.right0.products(f);
+        trace.mark("right0");
+        let (s6, t6) = (self.bn6.scale::<T>(), self.bn6.shift::<T>());
+        // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
+        let mut mx = Mat::zeros(o, n);
+        mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
+            let zr = &z[oc * nk..(oc + 1) * nk];
+            let (rr, sr) = (r.row(oc), s.row(oc));
+            let (sc, sh) = (s6[oc], t6[oc]);
+            cpu::simd(
+                #[inline(always)]
+                || {
+                    let (mean, var) = cpu::moments(zr);
+                    let a = sc / (var + eps).sqrt();
+                    for (((m, zs), nb), &ri) in
+                        out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
+                    {
+                        let mut best = T::zero();
+                        for (&z, &j) in zs.iter().zip(nb) {
+                            let y = (z - mean) * a + sh;
+                            best = best.maxv(y + (ri - sr[j as usize]));
+                        }
+                        *m = best;
+                    }
+                },
+            )
+        });
+        trace.mark("max");
+        mx
     }
 }
 
@@ -149,13 +267,13 @@ impl Aff {
 
     pub(crate) fn run<T: Real>(&self, x: &Mat<T>, r: &Mat<T>) -> Mat<T> {
         let mut a = x.clone();
-        kernels::add_assign(&mut a, r);
+        cpu::add_assign(&mut a, r);
         let mut h = self.local0.run(a.view());
-        kernels::relu(&mut h);
+        cpu::relu(&mut h);
         let mut local = self.local3.run(h.view());
-        let pooled = kernels::row_means(&a);
+        let pooled = cpu::row_means(&a);
         let mut g = self.global1.run(pooled.view());
-        kernels::relu(&mut g);
+        cpu::relu(&mut g);
         let global = self.global4.run(g.view());
         let cols = local.cols;
         let two = T::from_f64(2.0);
@@ -166,7 +284,7 @@ impl Aff {
             .zip(r.data.par_chunks(cols.max(1)))
             .zip(global.data.par_iter())
             .for_each(|(((o, x), r), &g)| {
-                kernels::simd(
+                cpu::simd(
                     #[inline(always)]
                     || {
                         for ((o, &x), &r) in o.iter_mut().zip(x).zip(r) {
@@ -205,7 +323,7 @@ impl Interaction {
             attk: seq("attk", inner)?,
             attv: seq("attv", channels)?,
             conv: seq("conv", channels)?,
-            gamma: Buf::new(&kernels::values(&vb.get(1, "gamma")?)?, vb.dtype())?,
+            gamma: Buf::new(&cpu::values(&vb.get(1, "gamma")?)?, vb.dtype())?,
             channels,
         })
     }
@@ -225,15 +343,15 @@ impl Interaction {
             );
         }
         dispatch!(self.gamma.dtype(), T => {
-            let (a, b, c) = (kernels::mats::<T>(n1)?, kernels::mats::<T>(n2)?, kernels::mats::<T>(n3)?);
+            let (a, b, c) = (cpu::mats::<T>(n1)?, cpu::mats::<T>(n2)?, cpu::mats::<T>(n3)?);
             let out: Vec<Mat<T>> = (0..a.len()).map(|i| self.run(&a[i], &b[i], &c[i])).collect();
-            kernels::stack(&out)
+            cpu::stack(&out)
         })
     }
 
     pub(crate) fn run<T: Real>(&self, n1: &Mat<T>, n2: &Mat<T>, n3: &Mat<T>) -> Mat<T> {
         let relu = |mut m: Mat<T>| {
-            kernels::relu(&mut m);
+            cpu::relu(&mut m);
             m
         };
         let q = relu(self.attq.run(n1.view()));
@@ -241,11 +359,11 @@ impl Interaction {
         let v = relu(self.attv.run(n3.view()));
         // s[m, m'] = q[:, m] . k[:, m'], unscaled (spec).
         let mut a = matmul(q.view().t(), k.view());
-        kernels::softmax_rows(&mut a);
+        cpu::softmax_rows(&mut a);
         let o = matmul(v.view(), a.view().t());
         let mut o = self.conv.run(o.view());
         let gamma = T::slice(&self.gamma)[0];
-        kernels::zip_apply(&mut o.data, &n3.data, |o, n| n + o.maxv(T::zero()) * gamma);
+        cpu::zip_apply(&mut o.data, &n3.data, |o, n| n + o.maxv(T::zero()) * gamma);
         o
     }
 }
@@ -281,7 +399,7 @@ impl ConvGroup {
 
     pub(crate) fn run_cluster<T: Real>(&self, f: &Mat<T>) -> Mat<T> {
         let mut s = self.conv.run(self.normed(f).view());
-        kernels::softmax_rows(&mut s);
+        cpu::softmax_rows(&mut s);
         matmul(f.view(), s.view().t())
     }
 
@@ -302,7 +420,7 @@ impl ConvGroup {
     pub(crate) fn run_recover<T: Real>(&self, g: &Mat<T>, f_ref: &Mat<T>) -> Mat<T> {
         // The logits laid out [N, M], so that the softmax over M runs along rows.
         let mut s_t = self.conv.run_t(self.normed(f_ref).view());
-        kernels::softmax_rows(&mut s_t);
+        cpu::softmax_rows(&mut s_t);
         matmul(g.view(), s_t.view().t())
     }
 }

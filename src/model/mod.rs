@@ -1,6 +1,7 @@
-//! The GCT-Net forward graph in candle, block by block as `ARCHITECTURE.md` describes it
-//! (Guo et al., "Graph Context Transformation Learning for Progressive Correspondence
-//! Pruning", AAAI 2024).
+//! GCT-Net, block by block as `ARCHITECTURE.md` describes it (Guo et al., "Graph Context
+//! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), as the
+//! fused CPU engine: per-pair row-major matrices run through the kernels of `cpu`, with
+//! candle only as the loader and the container of inputs and outputs.
 //!
 //! Layout: point features are `[B, C, N]` (the checkpoint's `[B, C, N, 1]` without the
 //! unit axis), graph features `[B, 2C, N * k]`. Every module is built from a
@@ -10,11 +11,11 @@
 //! Reading order: [`nn`] (primitive layers), [`layers`] (ResNet block, AFF, Interaction,
 //! cluster/recover), [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`].
 
+pub(crate) mod cpu;
 pub mod ds_block;
 pub mod gcet;
 pub mod gcgt;
 pub mod gctnet;
-pub(crate) mod kernels;
 pub mod layers;
 pub mod nn;
 mod trace;

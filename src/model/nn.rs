@@ -3,7 +3,7 @@
 //! linear layers, and the discrete selections (top-k, point gathers).
 //!
 //! Each layer keeps its parameters in the network's dtype and runs on one pair at a time
-//! through [`super::kernels`]; the tensor-level `forward`s loop over the batch. Eval-mode
+//! through [`super::cpu`]; the tensor-level `forward`s loop over the batch. Eval-mode
 //! batch norms that follow a convolution are folded into it at load (`W' = s W`,
 //! `b' = s b + t`), computed in f64 and rounded once.
 //!
@@ -14,7 +14,7 @@
 use candle_core::{DType, Result, Tensor, WithDType};
 use candle_nn::VarBuilder;
 
-use super::kernels::{self, mats, stack, top_k_of, Buf, Mat, Real, View};
+use super::cpu::{self, mats, stack, top_k_of, Buf, Mat, Real, View};
 
 /// Runs `$body` with `$t` the Rust type of `$dtype` (f32 or f64).
 macro_rules! dispatch {
@@ -80,7 +80,7 @@ fn buf_len(b: &Buf) -> usize {
 /// `(x - running_mean) / sqrt(running_var + 1e-5) * weight + bias`.
 pub(crate) fn bn_affine(vb: &VarBuilder, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
     const EPS: f64 = 1e-5;
-    let get = |name: &str| kernels::values(&vb.get(channels, name)?);
+    let get = |name: &str| cpu::values(&vb.get(channels, name)?);
     let (w, b) = (get("weight")?, get("bias")?);
     let (mean, var) = (get("running_mean")?, get("running_var")?);
     let scale: Vec<f64> = w
@@ -119,8 +119,8 @@ impl Conv1x1 {
         in_channels: usize,
         out_channels: usize,
     ) -> Result<(Vec<f64>, Vec<f64>)> {
-        let w = kernels::values(&vb.get((out_channels, in_channels, 1, 1), "weight")?)?;
-        let b = kernels::values(&vb.get(out_channels, "bias")?)?;
+        let w = cpu::values(&vb.get((out_channels, in_channels, 1, 1), "weight")?)?;
+        let b = cpu::values(&vb.get(out_channels, "bias")?)?;
         Ok((w, b))
     }
 
@@ -152,12 +152,12 @@ impl Conv1x1 {
     }
 
     pub(crate) fn run<T: Real>(&self, x: View<T>) -> Mat<T> {
-        kernels::affine(T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine(T::slice(&self.weight), T::slice(&self.bias), x)
     }
 
     /// [`Conv1x1::run`] into `dst`, a dense `[out, L]` slice.
     pub(crate) fn run_into<T: Real>(&self, x: View<T>, dst: &mut [T]) {
-        kernels::affine_into(dst, T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine_into(dst, T::slice(&self.weight), T::slice(&self.bias), x)
     }
 
     pub(crate) fn in_channels(&self) -> usize {
@@ -174,7 +174,7 @@ impl Conv1x1 {
 
     /// `(W x + b)^T`, `[L, out]`.
     pub(crate) fn run_t<T: Real>(&self, x: View<T>) -> Mat<T> {
-        kernels::affine_t(T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine_t(T::slice(&self.weight), T::slice(&self.bias), x)
     }
 }
 
@@ -183,6 +183,64 @@ pub(crate) fn fold_rows(w: &mut [f64], b: &mut [f64], inp: usize, s: &[f64], t: 
     for (o, row) in w.chunks_mut(inp).enumerate() {
         row.iter_mut().for_each(|v| *v *= s[o]);
         b[o] = b[o] * s[o] + t[o];
+    }
+}
+
+/// A 1x1 convolution over edge features `[f_i; f_i - f_j]` (input `2C`), as its two per-point
+/// products: `centre = (Wa + Wb) f + b` and `neighbour = Wb f`, for `taps` column taps
+/// (`taps` = 3 for the `(1,3)` kernel, whose neighbour products are stacked by tap).
+#[derive(Debug, Clone)]
+pub(crate) struct EdgeConv {
+    centre: Conv1x1,
+    neighbour: Conv1x1,
+}
+
+impl EdgeConv {
+    /// `w [O, 2C, taps]` row-major (the checkpoint's `[O, 2C, 1, taps]`), `b [O]`, and an
+    /// optional folded batch norm `(s, t)`.
+    pub(crate) fn new(
+        w: &[f64],
+        b: &[f64],
+        c: usize,
+        taps: usize,
+        bn: Option<(Vec<f64>, Vec<f64>)>,
+        dtype: candle_core::DType,
+    ) -> Result<Self> {
+        let o = b.len();
+        let mut centre = vec![0.0; o * c];
+        let mut neighbour = vec![0.0; taps * o * c];
+        for oc in 0..o {
+            for t in 0..taps {
+                for ic in 0..c {
+                    let wa = w[(oc * 2 * c + ic) * taps + t];
+                    let wb = w[(oc * 2 * c + c + ic) * taps + t];
+                    centre[oc * c + ic] += wa + wb;
+                    neighbour[(t * o + oc) * c + ic] = wb;
+                }
+            }
+        }
+        let mut bias = b.to_vec();
+        let mut zero = vec![0.0; taps * o];
+        if let Some((s, sh)) = bn {
+            fold_rows(&mut centre, &mut bias, c, &s, &sh);
+            let s_taps: Vec<f64> = (0..taps).flat_map(|_| s.iter().copied()).collect();
+            let no_shift = vec![0.0; taps * o];
+            fold_rows(&mut neighbour, &mut zero, c, &s_taps, &no_shift);
+        }
+        Ok(Self {
+            centre: Conv1x1::from_f64(&centre, &bias, c, dtype)?,
+            neighbour: Conv1x1::from_f64(&neighbour, &zero, c, dtype)?,
+        })
+    }
+
+    /// Input channels `C` of the points (the edges have `2C`).
+    pub(crate) fn in_channels(&self) -> usize {
+        self.centre.in_channels()
+    }
+
+    /// The per-point products `([O, N], [taps * O, N])`.
+    pub(crate) fn products<T: Real>(&self, f: &Mat<T>) -> (Mat<T>, Mat<T>) {
+        (self.centre.run(f.view()), self.neighbour.run(f.view()))
     }
 }
 
@@ -217,12 +275,12 @@ impl BatchNorm {
 
     /// In place on `[C, L]`, optionally followed by ReLU.
     pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>, relu: bool) {
-        kernels::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
+        cpu::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
     }
 
     /// Instance norm (eps) of each row, then this batch norm, optionally ReLU.
     pub(crate) fn after_instance_norm<T: Real>(&self, x: &mut Mat<T>, eps: f64, relu: bool) {
-        kernels::norm_rows(x, eps, T::slice(&self.scale), T::slice(&self.shift), relu);
+        cpu::norm_rows(x, eps, T::slice(&self.scale), T::slice(&self.shift), relu);
     }
 
     pub(crate) fn scale<T: Real>(&self) -> &[T] {
@@ -279,7 +337,7 @@ pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
     dispatch!(x.dtype(), T => per_pair::<T>(x, |m| {
         let mut m = m.clone();
         let (one, zero) = (vec![<T as WithDType>::from_f64(1.0); m.rows], vec![<T as WithDType>::from_f64(0.0); m.rows]);
-        kernels::norm_rows(&mut m, eps, &one, &zero, false);
+        cpu::norm_rows(&mut m, eps, &one, &zero, false);
         m
     }))
 }
@@ -298,8 +356,8 @@ impl LayerNorm {
     pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
         let dtype = vb.dtype();
         Ok(Self {
-            weight: Buf::new(&kernels::values(&vb.get(dim, "weight")?)?, dtype)?,
-            bias: Buf::new(&kernels::values(&vb.get(dim, "bias")?)?, dtype)?,
+            weight: Buf::new(&cpu::values(&vb.get(dim, "weight")?)?, dtype)?,
+            bias: Buf::new(&cpu::values(&vb.get(dim, "bias")?)?, dtype)?,
         })
     }
 
@@ -315,7 +373,7 @@ impl LayerNorm {
 
     /// In place on the rows of `[L, d]`.
     pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>) {
-        kernels::layer_norm_rows(x, Self::EPS, T::slice(&self.weight), T::slice(&self.bias));
+        cpu::layer_norm_rows(x, Self::EPS, T::slice(&self.weight), T::slice(&self.bias));
     }
 }
 
@@ -328,8 +386,8 @@ pub struct Linear {
 impl Linear {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
-        let w = kernels::values(&vb.get((out_dim, in_dim), "weight")?)?;
-        let b = kernels::values(&vb.get(out_dim, "bias")?)?;
+        let w = cpu::values(&vb.get((out_dim, in_dim), "weight")?)?;
+        let b = cpu::values(&vb.get(out_dim, "bias")?)?;
         Ok(Self {
             conv: Conv1x1::from_f64(&w, &b, in_dim, vb.dtype())?,
         })

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Result, Tensor};
 
-use super::kernels::{Mat, Real};
+use super::cpu::{Mat, Real};
 
 /// The times at which named steps were ready, in order.
 type Marks = Rc<RefCell<Vec<(String, Instant)>>>;

@@ -1,0 +1,30 @@
+//! The CPU kernels of the fused engine: one pair at a time, row-major matrices, matrix
+//! products straight into the `gemm` crate (which candle's CPU matmul also uses) with
+//! whatever strides the operands have, and fused normalisation and element-wise passes
+//! parallel over rows on rayon's pool. Grouped by operation, as llama.cpp's ggml-cpu is;
+//! [`simd`] is the one place that picks the vector unit.
+//!
+//! Why not candle ops: each candle op allocates and makes one pass, and its element-wise
+//! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
+//! than the arithmetic (bench/README.md, "Profile").
+
+mod elementwise;
+mod exp;
+mod mat;
+mod matmul;
+mod norm;
+mod param;
+mod scratch;
+mod simd;
+mod softmax;
+mod topk;
+
+pub use elementwise::{add_assign, add_relu, relu, zip_apply};
+pub use mat::{mats, stack, Mat, View};
+pub use matmul::{affine, affine_into, affine_t, matmul, matmul_into_with};
+pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
+pub use param::{values, Buf, Real};
+pub use scratch::Scratch;
+pub use simd::simd;
+pub use softmax::softmax_rows;
+pub use topk::top_k_of;

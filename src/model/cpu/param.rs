@@ -1,0 +1,96 @@
+//! Parameter storage: the float types the engine computes in, and parameters held in
+//! the network's dtype.
+
+use std::cmp::Ordering;
+
+use candle_core::{DType, Result, Tensor, WithDType};
+
+use super::exp::exp_f32;
+
+/// The float types the network runs in.
+pub trait Real: WithDType + std::ops::Neg<Output = Self> + std::iter::Sum {
+    fn exp(self) -> Self;
+    fn sqrt(self) -> Self;
+    fn tanh(self) -> Self;
+    fn maxv(self, other: Self) -> Self;
+    fn total_order(&self, other: &Self) -> Ordering;
+    fn slice(b: &Buf) -> &[Self];
+    /// This thread's pool of [`Scratch`] buffers (`None` while the thread shuts down).
+    fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R>;
+}
+
+macro_rules! real {
+    ($t:ty, $variant:ident, $exp:path) => {
+        impl Real for $t {
+            #[inline(always)]
+            fn exp(self) -> Self {
+                $exp(self)
+            }
+            #[inline(always)]
+            fn sqrt(self) -> Self {
+                <$t>::sqrt(self)
+            }
+            #[inline(always)]
+            fn tanh(self) -> Self {
+                <$t>::tanh(self)
+            }
+            #[inline(always)]
+            fn maxv(self, other: Self) -> Self {
+                <$t>::max(self, other)
+            }
+            #[inline(always)]
+            fn total_order(&self, other: &Self) -> Ordering {
+                <$t>::total_cmp(self, other)
+            }
+            fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R> {
+                thread_local! {
+                    static POOL: std::cell::RefCell<Vec<Vec<$t>>> =
+                        const { std::cell::RefCell::new(Vec::new()) };
+                }
+                POOL.try_with(|p| f(&mut p.borrow_mut())).ok()
+            }
+            fn slice(b: &Buf) -> &[Self] {
+                match b {
+                    Buf::$variant(v) => v,
+                    // Every parameter is converted to the network's dtype at load, and the
+                    // entry points convert inputs to it before dispatching.
+                    _ => unreachable!("parameter dtype differs from the network's"),
+                }
+            }
+        }
+    };
+}
+real!(f32, F32, exp_f32);
+real!(f64, F64, f64::exp);
+
+/// A parameter in the network's dtype.
+#[derive(Debug, Clone)]
+pub enum Buf {
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+impl Buf {
+    /// `values` (computed in f64 at load) in `dtype`.
+    pub fn new(values: &[f64], dtype: DType) -> Result<Self> {
+        match dtype {
+            DType::F32 => Ok(Buf::F32(values.iter().map(|&v| v as f32).collect())),
+            DType::F64 => Ok(Buf::F64(values.to_vec())),
+            other => Err(candle_core::Error::Msg(format!(
+                "the network computes in f32 or f64, not {other:?}"
+            ))),
+        }
+    }
+
+    pub fn dtype(&self) -> DType {
+        match self {
+            Buf::F32(_) => DType::F32,
+            Buf::F64(_) => DType::F64,
+        }
+    }
+}
+
+/// Reads a parameter tensor as f64 values (its shape is checked by the builder).
+pub fn values(t: &Tensor) -> Result<Vec<f64>> {
+    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()
+}

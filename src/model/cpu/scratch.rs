@@ -1,0 +1,61 @@
+//! A per-thread pool of large scratch buffers.
+
+use super::param::Real;
+
+/// A large scratch buffer (the `[2C, N k]` edge matrices of GCET, the kNN's distance
+/// blocks), taken from and given back to a small per-thread pool. Fresh allocations of
+/// that size are new pages to the kernel, and faulting them in cost ~4 % of a forward pass
+/// at N = 2000; reused buffers are already mapped. Buffers above 64 MiB are not kept, and
+/// the pool holds at most four, so a thread keeps at most 256 MiB after a forward pass.
+pub struct Scratch<T: Real> {
+    buf: Vec<T>,
+}
+
+impl<T: Real> Scratch<T> {
+    const POOLED: usize = 4;
+    const MAX_BYTES: usize = 64 << 20;
+
+    /// `len` elements, whatever values an earlier user left (callers overwrite them).
+    pub fn new(len: usize) -> Self {
+        let mut buf = T::with_pool(|pool| {
+            let fits = (0..pool.len())
+                .filter(|&i| pool[i].capacity() >= len)
+                .min_by_key(|&i| pool[i].capacity());
+            let largest = (0..pool.len()).max_by_key(|&i| pool[i].capacity());
+            fits.or(largest).map(|i| pool.swap_remove(i))
+        })
+        .flatten()
+        .unwrap_or_default();
+        buf.resize(len, T::zero());
+        Self { buf }
+    }
+}
+
+impl<T: Real> std::ops::Deref for Scratch<T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.buf
+    }
+}
+
+impl<T: Real> std::ops::DerefMut for Scratch<T> {
+    fn deref_mut(&mut self) -> &mut [T] {
+        &mut self.buf
+    }
+}
+
+impl<T: Real> Drop for Scratch<T> {
+    fn drop(&mut self) {
+        let buf = std::mem::take(&mut self.buf);
+        if buf.capacity() * std::mem::size_of::<T>() > Self::MAX_BYTES {
+            return;
+        }
+        T::with_pool(|pool| {
+            pool.push(buf);
+            if pool.len() > Self::POOLED {
+                let smallest = (0..pool.len()).min_by_key(|&i| pool[i].capacity());
+                smallest.map(|i| pool.swap_remove(i));
+            }
+        });
+    }
+}
