@@ -664,6 +664,11 @@ fn usage_errors_exit_2_and_negative_values_reach_validation() {
             2,
             &format!("invalid value '0' for '{flag} <"),
         );
+        fails(
+            &["bench", "--weights", &w, flag, "0"],
+            2,
+            "': must be at least 1",
+        );
     }
     let pairs = motorcycle("pairs.npy");
     fails(

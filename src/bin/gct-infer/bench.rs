@@ -20,16 +20,16 @@ pub struct BenchArgs {
     #[command(flatten)]
     model: ModelArgs,
     /// Correspondences per pair (ignored with --input).
-    #[arg(long, default_value_t = 2000, value_parser = at_least_one())]
+    #[arg(long, default_value_t = 2000, value_parser = at_least_one)]
     n: usize,
     /// Pairs per forward pass (ignored with --input).
-    #[arg(long, default_value_t = 1, value_parser = at_least_one())]
+    #[arg(long, default_value_t = 1, value_parser = at_least_one)]
     batch: usize,
     /// Untimed runs first.
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     /// Timed runs.
-    #[arg(long, default_value_t = 10, value_parser = at_least_one())]
+    #[arg(long, default_value_t = 10, value_parser = at_least_one)]
     runs: usize,
     /// Time this [N, 4] or [B, N, 4] .npy instead of seeded random matches in [-1, 1].
     #[arg(long, value_name = "FILE")]
@@ -44,8 +44,12 @@ pub struct BenchArgs {
 }
 
 /// A count of at least 1: 0 is a usage error (exit code 2) caught by clap.
-fn at_least_one() -> clap::builder::RangedU64ValueParser<usize> {
-    clap::builder::RangedU64ValueParser::new().range(1..)
+fn at_least_one(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 /// Deterministic uniform values in [-1, 1) (a 64-bit LCG), so runs are repeatable.
