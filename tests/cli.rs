@@ -625,6 +625,22 @@ fn one_failed_input_does_not_lose_the_others() {
     assert!(err.contains("1 of 3 inputs failed"), "{err}");
     assert_eq!(read_npz(&npz, "0/essential"), read_npz(&npz, "1/essential"));
     assert_eq!(read_npz(&npz, "1/num_inliers").len(), 1);
+
+    // A directory without .npy files is one failed input among the others.
+    let empty = s.path("empty-dir");
+    std::fs::create_dir(&empty).unwrap();
+    let o = run(&[&good, empty.to_str().unwrap(), "--weights", &w, "--json"]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.starts_with(&format!(
+            "error: {}: no .npy files in this directory\n",
+            empty.display()
+        )),
+        "{err}"
+    );
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["results"].as_array().unwrap().len(), 1);
 }
 
 #[test]

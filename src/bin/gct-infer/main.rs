@@ -176,7 +176,8 @@ fn one_line(e: &anyhow::Error) -> String {
 }
 
 /// Sizes the thread pool. More threads than the machine runs at once only contend (1000
-/// threads on 2 cores ran 100x slower), so a larger request is capped with a warning.
+/// threads on 2 cores took 40 s for a pair that takes 0.3 s), so a larger request is
+/// capped with a warning.
 fn set_threads(threads: Option<usize>) -> Result<()> {
     if let Some(requested) = threads {
         if requested == 0 {
