@@ -19,7 +19,7 @@ use nalgebra::{Matrix3, Point2};
 
 use crate::error::{Error, InputError, Result};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
-use crate::model::{ForwardOutput, GctNet, Trace};
+use crate::model::{self, Config, ForwardOutput, GctNet, Trace};
 use crate::weights::Weights;
 
 /// The dtype the network computes in. `F32` is what users run; `F64` makes outputs
@@ -39,6 +39,74 @@ impl Precision {
             Precision::F32 => DType::F32,
             Precision::F64 => DType::F64,
         }
+    }
+}
+
+/// Which implementation runs the network. Both compute the same function and pass the same
+/// parity tests (README.md, "Backends").
+#[derive(Debug, Clone, Default)]
+pub enum Backend {
+    /// The fused CPU engine: hand-written kernels over per-pair matrices, the fastest on a
+    /// CPU (the default).
+    #[default]
+    Fused,
+    /// The graph in candle ops on a candle device: `Device::Cpu`, or a CUDA or Metal device
+    /// in a build with the `cuda` or `metal` feature (see [`device`]).
+    Candle(Device),
+}
+
+impl Backend {
+    /// The backend the command line's `--backend fused|candle` and
+    /// `--device cpu|cuda[:N]|metal` name; the fused engine runs on the CPU only.
+    pub fn parse(backend: &str, device_spec: &str) -> Result<Self> {
+        match backend {
+            "fused" if device_spec == "cpu" => Ok(Backend::Fused),
+            "fused" => Err(Error::Device {
+                spec: device_spec.to_string(),
+                reason: "the fused engine runs on the CPU only; use --backend candle".into(),
+            }),
+            "candle" => Ok(Backend::Candle(device(device_spec)?)),
+            other => Err(InputError::Other(format!(
+                "unknown backend `{other}`: expected fused or candle"
+            ))
+            .into()),
+        }
+    }
+}
+
+/// Opens a candle device by name: `cpu`, `cuda` (GPU 0), `cuda:N`, or `metal`. A device
+/// this build was compiled without (features `cuda`, `metal`) or that is not present is an
+/// [`Error::Device`].
+pub fn device(spec: &str) -> Result<Device> {
+    let unavailable = |reason: String| Error::Device {
+        spec: spec.to_string(),
+        reason,
+    };
+    let open = |d: candle_core::Result<Device>| d.map_err(|e| unavailable(e.to_string()));
+    match spec {
+        "cpu" => Ok(Device::Cpu),
+        "metal" if cfg!(feature = "metal") => open(Device::new_metal(0)),
+        "metal" => Err(unavailable(
+            "this build has no Metal support (rebuild with `--features metal`)".into(),
+        )),
+        _ if spec == "cuda" || spec.starts_with("cuda:") => {
+            let ordinal = match spec.strip_prefix("cuda:") {
+                None => 0,
+                Some(n) => n.parse::<usize>().map_err(|_| {
+                    unavailable("expected cuda:N with N a GPU number, e.g. cuda:0".into())
+                })?,
+            };
+            if cfg!(feature = "cuda") {
+                open(Device::new_cuda(ordinal))
+            } else {
+                Err(unavailable(
+                    "this build has no CUDA support (rebuild with `--features cuda`)".into(),
+                ))
+            }
+        }
+        _ => Err(unavailable(
+            "unknown device: expected cpu, cuda, cuda:N or metal".into(),
+        )),
     }
 }
 
@@ -199,10 +267,53 @@ impl Matches for (&[[f32; 2]], &[[f32; 2]]) {
     }
 }
 
+/// The network on one backend, as a [`Pruner`] holds it.
+#[derive(Debug, Clone)]
+pub enum Network {
+    /// The fused CPU engine.
+    Fused(Box<GctNet>),
+    /// The candle graph, on its device.
+    Candle(Box<model::candle::GctNet>),
+}
+
+impl Network {
+    /// Builds the network from `weights`, computing in `dtype`, on `backend`.
+    pub fn build(weights: &Weights, dtype: DType, backend: &Backend) -> Result<Self> {
+        let cfg = weights.config().clone();
+        Ok(match backend {
+            Backend::Fused => {
+                Network::Fused(Box::new(weights.build(dtype, |vb| GctNet::new(vb, &cfg))?))
+            }
+            Backend::Candle(device) => {
+                Network::Candle(Box::new(
+                    weights.build_on(dtype, device, |vb| model::candle::GctNet::new(vb, &cfg))?,
+                ))
+            }
+        })
+    }
+
+    /// The architecture configuration.
+    pub fn config(&self) -> &Config {
+        match self {
+            Network::Fused(n) => n.config(),
+            Network::Candle(n) => n.config(),
+        }
+    }
+
+    /// The forward pass on `x [B, N, 4]`, optionally recording intermediates under the
+    /// golden names.
+    pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
+        match self {
+            Network::Fused(n) => n.forward(x, trace),
+            Network::Candle(n) => n.forward(x, trace),
+        }
+    }
+}
+
 /// GCT-Net, loaded once.
 #[derive(Debug, Clone)]
 pub struct Pruner {
-    net: GctNet,
+    net: Network,
     weights: Weights,
     options: Options,
 }
@@ -213,10 +324,15 @@ impl Pruner {
         Self::from_weights(Weights::open(path)?, Precision::F32)
     }
 
-    /// Builds from validated weights (a file, bytes, or embedded) in the given precision.
+    /// Builds from validated weights (a file, bytes, or embedded) in the given precision,
+    /// on the fused CPU engine.
     pub fn from_weights(weights: Weights, precision: Precision) -> Result<Self> {
-        let cfg = weights.config().clone();
-        let net = weights.build(precision.dtype(), |vb| GctNet::new(vb, &cfg))?;
+        Self::with_backend(weights, precision, Backend::Fused)
+    }
+
+    /// Builds from validated weights in the given precision on the given backend.
+    pub fn with_backend(weights: Weights, precision: Precision, backend: Backend) -> Result<Self> {
+        let net = Network::build(&weights, precision.dtype(), &backend)?;
         Ok(Self {
             net,
             weights,
@@ -241,7 +357,7 @@ impl Pruner {
     }
 
     /// The network itself, for inspection.
-    pub fn network(&self) -> &GctNet {
+    pub fn network(&self) -> &Network {
         &self.net
     }
 
@@ -285,6 +401,8 @@ impl Pruner {
             .iter()
             .flat_map(|p| p.iter().flatten().copied())
             .collect();
+        // Built on the host: the network moves it to its device, and the verification reads
+        // the host copy.
         let x = Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?;
         let out = self.forward(&x, &Trace::off())?;
         (0..pairs.len())

@@ -149,6 +149,15 @@ pub enum Error {
         #[source]
         source: GeometryError,
     },
+    /// A compute device that does not exist or that this build cannot use (`spec` is what
+    /// was asked for, e.g. `cuda:1`).
+    #[error("device `{spec}`: {reason}")]
+    Device {
+        /// The device as asked for.
+        spec: String,
+        /// Why it cannot be used.
+        reason: String,
+    },
     /// A tensor operation failed (an internal error).
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),

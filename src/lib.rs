@@ -6,7 +6,9 @@
 //! with no Python at run time.
 //!
 //! - [`Pruner`] (in [`api`]): load once, prune many; what a matcher calls.
-//! - [`model`]: the network, one module per block family of the architecture spec.
+//! - [`model`]: the network, one module per block family of the architecture spec: the
+//!   fused CPU engine, and [`model::candle`], the same graph in candle ops for any candle
+//!   device (select with [`Backend`]).
 //! - [`geometry`]: eight-point, epipolar distances, pose with OpenCV `recoverPose`
 //!   semantics, pose-error metrics; f64, no candle.
 //! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.
@@ -22,7 +24,7 @@ pub mod io;
 pub mod model;
 pub mod weights;
 
-pub use api::{Matches, Options, PoseFrom, Precision, Pruned, Pruner};
+pub use api::{Backend, Matches, Network, Options, PoseFrom, Precision, Pruned, Pruner};
 pub use error::{DataError, Error, InputError, Result, WeightsError};
 pub use model::{Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -177,10 +177,21 @@ impl Weights {
 
     /// Builds a module tree from these weights, computing in `dtype` (F32 or F64), and
     /// checks that every tensor in the file was used. `build` receives a [`VarBuilder`]
-    /// rooted at the checkpoint's top level.
+    /// rooted at the checkpoint's top level, on the CPU.
     pub fn build<M>(
         &self,
         dtype: DType,
+        build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
+    ) -> Result<M, Error> {
+        self.build_on(dtype, &Device::Cpu, build)
+    }
+
+    /// [`Weights::build`] with the [`VarBuilder`] on `device`: the tensors it hands out
+    /// are on that device.
+    pub fn build_on<M>(
+        &self,
+        dtype: DType,
+        device: &Device,
         build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
     ) -> Result<M, Error> {
         let backend = Arc::new(CheckedBackend {
@@ -188,7 +199,7 @@ impl Weights {
             used: Mutex::new(BTreeSet::new()),
             failure: Mutex::new(None),
         });
-        let vb = VarBuilder::from_backend(Box::new(Shared(backend.clone())), dtype, Device::Cpu);
+        let vb = VarBuilder::from_backend(Box::new(Shared(backend.clone())), dtype, device.clone());
         let module = match build(vb) {
             Ok(m) => m,
             Err(e) => {
@@ -303,6 +314,7 @@ impl CheckedBackend {
         name: &str,
         expected: Option<&Shape>,
         dtype: DType,
+        device: &Device,
     ) -> candle_core::Result<Tensor> {
         let w = &self.weights;
         let info = w.tensors.get(name).ok_or_else(|| {
@@ -323,7 +335,7 @@ impl CheckedBackend {
         }
         let t = w.load(name, info).map_err(|e| self.fail(e))?;
         self.used.lock().expect("poisoned").insert(name.to_string());
-        t.to_dtype(dtype)
+        t.to_dtype(dtype)?.to_device(device)
     }
 }
 
@@ -337,18 +349,13 @@ impl SimpleBackend for Shared {
         name: &str,
         _h: candle_nn::Init,
         dtype: DType,
-        _dev: &Device,
+        dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        self.0.fetch(name, Some(&s), dtype)
+        self.0.fetch(name, Some(&s), dtype, dev)
     }
 
-    fn get_unchecked(
-        &self,
-        name: &str,
-        dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        self.0.fetch(name, None, dtype)
+    fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.0.fetch(name, None, dtype, dev)
     }
 
     fn contains_tensor(&self, name: &str) -> bool {

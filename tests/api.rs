@@ -127,3 +127,35 @@ fn non_finite_input_is_named() {
         "correspondence 17 of pair 0 holds a non-finite value (inf)"
     );
 }
+
+#[test]
+fn backends_are_selected_by_name_and_agree() {
+    use gctnet::Backend;
+    let weights = Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture");
+    let candle = Backend::parse("candle", "cpu").expect("candle on the CPU");
+    assert!(matches!(candle, Backend::Candle(_)));
+    assert!(matches!(Backend::parse("fused", "cpu"), Ok(Backend::Fused)));
+    let fused = Pruner::from_weights(weights.clone(), Precision::F64).expect("fused");
+    let graph = Pruner::with_backend(weights, Precision::F64, candle).expect("candle");
+    let corr = scene(0, 200);
+    let (a, b) = (
+        fused.prune(&corr).expect("fused"),
+        graph.prune(&corr).expect("candle"),
+    );
+    assert_eq!(a.keep, b.keep);
+    assert!(common::rel_err(&b.stage_logits[3], &a.stage_logits[3]) < 1e-9);
+
+    let message = |r: gctnet::Result<Backend>| r.expect_err("must fail").to_string();
+    assert!(message(Backend::parse("fused", "cuda")).contains("CPU only"));
+    assert!(message(Backend::parse("candle", "tpu")).contains("unknown device"));
+    assert!(message(Backend::parse("candle", "cuda:x")).contains("cuda:N"));
+    assert!(message(Backend::parse("other", "cpu")).contains("unknown backend"));
+    if !cfg!(feature = "cuda") {
+        let m = message(Backend::parse("candle", "cuda:0"));
+        assert!(m.contains("--features cuda"), "{m}");
+    }
+    if !cfg!(feature = "metal") {
+        let m = message(Backend::parse("candle", "metal"));
+        assert!(m.contains("--features metal"), "{m}");
+    }
+}

@@ -15,13 +15,20 @@
 //! reference's quartiles: its rounding differs in every layer, not only in the input, so
 //! its spread is a little wider by construction. Exact parity is the f64 tests' job, and
 //! the block tests (`blocks.rs`, discrete choices given) hold every f32 layer to 1e-4.
+//!
+//! Every backend of `common::backends` runs. The candle backend on the CPU takes several
+//! seconds per N = 2000 pass, so by default it runs on every fourth seed (8 runs, still a
+//! median); `GCTNET_TEST_ALL_SEEDS=1` runs it on all 32 (`bench/gpu_check.sh` does).
 
 mod common;
 
 use std::collections::{HashMap, HashSet};
 
 use candle_core::{DType, Device, Tensor};
-use common::{index_values, load_net, manifest, rel_err, rel_err_up_to_sign, values, Golden};
+use common::{
+    backend_name, backends, index_values, load_network, manifest, rel_err, rel_err_up_to_sign,
+    values, Golden,
+};
 use gctnet::Trace;
 
 /// `1 - |A ∩ B| / |B|` per row, pooled over rows (the manifest's set difference).
@@ -88,6 +95,12 @@ fn metrics(a: &Run, b: &Run) -> Vec<(&'static str, f64)> {
 
 #[test]
 fn f32_end_to_end_distributed_like_the_reference_noise_sensitivity() {
+    for backend in backends() {
+        end_to_end_on(&backend);
+    }
+}
+
+fn end_to_end_on(backend: &gctnet::Backend) {
     let sens = &manifest()["f32_sensitivity"];
     let quantile = |q: &str| -> HashMap<String, f64> {
         sens[q]
@@ -117,9 +130,16 @@ fn f32_end_to_end_distributed_like_the_reference_noise_sensitivity() {
     let row = |v: &[f64], s: usize| v.chunks(v.len() / seeds).nth(s).unwrap().to_vec();
     let irow = |v: &[i64], s: usize| v.chunks(v.len() / seeds).nth(s).unwrap().to_vec();
 
-    let net = load_net("gctnet-random.safetensors", DType::F32);
+    let net = load_network("gctnet-random.safetensors", DType::F32, backend);
     let mut per_metric: HashMap<&str, Vec<f64>> = HashMap::new();
-    for s in 0..seeds {
+    let all = std::env::var_os("GCTNET_TEST_ALL_SEEDS").is_some();
+    let stride = if all || matches!(backend, gctnet::Backend::Fused) {
+        1
+    } else {
+        4
+    };
+    let runs: Vec<usize> = (0..seeds).step_by(stride).collect();
+    for &s in &runs {
         let input = Tensor::from_vec(row(&x, s), (1, n, 4), &Device::Cpu)
             .and_then(|t| t.to_dtype(DType::F32))
             .expect("input");
@@ -142,7 +162,11 @@ fn f32_end_to_end_distributed_like_the_reference_noise_sensitivity() {
         }
     }
 
-    println!("f32 b1_n2000, engine vs reference on the same {seeds} perturbed inputs");
+    println!(
+        "f32 b1_n2000 on {}, engine vs reference on the same {} perturbed inputs",
+        backend_name(backend),
+        runs.len()
+    );
     println!(
         "  {:<24} {:>10} {:>10} | reference noise: {:>9} {:>9} {:>9}",
         "metric", "median", "max", "median", "p75", "max"
@@ -164,7 +188,9 @@ fn f32_end_to_end_distributed_like_the_reference_noise_sensitivity() {
         // NaN fails too.
         if m.is_nan() || m > limit {
             failures.push(format!(
-                "{name}: median {m:.3e} over {seeds} runs exceeds the reference's maximum {limit:.3e}"
+                "{}: {name}: median {m:.3e} over {} runs exceeds the reference's maximum {limit:.3e}",
+                backend_name(backend),
+                runs.len()
             ));
         }
     }

@@ -1,19 +1,28 @@
 //! float64 parity, tight: the engine run in f64 on the float64 goldens of our PyTorch
 //! reference (`convert/make_golden.py`). Every recorded layer and output must agree to a
 //! relative error `max|a-b| / max|b|` of at most 1e-9 (E up to sign), and every discrete
-//! choice (kNN order, sampled and kept indices) must be identical.
+//! choice (kNN order, sampled and kept indices) must be identical. On every backend.
 
 mod common;
 
 use candle_core::DType;
-use common::{index_values, load_net, rel_err, rel_err_up_to_sign, values, Golden, Report};
+use common::{
+    backend_name, backends, index_values, load_network, rel_err, rel_err_up_to_sign, values,
+    Golden, Report,
+};
 use gctnet::Trace;
 
 const TOL: f64 = 1e-9;
 
 fn every_recorded_layer_matches(set: &'static str) {
+    for backend in backends() {
+        every_recorded_layer_matches_on(set, &backend);
+    }
+}
+
+fn every_recorded_layer_matches_on(set: &'static str, backend: &gctnet::Backend) {
     let golden = Golden::new("f64", set);
-    let net = load_net("gctnet-random.safetensors", DType::F64);
+    let net = load_network("gctnet-random.safetensors", DType::F64, backend);
     let trace = Trace::recording();
     net.forward(&golden.input(), &trace)
         .unwrap_or_else(|e| panic!("{e}"));
@@ -46,7 +55,10 @@ fn every_recorded_layer_matches(set: &'static str) {
             report.check_equal(&name, &index_values(t), &want.to_i64().expect("indices"));
         }
     }
-    report.finish(&format!("f64 {set}: unforced forward, every layer"));
+    report.finish(&format!(
+        "f64 {set} on {}: unforced forward, every layer",
+        backend_name(backend)
+    ));
 }
 
 #[test]

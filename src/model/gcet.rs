@@ -21,23 +21,6 @@ use super::layers::{expect_channels, Aff, ConvGroup, Edges, Interaction, ResNetB
 use super::nn::{dispatch, fold_rows, Conv1x1, EdgeConv};
 use super::{Config, Trace};
 
-/// The `k` nearest neighbours of each point in feature space, nearest first, `u32 [B, N, k]`.
-/// Distances as the spec writes them, `-|f_i|^2 + 2 f_i.f_j - |f_j|^2`, largest first; the
-/// point itself comes first.
-pub fn knn(f: &Tensor, k: usize) -> Result<Tensor> {
-    let (b, _c, n) = f.dims3()?;
-    if k > n {
-        candle_core::bail!("kNN: {k} neighbours asked of {n} points");
-    }
-    dispatch!(f.dtype(), T => {
-        let mut idx = Vec::with_capacity(b * n * k);
-        for m in cpu::mats::<T>(f)? {
-            idx.extend(knn_pair(&m, k));
-        }
-        Tensor::from_vec(idx, (b, n, k), f.device())
-    })
-}
-
 /// kNN of the columns of one pair's `f [C, N]`, `N * k` indices. Rows of the distance
 /// matrix are computed in blocks and reduced to their top k at once, so memory stays
 /// linear in N. Each entry is evaluated in the reference's order,
@@ -86,8 +69,8 @@ pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
 
 /// A kNN graph: the point features `[B, C, N]` and the neighbour lists `u32 [B, N, k]`.
 /// Its edge features `concat(f_i, f_i - f_{idx[i, j]})` at column `i * k + j` of
-/// `[B, 2C, N * k]` are what the spec's convolutions read; [`Graph::edges`] builds them,
-/// the forward pass does not need to.
+/// `[B, 2C, N * k]` are what the spec's convolutions read; the fused engine never builds
+/// them (see the module doc).
 #[derive(Debug, Clone)]
 pub struct Graph {
     features: Tensor,
@@ -103,20 +86,6 @@ impl Graph {
     /// The neighbour lists, `u32 [B, N, k]`, nearest first.
     pub fn neighbours(&self) -> &Tensor {
         &self.neighbours
-    }
-
-    /// The explicit edge features `[B, 2C, N * k]`.
-    pub fn edges(&self) -> Result<Tensor> {
-        let f = &self.features;
-        let (b, c, n) = f.dims3()?;
-        let k = self.neighbours.dim(2)?;
-        let nb = super::nn::gather_columns(f, &self.neighbours.reshape((b, n * k))?)?;
-        let centre = f
-            .unsqueeze(3)?
-            .broadcast_as((b, c, n, k))?
-            .reshape((b, c, n * k))?;
-        let diff = (&centre - nb)?;
-        Tensor::cat(&[centre, diff], 1)
     }
 
     fn pair<T: Real>(&self, b: usize) -> Result<(Mat<T>, Vec<u32>)> {
@@ -242,14 +211,9 @@ impl Gcet {
         self.conv0.in_channels()
     }
 
-    /// `f [B, C, N]` -> `[B, C, N]`, computing its own kNN graph.
-    pub fn forward(&self, f: &Tensor, trace: &Trace) -> Result<Tensor> {
-        let idx = knn(f, self.k)?;
-        self.forward_with_neighbours(f, &idx, trace)
-    }
-
-    /// The same with the neighbour lists given (`u32 [B, N, k]`), so the block can be
-    /// checked alone with the discrete choice fixed.
+    /// `f [B, C, N]` -> `[B, C, N]` with the neighbour lists given (`u32 [B, N, k]`), so
+    /// the block can be run alone with the discrete choice fixed (the forward pass finds
+    /// them itself).
     pub fn forward_with_neighbours(
         &self,
         f: &Tensor,
@@ -358,14 +322,6 @@ impl Gcet {
     }
 
     /// Cluster both contexts, attend within and across them, fuse, and recover.
-    pub fn fuse(&self, an: &Tensor, mx: &Tensor, trace: &Trace) -> Result<Tensor> {
-        dispatch!(self.conv3.dtype(), T => {
-            let (a, m) = (cpu::mats::<T>(an)?, cpu::mats::<T>(mx)?);
-            let out = trace.per_pair(a.len(), |p, tr| self.fuse_pair(&a[p], &m[p], tr))?;
-            cpu::stack(&out)
-        })
-    }
-
     fn fuse_pair<T: Real>(&self, an: &Mat<T>, mx: &Mat<T>, trace: &Trace) -> Result<Mat<T>> {
         let (ca, cm) = rayon::join(
             || self.conv_group1.run_cluster(an),

@@ -92,7 +92,7 @@ impl GctNet {
         let xs = cpu::mats::<T>(x)?;
         let pairs = trace.per_pair_par(xs.len(), |p, tr| {
             let s0 = self.ds_0.run(&xs[p], &tr.scope("ds_0"))?;
-            let x1 = second_input_pair(&s0);
+            let x1 = second_input_pair(&s0.x_kept, &s0.w0_kept, &s0.w1_kept);
             tr.record_mat("ds_1.input", &x1)?;
             let s1 = self.ds_1.run(&x1, &tr.scope("ds_1"))?;
             tr.record_mat("ds_1.x_ds", &s1.x_kept)?;
@@ -110,14 +110,24 @@ impl GctNet {
     }
 
     /// `ds_1`'s input `[B, N1, 6]`: the kept coordinates and `relu(tanh(.))` of the kept
-    /// `w0` and `w1`.
+    /// `w0` and `w1`, pair by pair as the forward pass computes it.
     pub fn second_input(
         x_kept: &Tensor,
         w0_kept: &Tensor,
         w1_kept: &Tensor,
     ) -> CandleResult<Tensor> {
-        let squash = |w: &Tensor| w.tanh()?.relu()?.unsqueeze(2);
-        Tensor::cat(&[x_kept.clone(), squash(w0_kept)?, squash(w1_kept)?], 2)
+        dispatch!(x_kept.dtype(), T => {
+            let xs = cpu::mats::<T>(x_kept)?;
+            let rows = |w: &Tensor| w.to_dtype(<T as candle_core::WithDType>::DTYPE)?.to_vec2::<T>();
+            let (w0, w1) = (rows(w0_kept)?, rows(w1_kept)?);
+            if w0.len() != xs.len() || w1.len() != xs.len() {
+                candle_core::bail!("second input: batch sizes differ");
+            }
+            let out: Vec<Mat<T>> = (0..xs.len())
+                .map(|p| second_input_pair(&xs[p], &w0[p], &w1[p]))
+                .collect();
+            cpu::stack(&out)
+        })
     }
 
     /// The weighted eight-point step of each pair, from the survivors' coordinates
@@ -235,23 +245,24 @@ pub(crate) fn geometric_step(
     })
 }
 
-/// One pair's `ds_1` input `[N1, 6]`, as [`GctNet::second_input`].
-fn second_input_pair<T: Real>(s0: &DsPair<T>) -> Mat<T> {
+/// One pair's `ds_1` input `[N1, 6]` from the kept coordinates `[N1, 4]` and the kept
+/// `w0`, `w1`.
+fn second_input_pair<T: Real>(x_kept: &Mat<T>, w0_kept: &[T], w1_kept: &[T]) -> Mat<T> {
     let squash = |w: T| w.tanh().maxv(T::zero());
-    let data = (0..s0.x_kept.rows)
+    let data = (0..x_kept.rows)
         .flat_map(|r| {
-            let x = s0.x_kept.row(r);
+            let x = x_kept.row(r);
             [
                 x[0],
                 x[1],
                 x[2],
                 x[3],
-                squash(s0.w0_kept[r]),
-                squash(s0.w1_kept[r]),
+                squash(w0_kept[r]),
+                squash(w1_kept[r]),
             ]
         })
         .collect();
-    Mat::from_vec(s0.x_kept.rows, 6, data)
+    Mat::from_vec(x_kept.rows, 6, data)
 }
 
 /// `[B, N, 4]` -> per pair, its correspondences in f64.

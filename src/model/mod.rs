@@ -1,16 +1,22 @@
 //! GCT-Net, block by block as `ARCHITECTURE.md` describes it (Guo et al., "Graph Context
-//! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), as the
-//! fused CPU engine: per-pair row-major matrices run through the kernels of `cpu`, with
-//! candle only as the loader and the container of inputs and outputs.
+//! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), in two
+//! backends with one set of names:
+//!
+//! - [`candle`]: the forward graph in candle ops, on any candle device (CPU, CUDA, Metal);
+//!   the spec-shaped page to read first.
+//! - this module's blocks: the fused CPU engine, per-pair row-major matrices through the
+//!   kernels of `cpu` (grouped by operation), with candle as the loader and the container
+//!   of inputs and outputs; the fastest on a CPU and the default.
 //!
 //! Layout: point features are `[B, C, N]` (the checkpoint's `[B, C, N, 1]` without the
 //! unit axis), graph features `[B, 2C, N * k]`. Every module is built from a
 //! [`candle_nn::VarBuilder`] rooted at its checkpoint prefix, so tensors are looked up by
 //! the checkpoint's own key names (`ds_0.gc.mlp1.left.4.weight`).
 //!
-//! Reading order: [`nn`] (primitive layers), [`layers`] (ResNet block, AFF, Interaction,
+//! Reading order of the fused engine: [`nn`] (primitive layers), [`layers`] (ResNet block, AFF, Interaction,
 //! cluster/recover), [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`].
 
+pub mod candle;
 pub(crate) mod cpu;
 pub mod ds_block;
 pub mod gcet;

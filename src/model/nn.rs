@@ -11,7 +11,7 @@
 //! deviations), as PyTorch does; candle-nn's fused layer norm uses `E[x^2] - mean^2`, which
 //! loses digits in f32.
 
-use candle_core::{DType, Result, Tensor, WithDType};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::cpu::{self, mats, stack, top_k_of, Buf, Mat, Real, View};
@@ -263,16 +263,6 @@ impl BatchNorm {
         })
     }
 
-    /// Applies the module.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        expect_dim("batch norm", x, 1, buf_len(&self.scale))?;
-        dispatch!(self.scale.dtype(), T => per_pair::<T>(x, |m| {
-            let mut m = m.clone();
-            self.apply(&mut m, false);
-            m
-        }))
-    }
-
     /// In place on `[C, L]`, optionally followed by ReLU.
     pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>, relu: bool) {
         cpu::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
@@ -330,18 +320,6 @@ impl ConvBn {
     }
 }
 
-/// InstanceNorm2d without affine parameters over the last axis of `[B, C, L]`: each
-/// `(b, c)` row is centred and divided by `sqrt(biased variance + eps)`. Instance
-/// statistics are used at inference too (spec, "Primitive layers").
-pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
-    dispatch!(x.dtype(), T => per_pair::<T>(x, |m| {
-        let mut m = m.clone();
-        let (one, zero) = (vec![<T as WithDType>::from_f64(1.0); m.rows], vec![<T as WithDType>::from_f64(0.0); m.rows]);
-        cpu::norm_rows(&mut m, eps, &one, &zero, false);
-        m
-    }))
-}
-
 /// LayerNorm over the last axis, eps 1e-5, with affine `weight` and `bias`.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
@@ -359,16 +337,6 @@ impl LayerNorm {
             weight: Buf::new(&cpu::values(&vb.get(dim, "weight")?)?, dtype)?,
             bias: Buf::new(&cpu::values(&vb.get(dim, "bias")?)?, dtype)?,
         })
-    }
-
-    /// Applies the module.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        expect_dim("layer norm", x, 2, buf_len(&self.weight))?;
-        dispatch!(self.weight.dtype(), T => per_pair::<T>(x, |m| {
-            let mut m = m.clone();
-            self.apply(&mut m);
-            m
-        }))
     }
 
     /// In place on the rows of `[L, d]`.
@@ -391,12 +359,6 @@ impl Linear {
         Ok(Self {
             conv: Conv1x1::from_f64(&w, &b, in_dim, vb.dtype())?,
         })
-    }
-
-    /// `x [B, L, in]` -> `[B, L, out]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        expect_dim("linear", x, 2, self.conv.in_channels)?;
-        dispatch!(self.conv.weight.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
     }
 
     pub(crate) fn dtype(&self) -> DType {

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device, Tensor};
 use gctnet::io::{read_npy, Array};
-use gctnet::{GctNet, Weights};
+use gctnet::{Backend, GctNet, Network, Weights};
 
 pub fn testdata() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata")
@@ -101,6 +101,29 @@ pub fn load_net(file: &str, dtype: DType) -> GctNet {
     weights
         .build(dtype, |vb| GctNet::new(vb, &cfg))
         .unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// The backends every parity suite runs on: the fused CPU engine, and the candle graph on
+/// the device `GCTNET_TEST_DEVICE` names (default `cpu`; `cuda:0` in a `--features cuda`
+/// build, as `bench/gpu_check.sh` runs it).
+pub fn backends() -> Vec<Backend> {
+    let spec = std::env::var("GCTNET_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let device = gctnet::api::device(&spec).unwrap_or_else(|e| panic!("GCTNET_TEST_DEVICE: {e}"));
+    vec![Backend::Fused, Backend::Candle(device)]
+}
+
+/// A short name for reports: `fused` or `candle(Cpu)`.
+pub fn backend_name(b: &Backend) -> String {
+    match b {
+        Backend::Fused => "fused".into(),
+        Backend::Candle(d) => format!("candle({:?})", d.location()),
+    }
+}
+
+/// A fixture network on `backend`.
+pub fn load_network(file: &str, dtype: DType, backend: &Backend) -> Network {
+    let weights = Weights::open(fixture(file)).unwrap_or_else(|e| panic!("{e}"));
+    Network::build(&weights, dtype, backend).unwrap_or_else(|e| panic!("{e}"))
 }
 
 pub fn values(t: &Tensor) -> Vec<f64> {

@@ -13,7 +13,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use gctnet::geometry::Intrinsics;
 use gctnet::io::read_npy;
-use gctnet::{Options, PoseFrom, Precision, Pruner, Weights};
+use gctnet::{Backend, Options, PoseFrom, Precision, Pruner, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
@@ -70,6 +70,20 @@ struct ModelArgs {
     /// Worker threads (matrix products and element-wise kernels). Default: all cores.
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
+    /// Which implementation runs the network: the fused CPU engine, or the graph in
+    /// candle ops on --device (README.md, "Backends").
+    #[arg(long, value_enum, default_value_t = BackendArg::Fused)]
+    backend: BackendArg,
+    /// The candle backend's device: cpu, cuda, cuda:N or metal (CUDA and Metal need a
+    /// build with `--features cuda` or `--features metal`).
+    #[arg(long, value_name = "DEVICE", default_value = "cpu")]
+    device: String,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum BackendArg {
+    Fused,
+    Candle,
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -197,7 +211,15 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
         DtypeArg::F32 => Precision::F32,
         DtypeArg::F64 => Precision::F64,
     };
-    Ok(Pruner::from_weights(weights, precision)?)
+    let backend = match model.backend {
+        BackendArg::Fused => "fused",
+        BackendArg::Candle => "candle",
+    };
+    let backend = match Backend::parse(backend, &model.device) {
+        Ok(b) => b,
+        Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
+    };
+    Ok(Pruner::with_backend(weights, precision, backend)?)
 }
 
 fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {

@@ -1,0 +1,156 @@
+//! GCGT, the Graph Context Guidance Transformer (spec, "Transformer layer" and "GCGT";
+//! paper section "Graph Context Guidance Transformer"). Key prefix `ds_*.gsg`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::ops::softmax_last_dim;
+use candle_nn::{Linear, VarBuilder};
+
+use super::layers::{Aff, ConvGroup};
+use super::nn::{instance_norm, linear, BatchNorm, Conv1x1, LayerNorm};
+use crate::model::layers::IN_EPS_GROUP;
+use crate::model::{Config, Trace};
+
+/// One transformer layer (4 heads in the released model), no dropout (key prefix
+/// `gsg.transformer`): queries from `x`, keys and values from `y`, post-norm residuals.
+#[derive(Debug, Clone)]
+pub struct TransformerLayer {
+    heads: usize,
+    proj_q: Linear,
+    proj_k: Linear,
+    proj_v: Linear,
+    linear: Linear,
+    norm: LayerNorm,
+    expand: Linear,
+    squeeze: Linear,
+    out_norm: LayerNorm,
+}
+
+impl TransformerLayer {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    pub fn new(vb: VarBuilder, d: usize, heads: usize) -> Result<Self> {
+        let att = vb.pp("attention");
+        let proj = att.pp("attention");
+        let out = vb.pp("output");
+        Ok(Self {
+            heads,
+            proj_q: linear(proj.pp("proj_q"), d, d)?,
+            proj_k: linear(proj.pp("proj_k"), d, d)?,
+            proj_v: linear(proj.pp("proj_v"), d, d)?,
+            linear: linear(att.pp("linear"), d, d)?,
+            norm: LayerNorm::new(att.pp("norm"), d)?,
+            expand: linear(out.pp("expand"), d, 2 * d)?,
+            squeeze: linear(out.pp("squeeze"), 2 * d, d)?,
+            out_norm: LayerNorm::new(out.pp("norm"), d)?,
+        })
+    }
+
+    /// `[B, L, d]` -> `[B, heads, L, d / heads]`: channel `head * (d / heads) + c`.
+    fn split_heads(&self, t: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = t.dims3()?;
+        t.reshape((b, l, self.heads, d / self.heads))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    /// `x [B, L, d]`, `y [B, L', d]` -> `[B, L, d]`.
+    pub fn forward(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let (b, l, d) = x.dims3()?;
+        let q = self.split_heads(&self.proj_q.forward(x)?)?;
+        let k = self.split_heads(&self.proj_k.forward(y)?)?;
+        let v = self.split_heads(&self.proj_v.forward(y)?)?;
+        let scale = ((d / self.heads) as f64).sqrt();
+        let a = softmax_last_dim(&(q.matmul(&k.transpose(2, 3)?)? / scale)?)?;
+        let h = a
+            .matmul(&v)?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((b, l, d))?;
+        let s = self.norm.forward(&(self.linear.forward(&h)? + x)?)?;
+        let ff = self.squeeze.forward(&self.expand.forward(&s)?.relu()?)?;
+        self.out_norm.forward(&(s + ff)?)
+    }
+}
+
+/// GCGT(C, M).
+#[derive(Debug, Clone)]
+pub struct Gcgt {
+    /// The transformer layer: all points' clusters attend to the sample's.
+    pub transformer: TransformerLayer,
+    /// Cluster assignment of all points (`cq`).
+    pub conv_group1: ConvGroup,
+    /// Cluster assignment of the guiding sample (`cv`).
+    pub conv_group2: ConvGroup,
+    /// Recover assignment over all points.
+    pub conv_group3: ConvGroup,
+    conv1_bn: BatchNorm,
+    conv1_conv: Conv1x1,
+    conv2_bn: BatchNorm,
+    conv2_conv: Conv1x1,
+    conv3_bn: BatchNorm,
+    conv3_conv: Conv1x1,
+    /// Fuses the transformer output with the side path.
+    pub aff1: Aff,
+    /// Fuses the recovered features with the input.
+    pub aff2: Aff,
+}
+
+impl Gcgt {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
+        let (c, m) = (cfg.channels, cfg.gcgt_clusters);
+        let group = |name: &str| ConvGroup::new(vb.pp(name), c, m);
+        let (conv1, conv2, conv3) = (vb.pp("conv1"), vb.pp("conv2"), vb.pp("conv3"));
+        Ok(Self {
+            transformer: TransformerLayer::new(vb.pp("transformer"), c, cfg.heads)?,
+            conv_group1: group("conv_group1")?,
+            conv_group2: group("conv_group2")?,
+            conv_group3: group("conv_group3")?,
+            conv1_bn: BatchNorm::new(conv1.pp(1), c)?,
+            conv1_conv: Conv1x1::new(conv1.pp(3), c, c)?,
+            conv2_bn: BatchNorm::new(conv2.pp(0), m)?,
+            conv2_conv: Conv1x1::new(conv2.pp(2), m, m)?,
+            conv3_bn: BatchNorm::new(conv3.pp(2), c)?,
+            conv3_conv: Conv1x1::new(conv3.pp(4), c, c)?,
+            aff1: Aff::new(vb.pp("aff1"), c, cfg.aff_reduction)?,
+            aff2: Aff::new(vb.pp("aff2"), c, cfg.aff_reduction)?,
+        })
+    }
+
+    /// The "OAFilter" side path on the clusters `cq [B, C, M]`: normalise and convolve over
+    /// channels, transpose so that a convolution mixes the clusters, transpose back.
+    pub fn side(&self, cq: &Tensor) -> Result<Tensor> {
+        let s = self
+            .conv1_bn
+            .forward(&instance_norm(cq, IN_EPS_GROUP)?)?
+            .relu()?;
+        // [B, M, C]: BN over M, conv M -> M.
+        let st = self.conv1_conv.forward(&s)?.transpose(1, 2)?.contiguous()?;
+        let u = self.conv2_bn.forward(&st)?.relu()?;
+        let st = (&st + self.conv2_conv.forward(&u)?)?;
+        // Back to [B, C, M], IN over M.
+        let s = st.transpose(1, 2)?.contiguous()?;
+        let s = self
+            .conv3_bn
+            .forward(&instance_norm(&s, IN_EPS_GROUP)?)?
+            .relu()?;
+        self.conv3_conv.forward(&s)? + cq
+    }
+
+    /// `q [B, C, N]` all points, `v [B, C, Ns]` the guiding sample -> `[B, C, N]`.
+    pub fn forward(&self, q: &Tensor, v: &Tensor, trace: &Trace) -> Result<Tensor> {
+        let cq = self.conv_group1.cluster(q)?;
+        let cv = self.conv_group2.cluster(v)?;
+        trace.record("cq", &cq);
+        trace.record("cv", &cv);
+        let s = self.side(&cq)?;
+        trace.record("side", &s);
+        // [B, M, C]: a transpose, not a reshape (spec).
+        let rows = |t: &Tensor| t.transpose(1, 2)?.contiguous();
+        let t = self.transformer.forward(&rows(&cq)?, &rows(&cv)?)?;
+        trace.record("transformer", &t);
+        let t = (&cq + t.transpose(1, 2)?)?;
+        let f = self.aff1.forward(&t, &s)?;
+        let f = self.conv_group3.recover(&f, q)?;
+        self.aff2.forward(&f, q)
+    }
+}
