@@ -32,7 +32,7 @@ pub(crate) fn expect_channels(what: &str, x: &Tensor, c: usize) -> Result<()> {
 ///
 /// `I` is what the two input convolutions (`left.0` and the shortcut `right.0`) read:
 /// point features ([`Points`], every block but one), or the edges of a kNN graph
-/// ([`Edges`], GCET's `mlp1`), which are never built (see [`EdgeConv`]).
+/// ([`Edges`], GCET's `mlp1`), which are never built (see the GCET module doc).
 #[derive(Debug, Clone)]
 pub struct ResNetBlock<I = Points> {
     input: I,

@@ -3,7 +3,7 @@
 //! linear layers, and the discrete selections (top-k, point gathers).
 //!
 //! Each layer keeps its parameters in the network's dtype and runs on one pair at a time
-//! through [`super::cpu`]; the tensor-level `forward`s loop over the batch. Eval-mode
+//! through the kernels of `cpu`; the tensor-level `forward`s loop over the batch. Eval-mode
 //! batch norms that follow a convolution are folded into it at load (`W' = s W`,
 //! `b' = s b + t`), computed in f64 and rounded once.
 //!
