@@ -14,7 +14,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use gctnet::geometry::Intrinsics;
 use gctnet::io::{read_correspondences, read_npy};
-use gctnet::{InputError, Options, PoseFrom, Precision, Pruner, Weights};
+use gctnet::{Backend, InputError, Options, PoseFrom, Precision, Pruner, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
@@ -72,6 +72,20 @@ struct ModelArgs {
     /// than the machine runs at once are capped to that, with a warning.
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
+    /// Which implementation runs the network: the fused CPU engine, or the graph in
+    /// candle ops on --device (README.md, "Backends").
+    #[arg(long, value_enum, default_value_t = BackendArg::Fused)]
+    backend: BackendArg,
+    /// The candle backend's device: cpu, cuda, cuda:N or metal (CUDA and Metal need a
+    /// build with `--features cuda` or `--features metal`).
+    #[arg(long, value_name = "DEVICE", default_value = "cpu")]
+    device: String,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum BackendArg {
+    Fused,
+    Candle,
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -215,7 +229,15 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
         DtypeArg::F32 => Precision::F32,
         DtypeArg::F64 => Precision::F64,
     };
-    Ok(Pruner::from_weights(weights, precision)?)
+    let backend = match model.backend {
+        BackendArg::Fused => "fused",
+        BackendArg::Candle => "candle",
+    };
+    let backend = match Backend::parse(backend, &model.device) {
+        Ok(b) => b,
+        Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
+    };
+    Ok(Pruner::with_backend(weights, precision, backend)?)
 }
 
 fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
