@@ -268,6 +268,24 @@ impl Pruner {
         self.prune(&geometry::normalize_correspondences(&px, k1, k2))
     }
 
+    /// Detects and matches SIFT features in two images ([`crate::matching`]), then prunes
+    /// the matches with each image's intrinsics. Returns the matches (pixels) and the
+    /// decisions, one per match. A matcher with features of its own calls
+    /// [`crate::matching::match_features`] and [`Pruner::prune_pixels`] instead.
+    #[cfg(feature = "images")]
+    pub fn prune_images(
+        &self,
+        img1: &crate::matching::GrayImage,
+        img2: &crate::matching::GrayImage,
+        k1: &Intrinsics,
+        k2: &Intrinsics,
+        options: &crate::matching::MatchOptions,
+    ) -> Result<(crate::matching::ImageMatches, Pruned)> {
+        let matches = crate::matching::detect_and_match(img1, img2, options)?;
+        let pruned = self.prune_pixels(&matches.pixels(), k1, k2)?;
+        Ok((matches, pruned))
+    }
+
     /// Prunes several pairs with the same number of matches in one batched forward pass.
     pub fn prune_batch(&self, pairs: &[Vec<Correspondence>]) -> Result<Vec<Pruned>> {
         let Some(first) = pairs.first() else {

@@ -149,6 +149,10 @@ pub enum Error {
         #[source]
         source: GeometryError,
     },
+    /// An image cannot be read or matched (feature `images`).
+    #[cfg(feature = "images")]
+    #[error(transparent)]
+    Image(#[from] crate::matching::ImageError),
     /// A tensor operation failed (an internal error).
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),

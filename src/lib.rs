@@ -10,6 +10,8 @@
 //! - [`geometry`]: eight-point, epipolar distances, pose with OpenCV `recoverPose`
 //!   semantics, pose-error metrics; f64, no candle.
 //! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.
+//! - [`matching`] (feature `images`, on by default): SIFT keypoints and nearest-neighbour
+//!   matches from two images, the network's input; drawing of the result.
 //!
 //! ```text
 //! cargo run --release -- testdata/motorcycle/pairs.npy
@@ -19,6 +21,8 @@ pub mod api;
 pub mod error;
 pub mod geometry;
 pub mod io;
+#[cfg(feature = "images")]
+pub mod matching;
 pub mod model;
 pub mod weights;
 

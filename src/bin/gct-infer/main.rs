@@ -2,6 +2,8 @@
 //! A thin shell: it parses flags, calls the library, and prints.
 
 mod bench;
+#[cfg(feature = "images")]
+mod matching;
 mod output;
 
 use std::io::IsTerminal;
@@ -55,6 +57,10 @@ struct Cli {
 enum Command {
     /// Time the forward pass in-process (warm-up, repeated runs, median and spread).
     Bench(bench::BenchArgs),
+    /// Two images in: SIFT keypoints, nearest-neighbour matches, pruning, the pose, and
+    /// optionally a drawing of the accepted and rejected matches.
+    #[cfg(feature = "images")]
+    Match(matching::MatchArgs),
 }
 
 /// Flags shared by inference and the benchmark.
@@ -144,6 +150,8 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Some(Command::Bench(args)) => bench::run(&args),
+        #[cfg(feature = "images")]
+        Some(Command::Match(args)) => matching::run(&args),
         None => infer(&cli.infer),
     };
     match result {
@@ -221,26 +229,31 @@ fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
     Ok(Intrinsics { fx, fy, cx, cy })
 }
 
+/// K1 and K2 from a `.npy` of shape [2, 3, 3].
+fn read_intrinsics(path: &Path) -> Result<(Intrinsics, Intrinsics)> {
+    let a = read_npy(path)?;
+    if a.shape != [2, 3, 3] || !a.is_float() {
+        bail!(
+            "{}: expected a float array of shape [2, 3, 3] (K1, K2), got {} {:?}",
+            path.display(),
+            a.dtype_name(),
+            a.shape
+        );
+    }
+    let v = a.to_f64();
+    let k = |i: usize| {
+        Intrinsics::from_matrix(&nalgebra::Matrix3::from_row_slice(&v[i * 9..i * 9 + 9]))
+            .with_context(|| format!("{}: K{}", path.display(), i + 1))
+    };
+    Ok((k(0)?, k(1)?))
+}
+
 fn intrinsics(args: &InferArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
     if !args.pixels {
         return Ok(None);
     }
     if let Some(path) = &args.intrinsics {
-        let a = read_npy(path)?;
-        if a.shape != [2, 3, 3] || !a.is_float() {
-            bail!(
-                "{}: expected a float array of shape [2, 3, 3] (K1, K2), got {} {:?}",
-                path.display(),
-                a.dtype_name(),
-                a.shape
-            );
-        }
-        let v = a.to_f64();
-        let k = |i: usize| {
-            Intrinsics::from_matrix(&nalgebra::Matrix3::from_row_slice(&v[i * 9..i * 9 + 9]))
-                .with_context(|| format!("{}: K{}", path.display(), i + 1))
-        };
-        return Ok(Some((k(0)?, k(1)?)));
+        return Ok(Some(read_intrinsics(path)?));
     }
     match (&args.k1, &args.k2) {
         (Some(k1), Some(k2)) => Ok(Some((

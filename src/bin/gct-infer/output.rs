@@ -19,13 +19,13 @@ pub struct PairOutput {
     pub result: Pruned,
 }
 
-fn rows(m: &Matrix3<f64>) -> Value {
+pub fn rows(m: &Matrix3<f64>) -> Value {
     json!((0..3)
         .map(|i| (0..3).map(|j| m[(i, j)]).collect::<Vec<_>>())
         .collect::<Vec<_>>())
 }
 
-fn pair_json(p: &PairOutput) -> Value {
+pub fn pair_json(p: &PairOutput) -> Value {
     let r = &p.result;
     let pose = r.pose.as_ref().map(|pose| {
         json!({
@@ -59,28 +59,28 @@ pub fn to_json(results: &[PairOutput]) -> Result<String> {
     Ok(serde_json::to_string(&v)?)
 }
 
-fn f64s(shape: Vec<usize>, v: Vec<f64>) -> Array {
+pub fn f64s(shape: Vec<usize>, v: Vec<f64>) -> Array {
     Array {
         shape,
         data: ArrayData::F64(v),
     }
 }
 
-fn i64s(v: &[usize]) -> Array {
+pub fn i64s(v: &[usize]) -> Array {
     Array {
         shape: vec![v.len()],
         data: ArrayData::I64(v.iter().map(|&i| i as i64).collect()),
     }
 }
 
-fn flat(m: &Matrix3<f64>) -> Vec<f64> {
+pub fn flat(m: &Matrix3<f64>) -> Vec<f64> {
     (0..3)
         .flat_map(|i| (0..3).map(move |j| m[(i, j)]))
         .collect()
 }
 
 /// NPZ arrays of one pair, named `{prefix}{field}`.
-fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
+pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
     let r = &p.result;
     let n = r.inlier_mask.len();
     let mut put = |name: &str, a: Array| out.push((format!("{prefix}{name}"), a));

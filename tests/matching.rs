@@ -1,0 +1,356 @@
+//! Images in, matches and pose out (feature `images`): the matches follow the known
+//! motion of a rendered pair, kornia's SIFT reproduces OpenCV's on the bundled
+//! Motorcycle pair, and bad images give errors that name the file, never a panic.
+#![cfg(feature = "images")]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+use gctnet::geometry::{sampson_distance, Intrinsics, Pose};
+use gctnet::io::read_npy;
+use gctnet::matching::{self, Features, GrayImage, ImageError, MatchOptions};
+use gctnet::{Error, Pruner, Weights};
+use nalgebra::{Matrix3, Vector3};
+
+fn data(dir: &str, name: &str) -> PathBuf {
+    common::testdata().join(dir).join(name)
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("gctnet-matching-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    dir.join(name)
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gct-infer"))
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn intrinsics(dir: &str) -> (Intrinsics, Intrinsics) {
+    let v = read_npy(data(dir, "K1K2.npy")).expect("K1K2.npy").to_f64();
+    let k = |i: usize| Intrinsics::from_matrix(&Matrix3::from_row_slice(&v[i * 9..i * 9 + 9]));
+    (k(0).expect("K1"), k(1).expect("K2"))
+}
+
+/// The rendered pair's pose (`X2 = R X1 + t`, t unit length).
+fn rendered_pose() -> Pose {
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data("rendered", "gt.json")).unwrap())
+            .unwrap();
+    let num = |v: &serde_json::Value| v.as_f64().expect("number");
+    let r = Matrix3::from_fn(|i, j| num(&gt["R"][i][j]));
+    let t = Vector3::from_fn(|i, _| num(&gt["t"][i]));
+    Pose { r, t }
+}
+
+fn angle_deg(a: &Vector3<f64>, b: &Vector3<f64>) -> f64 {
+    (a.dot(b) / (a.norm() * b.norm()))
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+fn rotation_error_deg(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    (((a * b.transpose()).trace() - 1.0) / 2.0)
+        .clamp(-1.0, 1.0)
+        .acos()
+        .to_degrees()
+}
+
+/// Share of matches whose Sampson error to `e` is under `px` pixels (focal `f`).
+fn share_consistent(corr: &[[f64; 4]], e: &Matrix3<f64>, f: f64, px: f64) -> f64 {
+    let d = sampson_distance(corr, e);
+    d.iter().filter(|&&d| d.sqrt() * f < px).count() as f64 / corr.len() as f64
+}
+
+/// The rendered pair's SIFT features, detected once for every test that needs them.
+fn rendered_features() -> &'static (Features, Features) {
+    static FEATURES: OnceLock<(Features, Features)> = OnceLock::new();
+    FEATURES.get_or_init(|| {
+        let opts = MatchOptions::default();
+        let f = |name| matching::detect(&GrayImage::open(data("rendered", name)).unwrap(), &opts);
+        (f("left.png").unwrap(), f("right.png").unwrap())
+    })
+}
+
+#[test]
+fn rendered_pair_matches_follow_the_known_motion() {
+    let (f1, f2) = rendered_features();
+    let m = matching::match_features(f1, f2, &MatchOptions::default()).unwrap();
+    assert_eq!(
+        m.len(),
+        m.keypoints1.len(),
+        "one match per keypoint of image 1"
+    );
+    assert!(m.len() > 500, "only {} matches", m.len());
+    let (k1, k2) = intrinsics("rendered");
+    let corr = gctnet::geometry::normalize_correspondences(&m.pixels(), &k1, &k2);
+    let gt = rendered_pose();
+    let share = share_consistent(&corr, &gt.essential(), k1.fx, 1.0);
+    // A motion with the translation turned by 90 degrees: the same matches must fit it far
+    // worse, or the test above says nothing about the motion.
+    let wrong = Pose {
+        r: gt.r,
+        t: Vector3::new(-gt.t[2], gt.t[1], gt.t[0]),
+    };
+    let share_wrong = share_consistent(&corr, &wrong.essential(), k1.fx, 1.0);
+    assert!(
+        share > 0.5 && share > 3.0 * share_wrong,
+        "{share:.3} of matches within 1 px of the true epipolar lines, {share_wrong:.3} of a wrong motion's"
+    );
+
+    // Nearest neighbours with the ratio test are a subset, and a cleaner one.
+    let ratio = MatchOptions {
+        ratio: Some(0.8),
+        ..MatchOptions::default()
+    };
+    let r = matching::match_features(f1, f2, &ratio).unwrap();
+    assert!(r.len() < m.len());
+    assert!(r.matches.iter().all(|p| m.matches.contains(p)));
+    let corr_r = gctnet::geometry::normalize_correspondences(&r.pixels(), &k1, &k2);
+    assert!(share_consistent(&corr_r, &gt.essential(), k1.fx, 1.0) > share);
+}
+
+#[test]
+fn rendered_pair_pose_through_the_network() {
+    let img1 = GrayImage::open(data("rendered", "left.png")).unwrap();
+    let img2 = GrayImage::open(data("rendered", "right.png")).unwrap();
+    let (k1, k2) = intrinsics("rendered");
+    // The default options: the authors' evaluation pose, as `gct-infer match` prints.
+    let pruner = Pruner::from_weights(Weights::bundled().unwrap(), gctnet::Precision::F32).unwrap();
+    let (m, pruned) = pruner
+        .prune_images(&img1, &img2, &k1, &k2, &MatchOptions::default())
+        .unwrap();
+    let (f1, f2) = rendered_features();
+    let same = matching::match_features(f1, f2, &MatchOptions::default()).unwrap();
+    assert_eq!(
+        m.pixels(),
+        same.pixels(),
+        "prune_images matches as the steps do"
+    );
+    assert_eq!(pruned.inlier_mask.len(), m.len());
+    let gt = rendered_pose();
+    let pose = pruned.pose.expect("a pose").pose;
+    let (er, et) = (
+        rotation_error_deg(&pose.r, &gt.r),
+        angle_deg(&pose.t, &gt.t),
+    );
+    assert!(
+        er < 2.0 && et < 3.0,
+        "rotation {er:.2} deg, translation {et:.2} deg off"
+    );
+}
+
+#[test]
+fn kornia_sift_reproduces_opencv_on_motorcycle() {
+    // testdata/motorcycle/pairs_px.npy holds OpenCV's SIFT nearest-neighbour matches on
+    // these images, made by convert/make_motorcycle.py with the same options.
+    let m = matching::detect_and_match(
+        &GrayImage::open(data("motorcycle", "left.png")).unwrap(),
+        &GrayImage::open(data("motorcycle", "right.png")).unwrap(),
+        &MatchOptions::default(),
+    )
+    .unwrap();
+    let ours = m.pixels();
+    let cv = read_npy(data("motorcycle", "pairs_px.npy"))
+        .unwrap()
+        .to_f64();
+    let cv: Vec<&[f64]> = cv.chunks_exact(4).collect();
+    assert_eq!(ours.len(), cv.len());
+    let near = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 0.01);
+    let same = ours
+        .iter()
+        .filter(|o| cv.iter().any(|c| near(&o[..], c)))
+        .count();
+    assert!(
+        same as f64 > 0.9 * cv.len() as f64,
+        "{same} of {} matches equal OpenCV's",
+        cv.len()
+    );
+}
+
+#[test]
+fn grey_conversion_is_opencvs() {
+    // cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) of these RGB values, printed by OpenCV 5.1.
+    let rgb: Vec<u8> = vec![
+        255, 0, 0, 0, 255, 0, 10, 200, 37, 1, 2, 3, 250, 251, 252, 128, 64, 32, 7, 77, 177,
+    ];
+    let rgb = image::RgbImage::from_raw(7, 1, rgb).unwrap();
+    let g = GrayImage::from_image("rgb", &image::DynamicImage::ImageRgb8(rgb));
+    assert_eq!(g.pixels(), &[76.0, 150.0, 125.0, 2.0, 251.0, 79.0, 67.0]);
+}
+
+fn save(img: &image::DynamicImage, name: &str) -> PathBuf {
+    let path = tmp(name);
+    img.save(&path).expect("save test image");
+    path
+}
+
+/// A corner of each rendered view (small, so that detection is quick).
+fn left() -> image::DynamicImage {
+    matching::open_image(data("rendered", "left.png"))
+        .unwrap()
+        .crop_imm(0, 0, 200, 160)
+}
+
+fn right() -> image::DynamicImage {
+    matching::open_image(data("rendered", "right.png"))
+        .unwrap()
+        .crop_imm(0, 0, 200, 160)
+}
+
+fn run_match(a: &Path, b: &Path, extra: &[&str]) -> Output {
+    bin()
+        .arg("match")
+        .arg(a)
+        .arg(b)
+        .args(extra)
+        .output()
+        .expect("run gct-infer")
+}
+
+fn assert_fails_naming(o: &Output, file: &Path, what: &str) {
+    let err = stderr(o);
+    assert_eq!(o.status.code(), Some(1), "stderr: {err}");
+    assert!(
+        err.contains(&file.display().to_string()) && err.contains(what),
+        "stderr: {err}"
+    );
+    assert!(!err.contains("panicked"), "stderr: {err}");
+    assert_eq!(err.lines().count(), 1, "one line: {err}");
+}
+
+#[test]
+fn bad_images_are_clear_errors() {
+    let good = data("rendered", "left.png");
+    let missing = tmp("missing.png");
+    assert_fails_naming(&run_match(&missing, &good, &[]), &missing, "cannot read");
+
+    let text = tmp("not-an-image.png");
+    std::fs::write(&text, "these are not pixels\n").unwrap();
+    assert_fails_naming(&run_match(&good, &text, &[]), &text, "cannot read");
+
+    let tiny = save(&image::DynamicImage::new_luma8(1, 1), "one-pixel.png");
+    assert_fails_naming(&run_match(&tiny, &good, &[]), &tiny, "too small");
+
+    let blank = save(
+        &image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(96, 64, image::Luma([128]))),
+        "blank.png",
+    );
+    assert_fails_naming(&run_match(&blank, &good, &[]), &blank, "no SIFT keypoints");
+
+    // The library gives the same errors typed.
+    let e = GrayImage::open(&missing).unwrap_err();
+    assert!(matches!(e, ImageError::Read { .. }), "{e:?}");
+    let e =
+        matching::detect(&GrayImage::open(&blank).unwrap(), &MatchOptions::default()).unwrap_err();
+    assert!(matches!(e, ImageError::NoKeypoints { .. }), "{e:?}");
+    let e: Error = e.into();
+    assert!(e.to_string().contains("blank.png"), "{e}");
+}
+
+#[test]
+fn other_sizes_depths_and_channels_run() {
+    let opts = MatchOptions::default();
+    let base = matching::detect(&GrayImage::from_image("left", &left()), &opts).unwrap();
+
+    // 16-bit grey and RGBA give the same keypoints as the 8-bit grey image.
+    let deep = image::DynamicImage::ImageLuma16(left().to_luma16());
+    let deep = GrayImage::open(save(&deep, "left16.png")).unwrap();
+    let rgba = image::DynamicImage::ImageRgba8(left().to_rgba8());
+    let rgba = GrayImage::open(save(&rgba, "left-rgba.png")).unwrap();
+    for g in [&deep, &rgba] {
+        let f = matching::detect(g, &opts).unwrap();
+        assert_eq!(f.keypoints, base.keypoints, "{}", g.name());
+    }
+
+    // Images of different sizes (a crop of image 2) through the command line, with every
+    // output asked for.
+    let crop = save(&right().crop_imm(10, 5, 180, 150), "right-crop.png");
+    let json = tmp("crop.json");
+    let npz = tmp("crop.npz");
+    let png = tmp("crop-draw.png");
+    let left16 = tmp("left16.png");
+    let o = run_match(
+        &left16,
+        &crop,
+        &[
+            "--output",
+            json.to_str().unwrap(),
+            "--draw",
+            png.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "stderr: {}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("GUESSED"), "stdout: {out}");
+    for stage in ["decode", "detect", "match", "network", "pose", "draw"] {
+        assert!(out.contains(stage), "no {stage} time in: {out}");
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let r = &v["results"][0];
+    assert_eq!(r["intrinsics"], "guessed");
+    assert_eq!(r["image_size2"], serde_json::json!([180, 150]));
+    // Guessed K2: focal 1.2 x 180, principal point at the centre.
+    assert_eq!(r["K2"][0][0].as_f64(), Some(216.0));
+    assert_eq!(r["K2"][1][2].as_f64(), Some(75.0));
+    let n = r["n"].as_u64().unwrap() as usize;
+    assert_eq!(r["matches"].as_array().unwrap().len(), n);
+    assert_eq!(r["correspondences_px"].as_array().unwrap().len(), n);
+    for field in [
+        "inlier_mask",
+        "essential",
+        "pose",
+        "keypoints1",
+        "keypoints2",
+    ] {
+        assert!(!r[field].is_null(), "{field} missing");
+    }
+    let drawn = image::open(&png).unwrap();
+    assert_eq!(drawn.width(), 200 + 180);
+    assert!(drawn.height() > 160);
+
+    let o = run_match(&left16, &crop, &["--output", npz.to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "stderr: {}", stderr(&o));
+    let mut archive = npyz::npz::NpzArchive::open(&npz).unwrap();
+    let names: Vec<String> = archive.array_names().map(String::from).collect();
+    for field in [
+        "inlier_mask",
+        "essential",
+        "matches",
+        "keypoints1",
+        "correspondences_px",
+    ] {
+        assert!(names.iter().any(|x| x == field), "{field} not in {names:?}");
+    }
+    let shape = archive
+        .by_name("matches")
+        .unwrap()
+        .unwrap()
+        .shape()
+        .to_vec();
+    assert_eq!(shape, vec![n as u64, 2]);
+}
+
+#[test]
+fn flags_are_checked() {
+    let good = data("rendered", "left.png");
+    for flags in [
+        &["--ratio", "1.5"][..],
+        &["--max-keypoints", "0"],
+        &["--draw", "out.bmp"],
+        &["--output", "out.txt"],
+        &["--k1", "1,1,1,1"],
+    ] {
+        let o = run_match(&good, &good, flags);
+        assert_eq!(o.status.code(), Some(2), "{flags:?}: {}", stderr(&o));
+    }
+}
