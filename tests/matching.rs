@@ -170,10 +170,75 @@ fn kornia_sift_reproduces_opencv_on_motorcycle() {
         .filter(|o| cv.iter().any(|c| near(&o[..], c)))
         .count();
     assert!(
-        same as f64 > 0.9 * cv.len() as f64,
+        same as f64 > 0.99 * cv.len() as f64,
         "{same} of {} matches equal OpenCV's",
         cv.len()
     );
+}
+
+#[test]
+fn nearest_neighbours_equal_brute_force() {
+    // Integer descriptors like SIFT's, from a fixed linear congruential sequence, with a
+    // few exact duplicates in image 2 so that ties occur (the first index must win).
+    let mut state = 12345u64;
+    let mut next = || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 33) % 8) as f32
+    };
+    let mut features = |n: usize| Features {
+        keypoints: (0..n)
+            .map(|i| matching::Keypoint {
+                x: i as f64,
+                y: 0.0,
+                size: 1.0,
+                angle: 0.0,
+                response: 1.0,
+            })
+            .collect(),
+        descriptors: (0..n).map(|_| std::array::from_fn(|_| next())).collect(),
+    };
+    let f1 = features(300);
+    let mut f2 = features(700);
+    for i in 0..50 {
+        f2.descriptors[600 + i] = f2.descriptors[i];
+        f2.descriptors[i * 3] = f1.descriptors[i];
+    }
+    let sq = |a: &[f32], b: &[f32]| -> f64 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| f64::from(x - y) * f64::from(x - y))
+            .sum()
+    };
+    for ratio in [None, Some(0.9f32)] {
+        let opts = MatchOptions {
+            ratio,
+            ..MatchOptions::default()
+        };
+        let m = matching::match_features(&f1, &f2, &opts).unwrap();
+        let mut expected = Vec::new();
+        for (i, a) in f1.descriptors.iter().enumerate() {
+            let d: Vec<f64> = f2.descriptors.iter().map(|b| sq(a, b)).collect();
+            let j = (0..d.len()).fold(0, |j, k| if d[k] < d[j] { k } else { j });
+            let second = (0..d.len())
+                .filter(|&k| k != j)
+                .map(|k| d[k])
+                .fold(f64::INFINITY, f64::min);
+            let keep = ratio.is_none_or(|r| d[j] < f64::from(r) * f64::from(r) * second);
+            if keep {
+                expected.push([i, j]);
+            }
+        }
+        assert_eq!(m.matches, expected, "ratio {ratio:?}");
+        // Without the test every descriptor is matched; with it, the exact copies are among
+        // the survivors but most random ones are not.
+        let n = m.matches.len();
+        match ratio {
+            None => assert_eq!(n, f1.len()),
+            Some(_) => assert!(n > 20 && n < f1.len() / 2, "{n} pass the ratio test"),
+        }
+    }
 }
 
 #[test]

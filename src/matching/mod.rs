@@ -27,9 +27,9 @@ use std::path::{Path, PathBuf};
 
 use image::DynamicImage;
 use kornia_imgproc::features::{
-    l2_sq, sift_detect_and_compute, sift_match_descriptors, FirstOctave, SiftConfig, SiftWorkspace,
-    DESCR_LEN,
+    sift_detect_and_compute, FirstOctave, SiftConfig, SiftWorkspace, DESCR_LEN,
 };
+use nalgebra::DMatrix;
 
 /// Length of a SIFT descriptor.
 pub const DESCRIPTOR_LEN: usize = DESCR_LEN;
@@ -430,31 +430,90 @@ pub fn match_features(
             });
         }
     }
-    let flat = |f: &Features| -> Vec<f32> { f.descriptors.iter().flatten().copied().collect() };
-    let (d1, d2) = (flat(f1), flat(f2));
-    // A ratio of 1 switches kornia's test off: the plain nearest neighbour.
-    let pairs = sift_match_descriptors(
-        &d1,
-        f1.len(),
-        &d2,
-        f2.len(),
-        options.ratio.unwrap_or(1.0),
-        false,
-    );
-    let matches: Vec<[usize; 2]> = pairs
-        .iter()
-        .map(|&[i, j]| [i as usize, j as usize])
-        .collect();
-    let distances = matches
-        .iter()
-        .map(|&[i, j]| l2_sq(&f1.descriptors[i], &f2.descriptors[j]).sqrt())
-        .collect();
+    for (name, f) in [("features of image 1", f1), ("features of image 2", f2)] {
+        if let Some(i) = f
+            .descriptors
+            .iter()
+            .position(|d| d.iter().any(|v| !v.is_finite()))
+        {
+            return Err(ImageError::Invalid {
+                image: name.into(),
+                reason: format!("descriptor {i} holds a non-finite value"),
+            });
+        }
+    }
+    let (matches, distances) = nearest_neighbours(f1, f2, options.ratio);
     Ok(ImageMatches {
         keypoints1: f1.keypoints.clone(),
         keypoints2: f2.keypoints.clone(),
         matches,
         distances,
     })
+}
+
+/// Rows of image 1's descriptors per block of the distance computation: bounds the
+/// memory to `BLOCK x n2` distances whatever the keypoint counts.
+const BLOCK: usize = 256;
+
+/// For each descriptor of `f1`, the index of its L2 nearest neighbour in `f2` (the
+/// first on ties) and the distance, kept when it passes the ratio test.
+///
+/// Squared distances come from `|a|^2 + |b|^2 - 2 a.b` with the products as one matrix
+/// product per block, far cheaper than one distance at a time (README, "Time per stage").
+/// In f64 this is exact for SIFT descriptors, which hold integers below 256 (OpenCV
+/// rounds them; so does kornia), so the choice equals the direct computation's.
+fn nearest_neighbours(
+    f1: &Features,
+    f2: &Features,
+    ratio: Option<f32>,
+) -> (Vec<[usize; 2]>, Vec<f32>) {
+    use rayon::prelude::*;
+    let (n1, n2) = (f1.len(), f2.len());
+    if n1 == 0 || n2 == 0 {
+        return (Vec::new(), Vec::new());
+    }
+    let to_f64 = |d: &[[f32; DESCRIPTOR_LEN]]| {
+        DMatrix::from_row_iterator(
+            d.len(),
+            DESCRIPTOR_LEN,
+            d.iter().flatten().map(|&v| f64::from(v)),
+        )
+    };
+    let b = to_f64(&f2.descriptors);
+    let b_sq: Vec<f64> = b.row_iter().map(|r| r.norm_squared()).collect();
+    let best: Vec<(usize, f64, f64)> = f1
+        .descriptors
+        .par_chunks(BLOCK)
+        .flat_map_iter(|rows| {
+            let a = to_f64(rows);
+            let dots = &a * b.transpose();
+            (0..rows.len())
+                .map(|i| {
+                    let a_sq = a.row(i).norm_squared();
+                    let (mut j_best, mut best, mut second) = (0, f64::INFINITY, f64::INFINITY);
+                    for j in 0..n2 {
+                        let d = (a_sq + b_sq[j] - 2.0 * dots[(i, j)]).max(0.0);
+                        if d < best {
+                            (second, best, j_best) = (best, d, j);
+                        } else if d < second {
+                            second = d;
+                        }
+                    }
+                    (j_best, best, second)
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let ratio_sq = ratio.map(|r| f64::from(r) * f64::from(r));
+    best.into_iter()
+        .enumerate()
+        // Lowe's test on squared distances; a lone candidate (no second) passes.
+        .filter(|(_, (_, d, second))| match ratio_sq {
+            Some(r2) => second.is_infinite() || *d < r2 * second,
+            None => true,
+        })
+        .map(|(i, (j, d, _))| ([i, j], d.sqrt() as f32))
+        .unzip()
 }
 
 /// [`detect`] on both images, then [`match_features`].
