@@ -237,6 +237,10 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
+    /// An image cannot be read or matched (feature `images`).
+    #[cfg(feature = "images")]
+    #[error(transparent)]
+    Image(#[from] crate::matching::ImageError),
     /// A tensor operation failed (an internal error).
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),

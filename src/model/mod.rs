@@ -128,7 +128,7 @@ impl Config {
             ("aff_reduction", self.aff_reduction),
             ("attention_reduction", self.attention_reduction),
         ] {
-            if self.channels % d != 0 {
+            if !self.channels.is_multiple_of(d) {
                 return fail(key, &d, format!("must divide channels = {}", self.channels));
             }
         }
