@@ -128,6 +128,65 @@ pub struct DataError {
     pub reason: String,
 }
 
+/// What kind of defect a [`DatasetError`] reports, so that a caller can skip bad pairs
+/// and still stop on a file it cannot read at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DatasetErrorKind {
+    /// The file cannot be opened, listed or decoded (truncated, not HDF5 or `.npz`).
+    Unreadable,
+    /// A group (HDF5) or array (`.npz`) the format requires is absent.
+    Missing,
+    /// A dataset or array has another shape than the format defines.
+    BadShape,
+    /// A dataset or array has an element type the format does not allow.
+    BadDtype,
+    /// A pair has fewer correspondences than the network accepts.
+    TooFewPoints,
+    /// A coordinate, rotation or translation holds a NaN or an infinity.
+    NonFinite,
+}
+
+/// A defect in an evaluation data set (an OANet-format HDF5 file or a directory of
+/// `.npz` pairs), naming the file, the group or array, and the pair.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{}{}{}: {reason}", file.display(), group.as_ref().map(|g| format!(", group `{g}`")).unwrap_or_default(), pair.as_ref().map(|p| format!(", pair {p}")).unwrap_or_default())]
+pub struct DatasetError {
+    /// The file at fault (the HDF5 file, or the pair's `.npz`).
+    pub file: PathBuf,
+    /// The HDF5 group or `.npz` array at fault, where there is one.
+    pub group: Option<String>,
+    /// The pair at fault (its dataset name in the HDF5 groups), where there is one.
+    pub pair: Option<String>,
+    /// What kind of defect it is.
+    pub kind: DatasetErrorKind,
+    /// What is wrong, in words.
+    pub reason: String,
+}
+
+impl DatasetError {
+    /// An error about `file`, optionally about one group (or array) and one pair.
+    pub fn new(
+        file: &std::path::Path,
+        group: Option<&str>,
+        pair: Option<&str>,
+        kind: DatasetErrorKind,
+        reason: impl Into<String>,
+    ) -> Self {
+        Self {
+            file: file.to_path_buf(),
+            group: group.map(str::to_owned),
+            pair: pair.map(str::to_owned),
+            kind,
+            reason: reason.into(),
+        }
+    }
+
+    /// Whether only this pair is bad and the rest of the file may still be read.
+    pub fn is_pair_error(&self) -> bool {
+        self.pair.is_some()
+    }
+}
+
 /// The library's top-level error.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -140,6 +199,15 @@ pub enum Error {
     /// A data file is unusable.
     #[error(transparent)]
     Data(#[from] DataError),
+    /// An evaluation data set is unusable.
+    #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    /// An evaluation method that this build does not provide.
+    #[error("evaluation method `{method}` is not available in this build (it has only `network`)")]
+    MethodUnavailable {
+        /// The method's name, as `gct-infer eval --methods` spells it.
+        method: &'static str,
+    },
     /// The geometry after the network failed for one pair (e.g. a degenerate system).
     #[error("pair {pair}: {source}")]
     Geometry {

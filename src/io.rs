@@ -93,6 +93,35 @@ pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, DataError> {
 /// Parses `.npy` bytes; the error is a sentence without the file name.
 pub fn parse_npy(bytes: impl Read) -> Result<Array, String> {
     let npy = npyz::NpyFile::new(bytes).map_err(|e| format!("not a valid .npy file: {e}"))?;
+    decode_npy(npy)
+}
+
+/// Reads every array of a `.npz` archive (stored or deflated, as `np.savez` and
+/// `np.savez_compressed` write them), in the archive's order.
+pub fn read_npz(path: impl AsRef<Path>) -> Result<Vec<(String, Array)>, DataError> {
+    let path = path.as_ref();
+    let mut zip = npyz::npz::NpzArchive::open(path)
+        .map_err(|e| fail(path, format!("not a readable .npz archive: {e}")))?;
+    let names: Vec<String> = zip.array_names().map(str::to_owned).collect();
+    let mut out = Vec::with_capacity(names.len());
+    for name in names {
+        let npy = zip
+            .by_name(&name)
+            .map_err(|e| {
+                fail(
+                    path,
+                    format!("array `{name}`: not a valid .npy member: {e}"),
+                )
+            })?
+            .ok_or_else(|| fail(path, format!("array `{name}` is listed but absent")))?;
+        let array =
+            decode_npy(npy).map_err(|reason| fail(path, format!("array `{name}`: {reason}")))?;
+        out.push((name, array));
+    }
+    Ok(out)
+}
+
+fn decode_npy<R: Read>(npy: npyz::NpyFile<R>) -> Result<Array, String> {
     if npy.order() == npyz::Order::Fortran {
         return Err("Fortran-ordered array: save it with np.ascontiguousarray first".into());
     }

@@ -10,19 +10,25 @@
 //! - [`geometry`]: eight-point, epipolar distances, pose with OpenCV `recoverPose`
 //!   semantics, pose-error metrics; f64, no candle.
 //! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.
+//! - [`dataset`]: evaluation sets with ground truth (OANet-format HDF5, `.npz` pairs);
+//!   [`eval`]: the paper's metrics over them, per method.
 //!
 //! ```text
 //! cargo run --release -- testdata/motorcycle/pairs.npy
 //! ```
 #![warn(missing_docs)]
 pub mod api;
+pub mod dataset;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod io;
 pub mod model;
 pub mod weights;
 
 pub use api::{Matches, Options, PoseFrom, Precision, Pruned, Pruner};
-pub use error::{DataError, Error, InputError, Result, WeightsError};
+pub use error::{
+    DataError, DatasetError, DatasetErrorKind, Error, InputError, Result, WeightsError,
+};
 pub use model::{Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

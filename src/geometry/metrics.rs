@@ -98,17 +98,7 @@ pub fn map_at(errors: &[(f64, f64)], max_degrees: u32) -> f64 {
     if n_th == 0 || errors.is_empty() {
         return f64::NAN;
     }
-    let degrees: Vec<f64> = errors
-        .iter()
-        .map(|&(q, t)| {
-            let (dq, dt) = (q * 180.0 / PI, t * 180.0 / PI);
-            if dq.is_nan() || dt.is_nan() {
-                f64::NAN
-            } else {
-                dq.max(dt)
-            }
-        })
-        .collect();
+    let degrees: Vec<f64> = errors.iter().map(worst_degrees).collect();
     let n = errors.len() as f64;
     let total: f64 = (1..=n_th)
         .map(|k| {
@@ -117,6 +107,70 @@ pub fn map_at(errors: &[(f64, f64)], max_degrees: u32) -> f64 {
         })
         .sum();
     total / f64::from(n_th)
+}
+
+/// `max(err_q, err_t)` of one pair in degrees; NaN when either error is NaN.
+fn worst_degrees(&(q, t): &(f64, f64)) -> f64 {
+    let (dq, dt) = (q * 180.0 / PI, t * 180.0 / PI);
+    if dq.is_nan() || dt.is_nan() {
+        f64::NAN
+    } else {
+        dq.max(dt)
+    }
+}
+
+/// The exact area under the cumulative pose-error curve up to `threshold_degrees`,
+/// normalised to `[0, 1]`, as SuperGlue-style papers report AUC@5/10/20.
+///
+/// The curve joins `(0, 0)` and, for each pair in order of `max(err_q, err_t)` `e`, the
+/// point `(e, share of pairs with an error up to e)` by straight lines, and runs flat
+/// from the last error below the threshold to the threshold (trapezoidal integration,
+/// no binning). `errors` are radians as in [`map_at`]; a NaN error is never recalled.
+/// With no pairs or a threshold that is not positive the area is undefined: NaN.
+pub fn pose_auc(errors: &[(f64, f64)], threshold_degrees: f64) -> f64 {
+    if errors.is_empty() || threshold_degrees.is_nan() || threshold_degrees <= 0.0 {
+        return f64::NAN;
+    }
+    let mut worst: Vec<f64> = errors
+        .iter()
+        .map(|e| {
+            let d = worst_degrees(e);
+            if d.is_nan() {
+                f64::INFINITY
+            } else {
+                d
+            }
+        })
+        .collect();
+    worst.sort_by(f64::total_cmp);
+    let n = worst.len() as f64;
+    let (mut area, mut x0, mut y0) = (0.0, 0.0, 0.0);
+    for (i, &x) in worst.iter().enumerate() {
+        if x >= threshold_degrees {
+            break;
+        }
+        let y = (i + 1) as f64 / n;
+        area += (x - x0) * (y0 + y) / 2.0;
+        (x0, y0) = (x, y);
+    }
+    area += (threshold_degrees - x0) * y0;
+    area / threshold_degrees
+}
+
+/// The median of the values (the mean of the middle two for an even count), as
+/// `np.median` computes it; NaN for no values or when any value is NaN.
+pub fn median(values: &[f64]) -> f64 {
+    if values.is_empty() || values.iter().any(|v| v.is_nan()) {
+        return f64::NAN;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        (v[m - 1] + v[m]) / 2.0
+    }
 }
 
 /// Precision, recall and F1 of a predicted inlier mask against labels.

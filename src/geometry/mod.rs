@@ -33,8 +33,8 @@ pub use eight_point::{
 };
 pub use epipolar::{sampson_distance, symmetric_epipolar_distance};
 pub use metrics::{
-    map_at, pose_error, precision_recall_f1, quaternion_from_matrix, try_precision_recall_f1, Prf,
-    FAILED_POSE_ERROR,
+    map_at, median, pose_auc, pose_error, precision_recall_f1, quaternion_from_matrix,
+    try_precision_recall_f1, Prf, FAILED_POSE_ERROR,
 };
 pub use pose::{
     decompose_essential, evaluation_pose, recover_pose, recover_pose_candidates, Pose,

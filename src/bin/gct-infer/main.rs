@@ -2,6 +2,7 @@
 //! A thin shell: it parses flags, calls the library, and prints.
 
 mod bench;
+mod eval;
 mod output;
 
 use std::io::IsTerminal;
@@ -55,6 +56,8 @@ struct Cli {
 enum Command {
     /// Time the forward pass in-process (warm-up, repeated runs, median and spread).
     Bench(bench::BenchArgs),
+    /// Evaluate pose and inlier metrics on data sets with ground truth (OANet HDF5, .npz pairs).
+    Eval(eval::EvalArgs),
 }
 
 /// Flags shared by inference and the benchmark.
@@ -144,6 +147,7 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Some(Command::Bench(args)) => bench::run(&args),
+        Some(Command::Eval(args)) => eval::run(&args),
         None => infer(&cli.infer),
     };
     match result {

@@ -1,0 +1,475 @@
+//! Evaluation: the summary metrics equal the authors' formulas as Python computes them
+//! (convert/eval_metrics.py on convert/evaluate.py, numbers made by
+//! convert/make_eval_data.py), the OANet-format HDF5 reader returns what h5py wrote
+//! (default and `libver='latest'` layouts), the `.npz` directory reader, and
+//! `gct-infer eval`: its JSON keys, per-pair output, and a clear error naming file,
+//! group and pair for every kind of malformed input (or a count with `--skip-bad`).
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+use gctnet::dataset::{Dataset, NpzDir, OanetFile};
+use gctnet::eval::{summarise, Method, PairRecord};
+use gctnet::geometry::{precision_recall_f1, FAILED_POSE_ERROR};
+use gctnet::io::{read_npz, write_npz, Array, ArrayData};
+use gctnet::DatasetErrorKind;
+use serde_json::Value;
+
+fn oanet(name: &str) -> PathBuf {
+    common::testdata().join("oanet").join(name)
+}
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_gct-infer"))
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn tmp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("gctnet-eval-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    dir
+}
+
+#[test]
+fn summary_metrics_equal_the_python_formulas() {
+    let path = common::testdata().join("eval_metrics/cases.json");
+    let cases: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let cases = cases.as_array().unwrap();
+    assert!(cases.len() >= 5);
+    for case in cases {
+        let name = case["name"].as_str().unwrap();
+        let bools = |v: &Value| -> Vec<bool> {
+            v.as_array()
+                .unwrap()
+                .iter()
+                .map(|b| b.as_bool().unwrap())
+                .collect()
+        };
+        let records: Vec<PairRecord> = case["errors_rad"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(case["masks"].as_array().unwrap())
+            .map(|(e, m)| {
+                let (q, t) = (e[0].as_f64().unwrap(), e[1].as_f64().unwrap());
+                let (pred, labels) = (bools(&m["predicted"]), bools(&m["labels"]));
+                PairRecord {
+                    method: Method::Network,
+                    seed: 0,
+                    err_q: q,
+                    err_t: t,
+                    failed: (q, t) == FAILED_POSE_ERROR,
+                    prf: precision_recall_f1(&pred, &labels),
+                    n: pred.len(),
+                    labelled: labels.iter().filter(|&&l| l).count(),
+                    predicted: pred.iter().filter(|&&p| p).count(),
+                    ms: 0.0,
+                }
+            })
+            .collect();
+        let got = summarise(&records);
+        let want = &case["expected"];
+        let mut compared = 0;
+        for (key, value) in got.fields() {
+            if key == "ms_per_pair" {
+                continue;
+            }
+            let expected = want[key]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{name}: no `{key}`"));
+            assert!(
+                (value - expected).abs() <= 1e-9,
+                "{name}: {key} = {value}, Python {expected}"
+            );
+            compared += 1;
+        }
+        assert_eq!(compared, 12, "{name}");
+    }
+}
+
+fn expected_arrays() -> Vec<(String, Array)> {
+    read_npz(oanet("expected.npz")).expect("expected.npz")
+}
+
+fn expected(arrays: &[(String, Array)], key: &str) -> Vec<f64> {
+    arrays
+        .iter()
+        .find(|(k, _)| k == key)
+        .unwrap_or_else(|| panic!("expected.npz has no {key}"))
+        .1
+        .to_f64()
+}
+
+#[test]
+fn hdf5_reader_returns_what_h5py_wrote_in_both_layouts() {
+    let arrays = expected_arrays();
+    for file in ["synthetic-default.hdf5", "synthetic-latest.hdf5"] {
+        let mut data = OanetFile::open(oanet(file)).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(data.len(), 4, "{file}");
+        for i in 0..4 {
+            let pair = data.read(i).unwrap_or_else(|e| panic!("{e}"));
+            assert_eq!(pair.name, i.to_string());
+            let xs: Vec<f64> = pair.correspondences.iter().flatten().copied().collect();
+            assert_eq!(xs, expected(&arrays, &format!("xs_{i}")), "{file} pair {i}");
+            let ys = expected(&arrays, &format!("ys_{i}"));
+            let labels: Vec<bool> = ys.iter().map(|&d| d < 1e-4).collect();
+            assert_eq!(pair.labels, labels, "{file} pair {i}");
+            assert!(labels.iter().any(|&l| l) && labels.iter().any(|&l| !l));
+            let r: Vec<f64> = pair.gt.r.transpose().iter().copied().collect();
+            assert_eq!(r, expected(&arrays, &format!("Rs_{i}")), "{file} pair {i}");
+            let t: Vec<f64> = pair.gt.t.iter().copied().collect();
+            assert_eq!(t, expected(&arrays, &format!("ts_{i}")), "{file} pair {i}");
+        }
+    }
+}
+
+#[test]
+fn hdf5_errors_name_file_group_and_pair() {
+    let open_err = |file: &str| OanetFile::open(oanet(file)).unwrap_err();
+    let e = open_err("missing-group.hdf5");
+    assert_eq!(e.kind, DatasetErrorKind::Missing);
+    assert_eq!(e.group.as_deref(), Some("ys"));
+    assert!(e.to_string().contains("missing-group.hdf5") && e.to_string().contains("`ys`"));
+
+    let e = open_err("missing-pair.hdf5");
+    assert_eq!(e.group.as_deref(), Some("Rs"), "{e}");
+
+    let read_err = |file: &str, ok: usize, bad: usize| {
+        let mut data = OanetFile::open(oanet(file)).unwrap();
+        data.read(ok).unwrap_or_else(|e| panic!("{file}: {e}"));
+        data.read(bad).unwrap_err()
+    };
+    let e = read_err("bad-shape.hdf5", 0, 1);
+    assert_eq!(
+        (e.kind, e.group.as_deref(), e.pair.as_deref()),
+        (DatasetErrorKind::BadShape, Some("xs"), Some("1"))
+    );
+    assert!(e.to_string().contains("[1, 256, 3]"), "{e}");
+    let e = read_err("bad-dtype.hdf5", 0, 2);
+    assert_eq!(
+        (e.kind, e.group.as_deref(), e.pair.as_deref()),
+        (DatasetErrorKind::BadDtype, Some("Rs"), Some("2"))
+    );
+
+    // Cut at two thirds: the reader must report it, for the file or for a pair.
+    let truncated = oanet("truncated.hdf5");
+    let e = match OanetFile::open(&truncated) {
+        Err(e) => e,
+        Ok(mut data) => (0..data.len())
+            .find_map(|i| data.read(i).err())
+            .expect("a truncated file must not read as complete"),
+    };
+    assert!(e.to_string().contains("truncated.hdf5"), "{e}");
+}
+
+#[test]
+fn npz_directory_reads_the_bundled_real_set() {
+    let dir = common::testdata().join("stereo_pairs");
+    let mut data = Dataset::open(&dir).unwrap();
+    assert_eq!(data.len(), 14);
+    let mut labelled = 0;
+    for i in 0..data.len() {
+        let pair = data.read(i).unwrap();
+        assert_eq!(pair.correspondences.len(), 2000, "{}", pair.name);
+        // Labels are stored both as a mask and as GT distances: the chessboard labels
+        // are the epipolar rule itself, Motorcycle's (from the GT disparity) imply it.
+        let arrays = read_npz(&pair.file).unwrap();
+        let ys = &arrays.iter().find(|(k, _)| k == "ys").unwrap().1;
+        let from_ys: Vec<bool> = ys.to_f64().iter().map(|&d| d < 1e-4).collect();
+        if pair.name == "motorcycle" {
+            assert!(pair.labels.iter().zip(&from_ys).all(|(&l, &e)| !l || e));
+        } else {
+            assert_eq!(pair.labels, from_ys, "{}", pair.name);
+        }
+        let rtr = pair.gt.r.transpose() * pair.gt.r;
+        assert!((rtr - nalgebra::Matrix3::identity()).norm() < 1e-9);
+        assert!((pair.gt.t.norm() - 1.0).abs() < 1e-9);
+        labelled += pair.labels.iter().filter(|&&l| l).count();
+    }
+    assert!(labelled > 14 * 100, "{labelled} labelled inliers");
+}
+
+#[test]
+fn npz_errors_name_file_and_array() {
+    let dir = tmp_dir("npz");
+    let f64s = |shape: Vec<usize>, v: Vec<f64>| Array {
+        shape,
+        data: ArrayData::F64(v),
+    };
+    let xs = f64s(vec![64, 4], vec![0.1; 256]);
+    let r = f64s(
+        vec![3, 3],
+        vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+    );
+    let labels = Array {
+        shape: vec![64],
+        data: ArrayData::Bool(vec![true; 64]),
+    };
+    write_npz(
+        dir.join("a_no_t.npz"),
+        &[
+            ("xs".into(), xs.clone()),
+            ("R".into(), r.clone()),
+            ("labels".into(), labels.clone()),
+        ],
+    )
+    .unwrap();
+    write_npz(
+        dir.join("b_int_labels.npz"),
+        &[
+            ("xs".into(), xs.clone()),
+            ("R".into(), r.clone()),
+            ("t".into(), f64s(vec![3], vec![1.0, 0.0, 0.0])),
+            (
+                "labels".into(),
+                Array {
+                    shape: vec![64],
+                    data: ArrayData::I64(vec![1; 64]),
+                },
+            ),
+        ],
+    )
+    .unwrap();
+    write_npz(
+        dir.join("c_short_labels.npz"),
+        &[
+            ("xs".into(), xs),
+            ("R".into(), r),
+            ("t".into(), f64s(vec![3, 1], vec![1.0, 0.0, 0.0])),
+            (
+                "labels".into(),
+                Array {
+                    shape: vec![63],
+                    data: ArrayData::Bool(vec![true; 63]),
+                },
+            ),
+        ],
+    )
+    .unwrap();
+    let data = NpzDir::open(&dir).unwrap();
+    let e = data.read(0).unwrap_err();
+    assert_eq!(
+        (e.kind, e.group.as_deref()),
+        (DatasetErrorKind::Missing, Some("t"))
+    );
+    assert!(e.to_string().contains("a_no_t.npz"), "{e}");
+    let e = data.read(1).unwrap_err();
+    assert_eq!(
+        (e.kind, e.group.as_deref()),
+        (DatasetErrorKind::BadDtype, Some("labels"))
+    );
+    let e = data.read(2).unwrap_err();
+    assert_eq!(
+        (e.kind, e.group.as_deref()),
+        (DatasetErrorKind::BadShape, Some("labels"))
+    );
+    assert!(NpzDir::open(tmp_dir("empty")).is_err());
+}
+
+fn eval_json(args: &[&str]) -> Value {
+    let out = bin().arg("eval").args(args).arg("--json").output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    serde_json::from_slice(&out.stdout).expect("JSON on stdout")
+}
+
+const KEYS: [&str; 13] = [
+    "map5",
+    "map10",
+    "map20",
+    "auc5",
+    "auc10",
+    "auc20",
+    "precision",
+    "recall",
+    "f1",
+    "median_err_q",
+    "median_err_t",
+    "failures",
+    "ms_per_pair",
+];
+
+#[test]
+fn cli_json_has_the_fixed_keys_and_both_layouts_agree() {
+    let default = oanet("synthetic-default.hdf5");
+    let latest = oanet("synthetic-latest.hdf5");
+    let a = eval_json(&[default.to_str().unwrap()]);
+    let b = eval_json(&[latest.to_str().unwrap()]);
+    assert_eq!(a["pairs"], 4);
+    let mut top: Vec<&str> = a.as_object().unwrap().keys().map(String::as_str).collect();
+    top.sort_unstable();
+    assert_eq!(top, ["methods", "pairs"]);
+    let m = a["methods"]["network"].as_object().unwrap();
+    let mut keys: Vec<&str> = m.keys().map(String::as_str).collect();
+    keys.sort_unstable();
+    let mut want = KEYS.to_vec();
+    want.sort_unstable();
+    assert_eq!(keys, want);
+    for k in KEYS {
+        let v = m[k].as_f64().unwrap();
+        if k.starts_with("map")
+            || k.starts_with("auc")
+            || ["precision", "recall", "f1"].contains(&k)
+        {
+            assert!((0.0..=1.0).contains(&v), "{k} = {v}");
+        }
+        if k != "ms_per_pair" {
+            assert_eq!(m[k], b["methods"]["network"][k], "{k}: layouts disagree");
+        }
+    }
+    assert!(m["median_err_q"].as_f64().unwrap() <= 180.0);
+    assert!(m["failures"].is_u64());
+}
+
+#[test]
+fn cli_per_pair_output_matches_the_summary() {
+    let dir = tmp_dir("rows");
+    let rows_json = dir.join("rows.json");
+    let rows_csv = dir.join("rows.csv");
+    let data = oanet("synthetic-latest.hdf5");
+    let data = data.to_str().unwrap();
+    let summary = eval_json(&[
+        data,
+        "--limit",
+        "3",
+        "--output",
+        rows_json.to_str().unwrap(),
+    ]);
+    assert_eq!(summary["pairs"], 3);
+    let rows: Value = serde_json::from_str(&std::fs::read_to_string(&rows_json).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    let mean_p = rows
+        .iter()
+        .map(|r| r["precision"].as_f64().unwrap())
+        .sum::<f64>()
+        / 3.0;
+    assert!((mean_p - summary["methods"]["network"]["precision"].as_f64().unwrap()).abs() < 1e-12);
+    assert_eq!(rows[1]["pair"], "1");
+    assert_eq!(rows[1]["n"], 256);
+
+    let out = bin()
+        .args([
+            "eval",
+            data,
+            "--limit",
+            "2",
+            "--output",
+            rows_csv.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("mAP@5") && text.contains("network"), "{text}");
+    let csv = std::fs::read_to_string(&rows_csv).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 3);
+    assert!(lines[0].starts_with("data,pair,method,seed,n,"));
+}
+
+fn eval_fails(args: &[&str]) -> (i32, String) {
+    let out = bin().arg("eval").args(args).output().unwrap();
+    let err = stderr(&out);
+    assert!(!err.contains("panicked"), "{err}");
+    (out.status.code().unwrap_or(-1), err)
+}
+
+#[test]
+fn cli_errors_name_file_group_and_pair_and_skip_bad_counts() {
+    for (file, group, pair) in [
+        ("too-few.hdf5", "`xs`", Some("pair 1")),
+        ("bad-shape.hdf5", "`xs`", Some("pair 1")),
+        ("bad-dtype.hdf5", "`Rs`", Some("pair 2")),
+        ("missing-group.hdf5", "`ys`", None),
+        ("missing-pair.hdf5", "`Rs`", None),
+    ] {
+        let path = oanet(file);
+        let path = path.to_str().unwrap();
+        let (code, err) = eval_fails(&[path]);
+        assert_eq!(code, 1, "{file}: {err}");
+        assert!(err.contains(file) && err.contains(group), "{file}: {err}");
+        if let Some(pair) = pair {
+            assert!(err.contains(pair), "{file}: {err}");
+            let v = eval_json(&[path, "--skip-bad"]);
+            assert_eq!(v["pairs"], 3, "{file}");
+        }
+    }
+    let path = oanet("truncated.hdf5");
+    let (code, err) = eval_fails(&[path.to_str().unwrap()]);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("truncated.hdf5"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
+#[test]
+fn cli_methods_without_an_implementation_are_refused_clearly() {
+    let data = oanet("synthetic-default.hdf5");
+    let data = data.to_str().unwrap();
+    for m in ["robust", "network,network+robust"] {
+        let (code, err) = eval_fails(&[data, "--methods", m]);
+        assert_eq!(code, 1, "{err}");
+        assert!(err.contains("has only `network`"), "{err}");
+    }
+    let (code, err) = eval_fails(&[data, "--methods", "magic"]);
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("network+robust"), "{err}");
+    let (code, _) = eval_fails(&[data, "--output", "rows.txt"]);
+    assert_eq!(code, 2);
+}
+
+/// The bundled evaluation sets load and evaluate end to end (network only).
+#[test]
+fn cli_evaluates_a_directory_of_npz_pairs() {
+    let dir = common::testdata().join("stereo_pairs");
+    let v = eval_json(&[dir.to_str().unwrap(), "--limit", "2"]);
+    assert_eq!(v["pairs"], 2);
+}
+
+fn resident_mib(field: &str) -> f64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let line = status.lines().find(|l| l.starts_with(field)).unwrap();
+    let kib: f64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
+    kib / 1024.0
+}
+
+/// The memory check (not part of the suite): streams every pair of a large generated
+/// file (`convert/make_eval_data.py --large PATH --pairs 20000`) and requires the
+/// resident memory to stay flat. Run with
+/// `GCTNET_LARGE_HDF5=PATH cargo test --release --test eval -- --ignored --nocapture`.
+#[test]
+#[ignore]
+fn reading_a_large_hdf5_file_keeps_memory_flat() {
+    let Ok(path) = std::env::var("GCTNET_LARGE_HDF5") else {
+        panic!("set GCTNET_LARGE_HDF5 to a file made by convert/make_eval_data.py --large");
+    };
+    let mut data = Dataset::open(&path).unwrap();
+    let step = (data.len() / 10).max(1);
+    let mut after_first_step = None;
+    let mut values = 0usize;
+    for i in 0..data.len() {
+        let pair = data.read(i).unwrap_or_else(|e| panic!("{e}"));
+        values += pair.correspondences.len();
+        if (i + 1) % step == 0 {
+            let (rss, peak) = (resident_mib("VmRSS:"), resident_mib("VmHWM:"));
+            println!("{} pairs read: RSS {rss:.1} MiB, peak {peak:.1} MiB", i + 1);
+            after_first_step.get_or_insert(peak);
+        }
+    }
+    let peak = resident_mib("VmHWM:");
+    let first = after_first_step.unwrap();
+    println!(
+        "{} pairs, {values} correspondences: peak {first:.1} MiB after the first tenth, {peak:.1} MiB at the end",
+        data.len()
+    );
+    assert!(
+        peak - first < 16.0,
+        "resident memory grew by {:.1} MiB",
+        peak - first
+    );
+}
