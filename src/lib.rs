@@ -14,13 +14,17 @@
 //! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.
 //! - [`matching`] (feature `images`, on by default): SIFT keypoints and nearest-neighbour
 //!   matches from two images, the network's input; drawing of the result.
+//! - [`dataset`]: evaluation sets with ground truth (OANet-format HDF5, `.npz` pairs);
+//!   [`eval`]: the paper's metrics over them, per method.
 //!
 //! ```text
 //! cargo run --release -- testdata/motorcycle/pairs.npy
 //! ```
 #![warn(missing_docs)]
 pub mod api;
+pub mod dataset;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod io;
 #[cfg(feature = "images")]
@@ -29,6 +33,8 @@ pub mod model;
 pub mod weights;
 
 pub use api::{Backend, Matches, Network, Options, PoseFrom, Precision, Pruned, Pruner};
-pub use error::{ConfigError, DataError, Error, InputError, Result, WeightsError};
+pub use error::{
+    ConfigError, DataError, DatasetError, DatasetErrorKind, Error, InputError, Result, WeightsError,
+};
 pub use model::{Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

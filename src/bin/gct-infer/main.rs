@@ -2,6 +2,7 @@
 //! A thin shell: it parses flags, calls the library, and prints.
 
 mod bench;
+mod eval;
 #[cfg(feature = "images")]
 mod matching;
 mod output;
@@ -62,6 +63,8 @@ enum Command {
     /// optionally a drawing of the accepted and rejected matches.
     #[cfg(feature = "images")]
     Match(matching::MatchArgs),
+    /// Evaluate pose and inlier metrics on data sets with ground truth (OANet HDF5, .npz pairs).
+    Eval(eval::EvalArgs),
 }
 
 /// Flags shared by inference and the benchmark.
@@ -170,6 +173,7 @@ fn main() -> ExitCode {
         Some(Command::Bench(args)) => bench::run(&args),
         #[cfg(feature = "images")]
         Some(Command::Match(args)) => matching::run(&args),
+        Some(Command::Eval(args)) => eval::run(&args),
         None => infer(&cli.infer),
     };
     match result {
