@@ -109,6 +109,23 @@ struct Checked<'a> {
 /// allocated for the data before this passes, so a crafted header cannot request more
 /// memory than the file holds.
 fn check_header(bytes: &[u8]) -> Result<Checked<'_>, String> {
+    // The header's length field (2 bytes after the version in format 1, 4 in formats 2
+    // and 3) must fit in the file: the parser allocates that many bytes before reading.
+    let declared = match bytes {
+        [0x93, b'N', b'U', b'M', b'P', b'Y', 1, _, a, b, ..] => {
+            Some(10 + u16::from_le_bytes([*a, *b]) as u64)
+        }
+        [0x93, b'N', b'U', b'M', b'P', b'Y', 2 | 3, _, a, b, c, d, ..] => {
+            Some(12 + u32::from_le_bytes([*a, *b, *c, *d]) as u64)
+        }
+        _ => None,
+    };
+    if let Some(end) = declared.filter(|&end| end > bytes.len() as u64) {
+        return Err(format!(
+            "the header's length field says it ends at byte {end}, but the file has {} bytes (truncated?)",
+            bytes.len()
+        ));
+    }
     let mut data = bytes;
     let header = npyz::NpyHeader::from_reader(&mut data)
         .map_err(|e| format!("not a valid .npy file: {e}"))?;

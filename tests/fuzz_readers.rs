@@ -557,3 +557,16 @@ fn mutated_files_through_the_binary() {
         "gct-infer: {runs} runs, {inputs} mutated or valid .npy inputs ({failed_inputs} refused), 10 mutated weights files"
     );
 }
+
+/// Found by `cargo fuzz`: a format 3 header whose length field claims 3.8 GB made the
+/// header parser allocate that much from a 211-byte file.
+#[test]
+fn a_header_length_beyond_the_file_is_refused() {
+    let mut bytes = b"\x93NUMPY\x03\x00".to_vec();
+    bytes.extend(0xE3E3_E37Eu32.to_le_bytes());
+    bytes.extend([b' '; 64]);
+    assert_eq!(
+        parse_npy(&bytes).unwrap_err(),
+        "the header's length field says it ends at byte 3823362954, but the file has 76 bytes (truncated?)"
+    );
+}
