@@ -19,6 +19,7 @@ use nalgebra::{Matrix3, Point2};
 
 use crate::error::{Error, InputError, Result};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
+pub use crate::geometry::{robust_essential, RobustEstimate, RobustOptions};
 use crate::model::{ForwardOutput, GctNet, Trace};
 use crate::weights::Weights;
 
@@ -42,15 +43,25 @@ impl Precision {
     }
 }
 
-/// Which correspondences the relative pose is recovered from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// Which correspondences the relative pose is recovered from, and how.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum PoseFrom {
-    /// The authors' evaluation protocol (spec, "Pose"): about the 10 % with the smallest
-    /// epipolar distance, if at least 5.
+    /// The authors' evaluation protocol (spec, "Pose"): the network's E decomposed on
+    /// about the 10 % with the smallest epipolar distance, if at least 5.
     #[default]
     Evaluation,
-    /// Every correspondence whose epipolar distance is below the inlier threshold.
+    /// The network's E decomposed on every correspondence whose epipolar distance is
+    /// below the inlier threshold.
     Inliers,
+    /// Robust estimation ([`robust_essential`]) on all correspondences, minimal samples
+    /// drawn in the order of the network's confidence ([`sampling_scores`]). E, the
+    /// inlier mask and the pose are the robust ones; the network's stay in
+    /// [`Pruned::network_essential`] and [`Pruned::network_inlier_mask`].
+    Robust(RobustOptions),
+    /// The authors' "with RANSAC" protocol: robust estimation with uniform sampling on
+    /// the correspondences whose epipolar distance to the network's E is below the
+    /// inlier threshold; no pose when fewer than five pass or they are degenerate.
+    RobustPrefiltered(RobustOptions),
 }
 
 /// How network outputs become decisions.
@@ -75,9 +86,13 @@ impl Default for Options {
 /// The outcome for one pair of images.
 #[derive(Debug, Clone)]
 pub struct Pruned {
-    /// Per correspondence: inlier (epipolar distance below the threshold).
+    /// Per correspondence: inlier. The network's decision ([`Pruned::network_inlier_mask`])
+    /// unless the pose is robust, then the robust one (Sampson error within its threshold).
     pub inlier_mask: Vec<bool>,
-    /// Per correspondence: symmetric epipolar distance to [`Pruned::essential`].
+    /// Per correspondence: the network's decision, symmetric epipolar distance to
+    /// [`Pruned::network_essential`] below the threshold.
+    pub network_inlier_mask: Vec<bool>,
+    /// Per correspondence: symmetric epipolar distance to [`Pruned::network_essential`].
     pub epipolar_distance: Vec<f64>,
     /// Per correspondence: the first stage's logit `w0` (input order).
     pub w0: Vec<f64>,
@@ -85,11 +100,16 @@ pub struct Pruned {
     pub w1: Vec<f64>,
     /// Per correspondence: `sigmoid(w1)`, the first stage's inlier probability.
     pub probability: Vec<f64>,
-    /// The estimated essential matrix (unit Frobenius norm, arbitrary sign),
-    /// `x2^T E x1 = 0`.
+    /// The essential matrix (unit Frobenius norm, arbitrary sign), `x2^T E x1 = 0`: the
+    /// network's unless the pose is robust, then the robust one.
     pub essential: Matrix3<f64>,
+    /// The network's essential matrix (weighted eight-point on its last weights).
+    pub network_essential: Matrix3<f64>,
     /// The relative pose, or `None` when too few correspondences support one.
     pub pose: Option<RecoveredPose>,
+    /// The robust estimate in full (iterations, score, ...) when the pose is robust and
+    /// one was found; its E, mask and pose are the top-level ones.
+    pub robust: Option<RobustEstimate>,
     /// All four stage logits: `ds_0.w0`, `ds_0.w1` (input order), `ds_1.w0`, `ds_1.w1` (in
     /// the order of `keep[0]`).
     pub stage_logits: [Vec<f64>; 4],
@@ -317,8 +337,21 @@ impl Pruner {
         ];
         let essential = out.essential[b];
         let ed = out.epipolar_distance[b].clone();
-        let inlier_mask: Vec<bool> = ed.iter().map(|&d| d < self.options.threshold).collect();
+        let network_inlier_mask: Vec<bool> =
+            ed.iter().map(|&d| d < self.options.threshold).collect();
+        let inlier_mask = network_inlier_mask.clone();
+        let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
         let geometry_err = |source| Error::Geometry { pair: b, source };
+        let robust = match self.options.pose_from {
+            PoseFrom::Robust(opts) => {
+                let scores = sampling_scores(&stage_logits, &keep);
+                Some(robust_essential(corr, Some(&scores), &opts).map_err(geometry_err)?)
+            }
+            PoseFrom::RobustPrefiltered(opts) => {
+                prefiltered(corr, &network_inlier_mask, &opts).map_err(geometry_err)?
+            }
+            _ => None,
+        };
         let pose = match self.options.pose_from {
             PoseFrom::Evaluation => {
                 geometry::evaluation_pose(&essential, corr, &ed).map_err(geometry_err)?
@@ -333,6 +366,13 @@ impl Pruner {
                     None
                 }
             }
+            PoseFrom::Robust(_) | PoseFrom::RobustPrefiltered(_) => {
+                robust.as_ref().map(|r| r.pose.clone())
+            }
+        };
+        let (essential, inlier_mask) = match &robust {
+            Some(r) => (r.essential, r.inlier_mask.clone()),
+            None => (essential, inlier_mask),
         };
         let probability = stage_logits[1]
             .iter()
@@ -340,14 +380,63 @@ impl Pruner {
             .collect();
         Ok(Pruned {
             inlier_mask,
+            network_inlier_mask,
             epipolar_distance: ed,
             w0: stage_logits[0].clone(),
             w1: stage_logits[1].clone(),
             probability,
             essential,
+            network_essential: out.essential[b],
             pose,
-            keep: [idx(&out.keep[0])?, idx(&out.keep[1])?],
+            robust,
+            keep,
             stage_logits,
         })
     }
+}
+
+/// The order in which [`PoseFrom::Robust`] draws minimal samples, as scores (higher
+/// first): the correspondences that reached the eight-point step, then the others the
+/// first DS block kept, then the rest; within each group by the latest stage's inlier
+/// probability, `sigmoid(w1)`. Only the order matters to the sampler.
+pub fn sampling_scores(stage_logits: &[Vec<f64>; 4], keep: &[Vec<usize>; 2]) -> Vec<f64> {
+    let sigmoid = |w: f64| 1.0 / (1.0 + (-w).exp());
+    let mut scores: Vec<f64> = stage_logits[1].iter().map(|&w| sigmoid(w)).collect();
+    for (j, &i) in keep[0].iter().enumerate() {
+        scores[i] = 1.0 + sigmoid(stage_logits[3][j]);
+    }
+    for &j in &keep[1] {
+        scores[keep[0][j]] += 1.0;
+    }
+    scores
+}
+
+/// [`PoseFrom::RobustPrefiltered`]: uniform robust estimation on the network's inliers,
+/// the mask mapped back to every correspondence. `None` is the protocol's failed pair
+/// (fewer than five inliers, or degenerate ones).
+fn prefiltered(
+    corr: &[Correspondence],
+    network_inliers: &[bool],
+    opts: &RobustOptions,
+) -> std::result::Result<Option<RobustEstimate>, geometry::GeometryError> {
+    let index: Vec<usize> = (0..corr.len()).filter(|&i| network_inliers[i]).collect();
+    let subset: Vec<Correspondence> = index.iter().map(|&i| corr[i]).collect();
+    let mut est = match robust_essential(&subset, None, opts) {
+        Ok(est) => est,
+        Err(
+            geometry::GeometryError::TooFewPoints { .. }
+            | geometry::GeometryError::Degenerate { .. },
+        ) => return Ok(None),
+        Err(e) => return Err(e),
+    };
+    let widen = |m: &[bool]| {
+        let mut full = vec![false; corr.len()];
+        for (&i, &v) in index.iter().zip(m) {
+            full[i] = v;
+        }
+        full
+    };
+    est.inlier_mask = widen(&est.inlier_mask);
+    est.pose.mask = widen(&est.pose.mask);
+    Ok(Some(est))
 }

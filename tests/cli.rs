@@ -81,6 +81,8 @@ fn npz_output_equals_the_f64_goldens() {
             &fixture_weights(),
             "--dtype",
             "f64",
+            "--pose",
+            "evaluation",
             "--quiet",
         ])
         .args(["--output", out.to_str().unwrap()])
@@ -166,6 +168,7 @@ fn pixel_input_is_normalised_with_the_intrinsics() {
     let run = |extra: &[&str]| -> serde_json::Value {
         let o = bin()
             .args(["--weights", &fixture_weights(), "--dtype", "f64", "--json"])
+            .args(["--pose", "evaluation"])
             .args(extra)
             .output()
             .expect("runs");
@@ -279,6 +282,33 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
         "must end in .json or .npz",
     );
     fails(&[pairs, "--dtype", "f16"], 2, "invalid value 'f16'");
+    fails(
+        &[pairs, "--robust-threshold=0"],
+        2,
+        "--robust-threshold must be a positive number",
+    );
+    fails(
+        &[pairs, "--robust-confidence=1"],
+        2,
+        "--robust-confidence must lie strictly between 0 and 1",
+    );
+    fails(
+        &[pairs, "--no-network", "--pose", "evaluation"],
+        2,
+        "--no-network estimates the pose robustly",
+    );
+    let line: Vec<f64> = (0..40)
+        .flat_map(|i| {
+            let s = i as f64 / 40.0;
+            [s, 2.0 * s, s + 0.1, 2.0 * s]
+        })
+        .collect();
+    let line = save("line.npy", vec![40, 4], ArrayData::F64(line));
+    fails(
+        &[line.to_str().unwrap(), "--no-network"],
+        1,
+        "all points of image 1 lie on one line",
+    );
 }
 
 #[test]
@@ -319,4 +349,133 @@ fn bench_reports_median_and_spread() {
     assert_eq!(v["batch"], 2);
     assert_eq!(v["times_ms"].as_array().unwrap().len(), 3);
     assert!(v["median_ms"].as_f64().unwrap() > 0.0);
+}
+
+fn json_of(args: &[&str]) -> serde_json::Value {
+    let o = bin().args(args).arg("--json").output().expect("runs");
+    assert!(o.status.success(), "{args:?}: {}", stderr(&o));
+    serde_json::from_slice(&o.stdout).expect("stdout is JSON")
+}
+
+fn floats(v: &serde_json::Value) -> Vec<f64> {
+    match v {
+        serde_json::Value::Array(a) => a.iter().flat_map(floats).collect(),
+        x => vec![x.as_f64().expect("a number")],
+    }
+}
+
+fn count_true(v: &serde_json::Value) -> usize {
+    v.as_array()
+        .expect("a mask")
+        .iter()
+        .filter(|m| m.as_bool().expect("bool"))
+        .count()
+}
+
+/// Rotation angle of R and angle between t and (-1, 0, 0), in degrees.
+fn motorcycle_errors(pose: &serde_json::Value) -> (f64, f64) {
+    let r = floats(&pose["R"]);
+    let t = floats(&pose["t"]);
+    let rot = ((r[0] + r[4] + r[8] - 1.0) / 2.0).clamp(-1.0, 1.0).acos();
+    let tn = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+    (
+        rot.to_degrees(),
+        (-t[0] / tn).clamp(-1.0, 1.0).acos().to_degrees(),
+    )
+}
+
+#[test]
+fn robust_is_the_default_and_keeps_the_network_fields() {
+    let pairs = common::testdata().join("motorcycle/pairs.npy");
+    let w = fixture_weights();
+    let args = [pairs.to_str().unwrap(), "--weights", &w];
+    let v = json_of(&args);
+    let r = &v["results"][0];
+    assert_eq!(r["pose_from"], "robust");
+    assert_eq!(
+        r["num_inliers"].as_u64().unwrap() as usize,
+        count_true(&r["inlier_mask"])
+    );
+    assert_eq!(r["robust"]["num_inliers"], r["num_inliers"]);
+    assert!(r["robust"]["iterations"].as_u64().unwrap() >= 1);
+    assert_eq!(r["robust"]["threshold"].as_f64(), Some(1e-3));
+    // The network's own decision is still there, under its own name: ed < 1e-4.
+    let ed = floats(&r["epipolar_distance"]);
+    let net: Vec<bool> = r["network_inlier_mask"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_bool().unwrap())
+        .collect();
+    assert_eq!(net, ed.iter().map(|&d| d < 1e-4).collect::<Vec<_>>());
+    assert_eq!(
+        r["network_num_inliers"].as_u64().unwrap() as usize,
+        count_true(&r["network_inlier_mask"])
+    );
+    // Under --pose evaluation the top-level E is the network's, and no robust field exists.
+    let ev = json_of(&[args.as_slice(), &["--pose", "evaluation"]].concat());
+    let ev = &ev["results"][0];
+    assert_eq!(ev["essential"], r["network_essential"]);
+    assert!(ev.get("robust").is_none() && ev.get("network_essential").is_none());
+    // The same seed gives the same output; the robust E is not the network's.
+    let again = json_of(&args);
+    assert_eq!(again["results"][0]["essential"], r["essential"]);
+    assert_ne!(r["essential"], r["network_essential"]);
+    // The random-weight fixture ranks matches poorly; robust search still finds the pose.
+    let (rot, t) = motorcycle_errors(&r["pose"]);
+    assert!(
+        rot < 3.0 && t < 5.0,
+        "rotation {rot} deg, translation {t} deg off"
+    );
+}
+
+#[test]
+fn no_network_finds_the_motorcycle_pose_and_writes_npz() {
+    let pairs = common::testdata().join("motorcycle/pairs.npy");
+    let pairs = pairs.to_str().unwrap();
+    let v = json_of(&[pairs, "--no-network", "--seed", "3"]);
+    let r = &v["results"][0];
+    assert_eq!(r["network"], false);
+    assert!(r.get("network_essential").is_none() && r.get("w0").is_none());
+    let (rot, t) = motorcycle_errors(&r["pose"]);
+    assert!(
+        rot < 3.0 && t < 5.0,
+        "rotation {rot} deg, translation {t} deg off"
+    );
+    let labels =
+        gctnet::io::read_npy(common::testdata().join("motorcycle/labels.npy")).expect("labels");
+    let ArrayData::Bool(labels) = labels.data else {
+        panic!("labels.npy is bool")
+    };
+    let mask: Vec<bool> = r["inlier_mask"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_bool().unwrap())
+        .collect();
+    let tp = mask.iter().zip(&labels).filter(|(&a, &b)| a && b).count();
+    assert!(
+        tp as f64 > 0.7 * mask.iter().filter(|&&m| m).count() as f64,
+        "precision below 0.7"
+    );
+    let out = tmp("robust.npz");
+    let o = bin()
+        .args([
+            pairs,
+            "--weights",
+            &fixture_weights(),
+            "--quiet",
+            "--output",
+        ])
+        .arg(&out)
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        read_npz(&out, "robust_num_inliers"),
+        read_npz(&out, "num_inliers")
+    );
+    assert!(read_npz(&out, "robust_iterations")[0] >= 1.0);
+    assert_eq!(read_npz(&out, "network_essential").len(), 9);
+    assert_eq!(read_npz(&out, "network_inlier_mask").len(), 2000);
 }

@@ -40,18 +40,20 @@ pub fn symmetric_epipolar_distance(corr: &[Correspondence], e: &Matrix3<f64>) ->
 /// vanish (the point pair is the pair of epipoles) the value is 0 if the residual is 0
 /// as well and infinity otherwise, instead of the formula's 0/0.
 pub fn sampson_distance(corr: &[Correspondence], e: &Matrix3<f64>) -> Vec<f64> {
-    corr.iter()
-        .map(|p| {
-            let (r, l2, l1) = lines(p, e);
-            let num = r * r;
-            let den = l2[0] * l2[0] + l2[1] * l2[1] + l1[0] * l1[0] + l1[1] * l1[1];
-            if den > 0.0 {
-                num / den
-            } else if num == 0.0 {
-                0.0
-            } else {
-                f64::INFINITY
-            }
-        })
-        .collect()
+    corr.iter().map(|p| sampson_error(p, e)).collect()
+}
+
+/// [`sampson_distance`] of one correspondence (the robust scorer's inner loop).
+#[inline]
+pub(crate) fn sampson_error(p: &Correspondence, e: &Matrix3<f64>) -> f64 {
+    let (r, l2, l1) = lines(p, e);
+    let num = r * r;
+    let den = l2[0] * l2[0] + l2[1] * l2[1] + l1[0] * l1[0] + l1[1] * l1[1];
+    if den > 0.0 {
+        num / den
+    } else if num == 0.0 {
+        0.0
+    } else {
+        f64::INFINITY
+    }
 }

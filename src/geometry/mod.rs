@@ -3,8 +3,9 @@
 //! Implements ARCHITECTURE.md § Geometry: the weighted eight-point solve that turns
 //! the network's last logits into an essential matrix, the symmetric epipolar
 //! distance used for verification and inlier decisions, the relative pose with
-//! OpenCV `recoverPose` semantics, and the evaluation metrics (pose errors, mAP,
-//! precision / recall / F1).
+//! OpenCV `recoverPose` semantics, the evaluation metrics (pose errors, mAP,
+//! precision / recall / F1), and robust estimation of E and the pose from putative
+//! correspondences ([`robust`], built on kornia-3d's five-point solver).
 //!
 //! ```
 //! use gctnet::geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
@@ -24,6 +25,7 @@ mod eight_point;
 mod epipolar;
 mod metrics;
 mod pose;
+pub mod robust;
 mod svd;
 
 pub use camera::{normalize_correspondences, Intrinsics};
@@ -40,6 +42,7 @@ pub use pose::{
     decompose_essential, evaluation_pose, recover_pose, recover_pose_candidates, Pose,
     RecoveredPose, DISTANCE_THRESHOLD, EVALUATION_MIN_POINTS,
 };
+pub use robust::{robust_essential, RobustEstimate, RobustOptions};
 
 /// (x1, y1, x2, y2): camera-normalised coordinates of one correspondence, image 1 then 2.
 pub type Correspondence = [f64; 4];
@@ -89,6 +92,14 @@ pub enum GeometryError {
     AllWeightsZero {
         /// How many weights there were.
         count: usize,
+    },
+    /// An option outside its valid range (robust estimation's threshold, confidence, ...).
+    #[error("invalid option: {what} = {value}")]
+    InvalidOption {
+        /// The option at fault.
+        what: &'static str,
+        /// Its value.
+        value: f64,
     },
     /// A decomposition (eigen, SVD) did not converge or produced unusable values.
     #[error("degenerate input: {what}")]

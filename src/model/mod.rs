@@ -87,7 +87,7 @@ impl Config {
             ("aff_reduction", self.aff_reduction),
             ("attention_reduction", self.attention_reduction),
         ] {
-            if d == 0 || self.channels == 0 || self.channels % d != 0 {
+            if d == 0 || self.channels == 0 || !self.channels.is_multiple_of(d) {
                 return Err(format!(
                     "channels = {} is not a positive multiple of {what} = {d}",
                     self.channels

@@ -11,12 +11,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use gctnet::geometry::Intrinsics;
+use gctnet::geometry::{robust_essential, Intrinsics, RobustOptions};
 use gctnet::io::read_npy;
 use gctnet::{Options, PoseFrom, Precision, Pruner, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
+  gct-infer testdata/motorcycle/pairs.npy --no-network --seed 3
   gct-infer testdata/motorcycle/pairs_px.npy --pixels --intrinsics testdata/motorcycle/K1K2.npy --json
   gct-infer matches/ --weights model.safetensors --output results.npz
   gct-infer bench --n 2000 --batch 1 --runs 10";
@@ -80,10 +81,28 @@ enum DtypeArg {
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 enum PoseArg {
-    /// The authors' protocol: the ~10 % smallest epipolar distances (at least 5).
+    /// Robust five-point estimation on all correspondences, sampled in the order of the
+    /// network's confidence (with --no-network: uniformly).
+    Robust,
+    /// The authors' "with RANSAC" protocol: robust estimation on the correspondences
+    /// below --threshold.
+    Prefiltered,
+    /// The authors' protocol: the network's E on the ~10 % smallest epipolar distances
+    /// (at least 5).
     Evaluation,
-    /// Every correspondence below --threshold.
+    /// The network's E on every correspondence below --threshold.
     Inliers,
+}
+
+impl PoseArg {
+    fn name(self) -> &'static str {
+        match self {
+            PoseArg::Robust => "robust",
+            PoseArg::Prefiltered => "prefiltered",
+            PoseArg::Evaluation => "evaluation",
+            PoseArg::Inliers => "inliers",
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -119,9 +138,25 @@ struct InferArgs {
     /// Inlier threshold on the symmetric epipolar distance.
     #[arg(long, default_value_t = 1e-4)]
     threshold: f64,
-    /// Which correspondences the pose is recovered from.
-    #[arg(long, value_enum, default_value_t = PoseArg::Evaluation)]
+    /// How the essential matrix and pose are estimated.
+    #[arg(long, value_enum, default_value_t = PoseArg::Robust)]
     pose: PoseArg,
+    /// Robust estimation's inlier threshold on the Sampson error (camera-normalised
+    /// units, compared squared, as OpenCV's findEssentialMat threshold).
+    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().threshold)]
+    robust_threshold: f64,
+    /// Robust estimation's confidence (stops sampling once reached).
+    #[arg(long, value_name = "P", default_value_t = RobustOptions::default().confidence)]
+    robust_confidence: f64,
+    /// Robust estimation's largest number of minimal samples.
+    #[arg(long, value_name = "N", default_value_t = RobustOptions::default().max_iterations)]
+    robust_max_iterations: usize,
+    /// Seed of robust estimation's sampler (the same seed gives the same output).
+    #[arg(long, default_value_t = RobustOptions::default().seed)]
+    seed: u64,
+    /// Skip the network: robust estimation alone on the raw correspondences.
+    #[arg(long)]
+    no_network: bool,
     /// Write every result to a .json or .npz file (field names in README.md).
     #[arg(long, short, value_name = "FILE")]
     output: Option<PathBuf>,
@@ -330,15 +365,49 @@ fn infer(args: &InferArgs) -> Result<()> {
             );
         }
     }
+    let robust = RobustOptions {
+        threshold: args.robust_threshold,
+        confidence: args.robust_confidence,
+        max_iterations: args.robust_max_iterations,
+        seed: args.seed,
+        ..RobustOptions::default()
+    };
+    if !(robust.threshold > 0.0 && robust.threshold.is_finite()) {
+        usage!(
+            "--robust-threshold must be a positive number, got {}",
+            robust.threshold
+        );
+    }
+    if !(robust.confidence > 0.0 && robust.confidence < 1.0) {
+        usage!(
+            "--robust-confidence must lie strictly between 0 and 1, got {}",
+            robust.confidence
+        );
+    }
+    if robust.max_iterations == 0 {
+        usage!("--robust-max-iterations must be at least 1");
+    }
+    if args.no_network && args.pose != PoseArg::Robust {
+        usage!(
+            "--no-network estimates the pose robustly; it cannot be combined with --pose {}",
+            args.pose.name()
+        );
+    }
     let files = input_files(&args.inputs)?;
     let k = intrinsics(args)?;
-    let pruner = load(&args.model)?.with_options(Options {
-        threshold: args.threshold,
-        pose_from: match args.pose {
-            PoseArg::Evaluation => PoseFrom::Evaluation,
-            PoseArg::Inliers => PoseFrom::Inliers,
-        },
-    });
+    let pruner = if args.no_network {
+        None
+    } else {
+        Some(load(&args.model)?.with_options(Options {
+            threshold: args.threshold,
+            pose_from: match args.pose {
+                PoseArg::Robust => PoseFrom::Robust(robust),
+                PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(robust),
+                PoseArg::Evaluation => PoseFrom::Evaluation,
+                PoseArg::Inliers => PoseFrom::Inliers,
+            },
+        }))
+    };
     let progress = files.len() > 1 && !args.quiet && std::io::stderr().is_terminal();
     let mut results = Vec::new();
     for (i, file) in files.iter().enumerate() {
@@ -352,19 +421,32 @@ fn infer(args: &InferArgs) -> Result<()> {
             }
         }
         let start = Instant::now();
-        let pruned = pruner
-            .prune_batch(&pairs)
-            .with_context(|| file.display().to_string())?;
+        let outcomes: Vec<output::Outcome> = match &pruner {
+            Some(pruner) => pruner
+                .prune_batch(&pairs)
+                .with_context(|| file.display().to_string())?
+                .into_iter()
+                .map(|p| output::Outcome::Network(Box::new(p)))
+                .collect(),
+            None => pairs
+                .iter()
+                .enumerate()
+                .map(|(p, corr)| {
+                    robust_essential(corr, None, &robust)
+                        .map(|e| output::Outcome::RobustOnly(Box::new(e)))
+                        .with_context(|| format!("{} pair {p}", file.display()))
+                })
+                .collect::<Result<_>>()?,
+        };
         let ms = start.elapsed().as_secs_f64() * 1e3 / pairs.len() as f64;
-        for (p, r) in pruned.into_iter().enumerate() {
+        for (p, r) in outcomes.into_iter().enumerate() {
             results.push(output::PairOutput {
                 file: file.clone(),
                 pair: p,
                 time_ms: ms,
-                pose_from: match args.pose {
-                    PoseArg::Evaluation => "evaluation",
-                    PoseArg::Inliers => "inliers",
-                },
+                pose_from: args.pose.name(),
+                robust: matches!(args.pose, PoseArg::Robust | PoseArg::Prefiltered)
+                    .then_some(robust),
                 result: r,
             });
         }
@@ -378,7 +460,10 @@ fn infer(args: &InferArgs) -> Result<()> {
     if args.json {
         println!("{}", output::to_json(&results)?);
     } else if !args.quiet {
-        print!("{}", output::summary(&results, pruner.weights()));
+        print!(
+            "{}",
+            output::summary(&results, pruner.as_ref().map(|p| p.weights()))
+        );
     }
     Ok(())
 }

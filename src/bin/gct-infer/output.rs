@@ -5,10 +5,19 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use gctnet::geometry::{RecoveredPose, RobustEstimate, RobustOptions};
 use gctnet::io::{write_npz, Array, ArrayData};
 use gctnet::{Pruned, Weights};
 use nalgebra::Matrix3;
 use serde_json::{json, Value};
+
+/// What was computed for one pair.
+pub enum Outcome {
+    /// The network's decisions (and, under a robust pose, the robust estimate in them).
+    Network(Box<Pruned>),
+    /// Robust estimation alone (`--no-network`).
+    RobustOnly(Box<RobustEstimate>),
+}
 
 /// One pair's result with where it came from.
 pub struct PairOutput {
@@ -16,7 +25,19 @@ pub struct PairOutput {
     pub pair: usize,
     pub time_ms: f64,
     pub pose_from: &'static str,
-    pub result: Pruned,
+    /// The robust options, when the pose is robust.
+    pub robust: Option<RobustOptions>,
+    pub result: Outcome,
+}
+
+impl PairOutput {
+    /// The robust estimate, when there is one.
+    fn robust_estimate(&self) -> Option<&RobustEstimate> {
+        match &self.result {
+            Outcome::Network(r) => r.robust.as_ref(),
+            Outcome::RobustOnly(r) => Some(r),
+        }
+    }
 }
 
 fn rows(m: &Matrix3<f64>) -> Value {
@@ -25,17 +46,49 @@ fn rows(m: &Matrix3<f64>) -> Value {
         .collect::<Vec<_>>())
 }
 
-fn pair_json(p: &PairOutput) -> Value {
-    let r = &p.result;
-    let pose = r.pose.as_ref().map(|pose| {
-        json!({
-            "R": rows(&pose.pose.r),
-            "t": [pose.pose.t[0], pose.pose.t[1], pose.pose.t[2]],
-            "points_in_front": pose.inliers,
-            "mask": pose.mask,
-        })
-    });
+fn pose_json(pose: &RecoveredPose) -> Value {
     json!({
+        "R": rows(&pose.pose.r),
+        "t": [pose.pose.t[0], pose.pose.t[1], pose.pose.t[2]],
+        "points_in_front": pose.inliers,
+        "mask": pose.mask,
+    })
+}
+
+/// The robust search's own fields (`robust` in JSON).
+fn robust_json(opts: &RobustOptions, est: Option<&RobustEstimate>) -> Value {
+    json!({
+        "threshold": opts.threshold,
+        "confidence": opts.confidence,
+        "max_iterations": opts.max_iterations,
+        "seed": opts.seed,
+        "iterations": est.map(|e| e.iterations),
+        "num_inliers": est.map(|e| e.num_inliers),
+        "score": est.map(|e| e.score),
+    })
+}
+
+fn pair_json(p: &PairOutput) -> Value {
+    let r = match &p.result {
+        Outcome::Network(r) => r,
+        Outcome::RobustOnly(est) => {
+            return json!({
+                "file": p.file.display().to_string(),
+                "pair": p.pair,
+                "n": est.inlier_mask.len(),
+                "num_inliers": est.num_inliers,
+                "inlier_mask": est.inlier_mask,
+                "essential": rows(&est.essential),
+                "pose_from": p.pose_from,
+                "network": false,
+                "pose": pose_json(&est.pose),
+                "robust": p.robust.as_ref().map(|o| robust_json(o, Some(est))),
+                "time_ms": p.time_ms,
+            });
+        }
+    };
+    let pose = r.pose.as_ref().map(pose_json);
+    let mut v = json!({
         "file": p.file.display().to_string(),
         "pair": p.pair,
         "n": r.inlier_mask.len(),
@@ -51,7 +104,19 @@ fn pair_json(p: &PairOutput) -> Value {
         "stage_logits": r.stage_logits,
         "keep": r.keep,
         "time_ms": p.time_ms,
-    })
+    });
+    // Fields that exist only under a robust pose, so that the other pose modes print
+    // exactly what they always have.
+    if let (Some(opts), Value::Object(m)) = (&p.robust, &mut v) {
+        m.insert("network_essential".into(), rows(&r.network_essential));
+        m.insert("network_inlier_mask".into(), json!(r.network_inlier_mask));
+        m.insert(
+            "network_num_inliers".into(),
+            json!(r.network_inlier_mask.iter().filter(|&&b| b).count()),
+        );
+        m.insert("robust".into(), robust_json(opts, r.robust.as_ref()));
+    }
+    v
 }
 
 pub fn to_json(results: &[PairOutput]) -> Result<String> {
@@ -79,18 +144,48 @@ fn flat(m: &Matrix3<f64>) -> Vec<f64> {
         .collect()
 }
 
+fn bools(v: &[bool]) -> Array {
+    Array {
+        shape: vec![v.len()],
+        data: ArrayData::Bool(v.to_vec()),
+    }
+}
+
+fn pose_arrays(pose: &RecoveredPose, put: &mut impl FnMut(&str, Array)) {
+    put("R", f64s(vec![3, 3], flat(&pose.pose.r)));
+    put("t", f64s(vec![3], pose.pose.t.iter().copied().collect()));
+    put("points_in_front", i64s(&[pose.inliers]));
+    put("pose_mask", bools(&pose.mask));
+}
+
 /// NPZ arrays of one pair, named `{prefix}{field}`.
 fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
-    let r = &p.result;
-    let n = r.inlier_mask.len();
     let mut put = |name: &str, a: Array| out.push((format!("{prefix}{name}"), a));
-    put(
-        "inlier_mask",
-        Array {
-            shape: vec![n],
-            data: ArrayData::Bool(r.inlier_mask.clone()),
-        },
-    );
+    if let Some(est) = p.robust_estimate() {
+        put("robust_iterations", i64s(&[est.iterations]));
+        put("robust_num_inliers", i64s(&[est.num_inliers]));
+        put("robust_score", f64s(vec![1], vec![est.score]));
+    }
+    let r = match &p.result {
+        Outcome::Network(r) => r,
+        Outcome::RobustOnly(est) => {
+            put("inlier_mask", bools(&est.inlier_mask));
+            put("essential", f64s(vec![3, 3], flat(&est.essential)));
+            put("num_inliers", i64s(&[est.num_inliers]));
+            put("time_ms", f64s(vec![1], vec![p.time_ms]));
+            pose_arrays(&est.pose, &mut put);
+            return;
+        }
+    };
+    if p.robust.is_some() {
+        put(
+            "network_essential",
+            f64s(vec![3, 3], flat(&r.network_essential)),
+        );
+        put("network_inlier_mask", bools(&r.network_inlier_mask));
+    }
+    let n = r.inlier_mask.len();
+    put("inlier_mask", bools(&r.inlier_mask));
     put(
         "epipolar_distance",
         f64s(vec![n], r.epipolar_distance.clone()),
@@ -107,16 +202,7 @@ fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
     put("num_inliers", i64s(&[r.num_inliers()]));
     put("time_ms", f64s(vec![1], vec![p.time_ms]));
     if let Some(pose) = &r.pose {
-        put("R", f64s(vec![3, 3], flat(&pose.pose.r)));
-        put("t", f64s(vec![3], pose.pose.t.iter().copied().collect()));
-        put("points_in_front", i64s(&[pose.inliers]));
-        put(
-            "pose_mask",
-            Array {
-                shape: vec![pose.mask.len()],
-                data: ArrayData::Bool(pose.mask.clone()),
-            },
-        );
+        pose_arrays(pose, &mut put);
     }
 }
 
@@ -143,55 +229,101 @@ pub fn write(path: &Path, results: &[PairOutput]) -> Result<()> {
     Ok(())
 }
 
+fn essential_lines(s: &mut String, label: &str, e: &Matrix3<f64>) {
+    let pad = " ".repeat(label.len());
+    for i in 0..3 {
+        let label = if i == 0 { label } else { &pad };
+        let _ = writeln!(
+            s,
+            "{label} [{:+.6} {:+.6} {:+.6}]",
+            e[(i, 0)],
+            e[(i, 1)],
+            e[(i, 2)]
+        );
+    }
+}
+
+fn pose_line(s: &mut String, pose_from: &str, pose: Option<&RecoveredPose>) {
+    match pose {
+        Some(pose) => {
+            let rot = nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
+            let t = pose.pose.t;
+            let _ = writeln!(
+                s,
+                "  pose ({}): rotation {:.3} deg, t = [{:+.4} {:+.4} {:+.4}], {} points in front",
+                pose_from,
+                rot.angle().to_degrees(),
+                t[0],
+                t[1],
+                t[2],
+                pose.inliers
+            );
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "  pose ({pose_from}): none (fewer than 5 supporting correspondences)"
+            );
+        }
+    }
+}
+
 /// The human-readable summary.
-pub fn summary(results: &[PairOutput], weights: &Weights) -> String {
+pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
     let mut s = String::new();
-    let _ = writeln!(s, "weights: {}", weights.file().display());
+    match weights {
+        Some(w) => {
+            let _ = writeln!(s, "weights: {}", w.file().display());
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "no network: robust estimation on the raw correspondences"
+            );
+        }
+    }
     for p in results {
-        let r = &p.result;
-        let n = r.inlier_mask.len();
+        let (mask, essential, pose) = match &p.result {
+            Outcome::Network(r) => (&r.inlier_mask, &r.essential, r.pose.as_ref()),
+            Outcome::RobustOnly(e) => (&e.inlier_mask, &e.essential, Some(&e.pose)),
+        };
+        let n = mask.len();
+        let inliers = mask.iter().filter(|&&m| m).count();
         let _ = writeln!(
             s,
             "{} [pair {}]: {} of {} correspondences are inliers ({:.1} %), {:.1} ms",
             p.file.display(),
             p.pair,
-            r.num_inliers(),
+            inliers,
             n,
-            100.0 * r.num_inliers() as f64 / n.max(1) as f64,
+            100.0 * inliers as f64 / n.max(1) as f64,
             p.time_ms
         );
-        let e = &r.essential;
-        for i in 0..3 {
-            let label = if i == 0 { "  E =" } else { "     " };
-            let _ = writeln!(
-                s,
-                "{label} [{:+.6} {:+.6} {:+.6}]",
-                e[(i, 0)],
-                e[(i, 1)],
-                e[(i, 2)]
-            );
-        }
-        match &r.pose {
-            Some(pose) => {
-                let rot = nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
-                let t = pose.pose.t;
-                let _ = writeln!(
-                    s,
-                    "  pose ({}): rotation {:.3} deg, t = [{:+.4} {:+.4} {:+.4}], {} points in front",
-                    p.pose_from,
-                    rot.angle().to_degrees(),
-                    t[0],
-                    t[1],
-                    t[2],
-                    pose.inliers
-                );
+        essential_lines(&mut s, "  E =", essential);
+        pose_line(&mut s, p.pose_from, pose);
+        if p.robust.is_some() {
+            match p.robust_estimate() {
+                Some(est) => {
+                    let _ = writeln!(
+                        s,
+                        "  robust: {} iterations, {} inliers (Sampson error within the threshold)",
+                        est.iterations, est.num_inliers
+                    );
+                }
+                None => {
+                    let _ = writeln!(
+                        s,
+                        "  robust: no estimate (fewer than 5 usable correspondences)"
+                    );
+                }
             }
-            None => {
+            if let Outcome::Network(r) = &p.result {
                 let _ = writeln!(
                     s,
-                    "  pose ({}): none (fewer than 5 supporting correspondences)",
-                    p.pose_from
+                    "  network: {} inliers (epipolar distance below the threshold)",
+                    r.network_inlier_mask.iter().filter(|&&b| b).count()
                 );
+                essential_lines(&mut s, "  network E =", &r.network_essential);
             }
         }
     }

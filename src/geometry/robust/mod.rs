@@ -1,0 +1,169 @@
+//! Robust essential matrix and relative pose from putative correspondences, in the
+//! shape of the USAC framework (Raguram et al., TPAMI 2013; OpenCV's `usac` module):
+//! a loop over small named parts, each in its own file.
+//!
+//! | part | here |
+//! |---|---|
+//! | sampler | [`UniformSampler`], or [`OrderedSampler`] (PROSAC, Chum & Matas 2005) when per-match scores are given |
+//! | minimal solver | Nistér's five-point solver from kornia-3d ([`five_point`]) |
+//! | scorer | MSAC on the squared Sampson error, over all N correspondences ([`Scorer`]) |
+//! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
+//! | local optimisation | Levenberg-Marquardt on the Sampson cost of the inliers ([`local_optimisation`]) |
+//! | termination | RANSAC's confidence bound ([`iterations_needed`]) |
+//!
+//! The semantics follow OpenCV's `findEssentialMat` + `recoverPose` with identity
+//! intrinsics: camera-normalised coordinates, a correspondence is an inlier when its
+//! squared Sampson error is at most `threshold^2` (threshold 1e-3 by default), confidence
+//! 0.999, and the pose is the decomposition of the final E that puts most inliers in
+//! front of both cameras ([`recover_pose`]).
+//!
+//! ```
+//! use gctnet::geometry::{robust_essential, RobustOptions};
+//! # fn demo(corr: &[[f64; 4]], scores: &[f64]) -> Result<(), gctnet::geometry::GeometryError> {
+//! let est = robust_essential(corr, Some(scores), &RobustOptions::default())?;
+//! println!("{} inliers after {} iterations, t = {}", est.num_inliers, est.iterations, est.pose.pose.t);
+//! # Ok(()) }
+//! ```
+
+mod degeneracy;
+mod local_optimisation;
+mod sampler;
+mod scorer;
+mod solver;
+mod termination;
+
+pub use degeneracy::check_input;
+pub use local_optimisation::local_optimisation;
+pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
+pub use scorer::{Model, Scorer};
+pub use solver::five_point;
+pub use termination::iterations_needed;
+
+use nalgebra::Matrix3;
+
+use super::{recover_pose, Correspondence, GeometryError, RecoveredPose};
+
+/// Settings of [`robust_essential`]; the defaults are OpenCV `findEssentialMat`'s for
+/// camera-normalised coordinates, with more iterations allowed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobustOptions {
+    /// Inlier threshold on the Sampson error (not squared), in normalised image units.
+    pub threshold: f64,
+    /// Probability that the search has drawn at least one all-inlier sample when it stops.
+    pub confidence: f64,
+    /// Upper bound on the number of minimal samples drawn.
+    pub max_iterations: usize,
+    /// Seed of the sampler; the same seed and input give the same result.
+    pub seed: u64,
+    /// Refine each new best model on its inliers (Levenberg-Marquardt on the Sampson cost).
+    pub local_optimisation: bool,
+}
+
+impl Default for RobustOptions {
+    fn default() -> Self {
+        Self {
+            threshold: 1e-3,
+            confidence: 0.999,
+            max_iterations: 10_000,
+            seed: 0,
+            local_optimisation: true,
+        }
+    }
+}
+
+/// The outcome of [`robust_essential`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RobustEstimate {
+    /// The essential matrix, unit Frobenius norm, `x2^T E x1 = 0`.
+    pub essential: Matrix3<f64>,
+    /// Per correspondence: squared Sampson error to `essential` at most `threshold^2`.
+    pub inlier_mask: Vec<bool>,
+    /// How many correspondences are inliers.
+    pub num_inliers: usize,
+    /// The pose recovered from `essential` and the inliers ([`recover_pose`]); its mask
+    /// marks the inliers in front of both cameras.
+    pub pose: RecoveredPose,
+    /// How many minimal samples were drawn.
+    pub iterations: usize,
+    /// The MSAC score of `essential`: `sum_i min(d_i, threshold^2)` over all
+    /// correspondences, `d_i` the squared Sampson error (lower is better).
+    pub score: f64,
+}
+
+fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
+    let bad = |what: &'static str, value: f64| Err(GeometryError::InvalidOption { what, value });
+    if !(opts.threshold > 0.0 && opts.threshold.is_finite()) {
+        return bad("threshold", opts.threshold);
+    }
+    if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
+        return bad("confidence", opts.confidence);
+    }
+    if opts.max_iterations == 0 {
+        return bad("max_iterations", 0.0);
+    }
+    Ok(())
+}
+
+/// Robust essential matrix and pose of camera-normalised correspondences.
+///
+/// With `scores` (one per correspondence, higher = more likely an inlier, e.g. a
+/// matcher's confidence or the network's weights) minimal samples are drawn most
+/// confident first ([`OrderedSampler`]); without, uniformly. Either way every candidate
+/// is scored on all correspondences and the search stops by the same confidence bound,
+/// so poor scores can slow the search down but do not change what counts as best.
+///
+/// Errors on fewer than five correspondences, non-finite values, fewer than five
+/// distinct correspondences, all points on one line in either image, invalid options,
+/// or when no sample yields an essential matrix.
+pub fn robust_essential(
+    corr: &[Correspondence],
+    scores: Option<&[f64]>,
+    opts: &RobustOptions,
+) -> Result<RobustEstimate, GeometryError> {
+    check_options(opts)?;
+    check_input(corr, scores)?;
+    let mut sampler: Box<dyn Sampler> = match scores {
+        Some(s) => Box::new(OrderedSampler::new(s, opts.max_iterations, opts.seed)),
+        None => Box::new(UniformSampler::new(corr.len(), opts.seed)),
+    };
+    let scorer = Scorer::new(corr, opts.threshold);
+    let mut best: Option<Model> = None;
+    let (mut needed, mut iterations) = (opts.max_iterations, 0);
+    let mut sample = [0usize; SAMPLE_SIZE];
+    let mut candidates = Vec::new();
+    while iterations < needed {
+        iterations += 1;
+        sampler.draw(&mut sample);
+        five_point(corr, &sample, &mut candidates);
+        for e in candidates.drain(..) {
+            let Some(mut model) = scorer.score_below(&e, best.as_ref().map(|b| b.score)) else {
+                continue;
+            };
+            if opts.local_optimisation {
+                model = local_optimisation(&scorer, model, 2);
+            }
+            needed = needed.min(iterations_needed(
+                opts.confidence,
+                model.inliers,
+                corr.len(),
+                opts.max_iterations,
+            ));
+            best = Some(model);
+        }
+    }
+    let best = best.ok_or_else(|| GeometryError::Degenerate {
+        what: format!("no minimal sample of {iterations} gave an essential matrix"),
+    })?;
+    // Final polish on all inliers, kept only where it does not lower the score.
+    let best = local_optimisation(&scorer, best, 5);
+    let inlier_mask = scorer.inlier_mask(&best.essential);
+    let pose = recover_pose(&best.essential, corr, Some(&inlier_mask))?;
+    Ok(RobustEstimate {
+        essential: best.essential,
+        num_inliers: best.inliers,
+        inlier_mask,
+        pose,
+        iterations,
+        score: best.score,
+    })
+}

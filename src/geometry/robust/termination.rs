@@ -1,0 +1,27 @@
+//! When to stop: RANSAC's bound on the number of samples (Fischler & Bolles, 1981), with
+//! OpenCV's `RANSACUpdateNumIters` conventions at the edges.
+
+use super::SAMPLE_SIZE;
+
+/// Samples needed so that, with probability `confidence`, at least one was all inliers,
+/// when `inliers` of `n` correspondences are: `log(1 - p) / log(1 - w^5)` rounded,
+/// capped at `max_iterations`.
+pub fn iterations_needed(
+    confidence: f64,
+    inliers: usize,
+    n: usize,
+    max_iterations: usize,
+) -> usize {
+    let w = inliers as f64 / n.max(1) as f64;
+    let num = (1.0 - confidence).max(f64::MIN_POSITIVE).ln();
+    let denom = 1.0 - w.powi(SAMPLE_SIZE as i32);
+    if denom < f64::MIN_POSITIVE {
+        return 0;
+    }
+    let denom = denom.ln();
+    if denom >= 0.0 || -num >= max_iterations as f64 * -denom {
+        max_iterations
+    } else {
+        (num / denom).round() as usize
+    }
+}

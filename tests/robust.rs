@@ -1,0 +1,386 @@
+//! Robust essential matrix and pose against closed-form truth and OpenCV.
+//!
+//! The synthetic cases come from `convert/make_robust_cases.py` (see
+//! `testdata/robust/manifest.json`): `cargo test --release --test robust -- --nocapture`
+//! prints the accuracy table next to OpenCV's on the same correspondences.
+
+use std::path::PathBuf;
+
+use gctnet::geometry::robust::{
+    five_point, iterations_needed, local_optimisation, Model, OrderedSampler, Sampler, Scorer,
+    UniformSampler, SAMPLE_SIZE,
+};
+use gctnet::geometry::*;
+use nalgebra::{Matrix3, Vector3};
+
+type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
+
+fn read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
+    npz.by_name(name)
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+        .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
+        .into_vec::<T>()
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+}
+
+struct Cases {
+    npz: Npz,
+}
+
+impl Cases {
+    fn open() -> Self {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata/robust/cases.npz");
+        let npz = npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
+            panic!("{}: {e} (run convert/make_robust_cases.py)", path.display())
+        });
+        Self { npz }
+    }
+    fn f64s(&mut self, name: &str) -> Vec<f64> {
+        read::<f64>(&mut self.npz, name)
+    }
+}
+
+fn rows4(v: &[f64]) -> Vec<Correspondence> {
+    v.chunks_exact(4)
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect()
+}
+
+fn dist_up_to_sign(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
+    (a - b).amax().min((a + b).amax())
+}
+
+fn degrees((q, t): (f64, f64)) -> f64 {
+    q.max(t).to_degrees()
+}
+
+/// The robust cases: correspondences, labels, outlier share and true pose per case.
+struct RobustCase {
+    corr: Vec<Correspondence>,
+    is_inlier: Vec<bool>,
+    outlier_share: f64,
+    gt: Pose,
+    opencv_err: [f64; 2],
+}
+
+fn robust_cases() -> Vec<RobustCase> {
+    let mut c = Cases::open();
+    let corr = c.f64s("corr");
+    let labels: Vec<bool> = read::<bool>(&mut c.npz, "is_inlier");
+    let offsets = read::<i64>(&mut c.npz, "offsets");
+    let share = c.f64s("outlier_share");
+    let r = c.f64s("R_gt");
+    let t = c.f64s("t_gt");
+    let ransac = c.f64s("ransac_err_deg");
+    let accurate = c.f64s("usac_accurate_err_deg");
+    (0..share.len())
+        .map(|i| {
+            let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
+            RobustCase {
+                corr: rows4(&corr[4 * a..4 * b]),
+                is_inlier: labels[a..b].to_vec(),
+                outlier_share: share[i],
+                gt: Pose {
+                    r: Matrix3::from_row_slice(&r[9 * i..9 * i + 9]),
+                    t: Vector3::from_column_slice(&t[3 * i..3 * i + 3]),
+                },
+                opencv_err: [
+                    ransac[2 * i].max(ransac[2 * i + 1]),
+                    accurate[2 * i].max(accurate[2 * i + 1]),
+                ],
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn five_point_solutions_contain_the_true_e() {
+    let mut c = Cases::open();
+    let corr = c.f64s("minimal_corr");
+    let e = c.f64s("minimal_e");
+    let cases = e.len() / 9;
+    assert!(cases >= 20, "too few minimal cases: {cases}");
+    let sample: [usize; SAMPLE_SIZE] = [0, 1, 2, 3, 4];
+    for i in 0..cases {
+        let pts = rows4(&corr[20 * i..20 * i + 20]);
+        let truth = Matrix3::from_row_slice(&e[9 * i..9 * i + 9]);
+        let mut out = Vec::new();
+        five_point(&pts, &sample, &mut out);
+        let best = out
+            .iter()
+            .map(|s| dist_up_to_sign(&(s / s.norm()), &truth))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            best < 1e-8,
+            "case {i}: nearest of {} solutions is {best:e} from the true E",
+            out.len()
+        );
+    }
+}
+
+fn share_within(errors: &[f64], limit_deg: f64) -> f64 {
+    errors.iter().filter(|&&e| e < limit_deg).count() as f64 / errors.len() as f64
+}
+
+#[test]
+fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
+    let cases = robust_cases();
+    let opts = RobustOptions::default();
+    let mut ours = Vec::new();
+    println!("share  ours(<1deg)  RANSAC  USAC_ACCURATE  (OpenCV stored by make_robust_cases.py)");
+    let mut by_share = std::collections::BTreeMap::<u64, [Vec<f64>; 3]>::new();
+    for c in &cases {
+        let est = robust_essential(&c.corr, None, &opts).expect("robust estimate");
+        let err = degrees(pose_error(&est.pose.pose, &c.gt));
+        // The inlier decisions agree with the labels where the labels are clear.
+        let tp = est
+            .inlier_mask
+            .iter()
+            .zip(&c.is_inlier)
+            .filter(|(&a, &b)| a && b)
+            .count();
+        assert!(
+            tp as f64 >= 0.5 * est.num_inliers as f64,
+            "fewer than half of the inliers are true ones"
+        );
+        if err >= 1.0 {
+            let (eq, et) = pose_error(&est.pose.pose, &c.gt);
+            println!(
+                "{:.0} % outliers: err_q {:.3} err_t {:.3} deg, {} inliers ({tp} true of {}), {} iterations",
+                100.0 * c.outlier_share,
+                eq.to_degrees(),
+                et.to_degrees(),
+                est.num_inliers,
+                c.is_inlier.iter().filter(|&&b| b).count(),
+                est.iterations
+            );
+        }
+        ours.push(err);
+        let e = by_share
+            .entry((c.outlier_share * 100.0).round() as u64)
+            .or_default();
+        e[0].push(err);
+        e[1].push(c.opencv_err[0]);
+        e[2].push(c.opencv_err[1]);
+    }
+    for (share, [o, r, a]) in &by_share {
+        println!(
+            "{share:>4} %  {:>10.2}  {:>6.2}  {:>13.2}",
+            share_within(o, 1.0),
+            share_within(r, 1.0),
+            share_within(a, 1.0)
+        );
+    }
+    let ok = share_within(&ours, 1.0);
+    println!("all    {ok:>10.2}");
+    assert!(ok >= 0.95, "only {ok:.3} of the cases within 1 degree");
+}
+
+#[test]
+fn scores_order_the_search_but_do_not_decide_it() {
+    // Scores that rank the true inliers first, and scores that rank them last: both
+    // must keep the accuracy of unguided search (consensus is measured on all points).
+    let cases: Vec<RobustCase> = robust_cases()
+        .into_iter()
+        .filter(|c| (c.outlier_share - 0.5).abs() < 1e-9)
+        .collect();
+    let opts = RobustOptions::default();
+    let mut iters = [0usize; 3];
+    let mut within = [0usize; 3];
+    for c in &cases {
+        let good: Vec<f64> = c.is_inlier.iter().map(|&b| b as u8 as f64).collect();
+        let bad: Vec<f64> = good.iter().map(|s| 1.0 - s).collect();
+        for (k, scores) in [None, Some(&good[..]), Some(&bad[..])]
+            .into_iter()
+            .enumerate()
+        {
+            let est = robust_essential(&c.corr, scores, &opts).expect("robust estimate");
+            iters[k] += est.iterations;
+            within[k] += (degrees(pose_error(&est.pose.pose, &c.gt)) < 1.0) as usize;
+        }
+    }
+    println!("iterations (uniform, good order, inverted order): {iters:?}; within 1 deg: {within:?} of {}", cases.len());
+    assert!(
+        within[1] >= within[0] && within[2] + 1 >= within[0],
+        "guided search lost accuracy: {within:?}"
+    );
+    assert!(
+        iters[1] <= iters[0],
+        "a perfect order should not need more samples: {iters:?}"
+    );
+}
+
+#[test]
+fn same_seed_same_result() {
+    let cases = robust_cases();
+    let c = cases
+        .iter()
+        .find(|c| c.outlier_share > 0.4)
+        .expect("a case");
+    let opts = RobustOptions {
+        seed: 7,
+        ..Default::default()
+    };
+    let a = robust_essential(&c.corr, None, &opts).unwrap();
+    let b = robust_essential(&c.corr, None, &opts).unwrap();
+    assert_eq!(a, b);
+}
+
+#[test]
+fn samplers_draw_distinct_indices_and_prosac_starts_at_the_top() {
+    let n = 50;
+    let mut u = UniformSampler::new(n, 3);
+    let scores: Vec<f64> = (0..n).map(|i| (i * 37 % n) as f64).collect();
+    let mut o = OrderedSampler::new(&scores, 1000, 3);
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
+    let mut s = [0usize; SAMPLE_SIZE];
+    o.draw(&mut s);
+    let mut first = s.to_vec();
+    first.sort();
+    let mut top5 = order[..5].to_vec();
+    top5.sort();
+    assert_eq!(first, top5, "PROSAC's first sample is the five best");
+    for _ in 0..2000 {
+        for sampler in [&mut u as &mut dyn Sampler, &mut o] {
+            sampler.draw(&mut s);
+            let mut v = s.to_vec();
+            v.sort();
+            v.dedup();
+            assert_eq!(v.len(), SAMPLE_SIZE, "repeated index in {s:?}");
+            assert!(s.iter().all(|&i| i < n));
+        }
+    }
+    assert_eq!(
+        o.pool(),
+        n,
+        "after T_N samples PROSAC draws from all points"
+    );
+}
+
+#[test]
+fn termination_bound_closed_form() {
+    // log(1 - 0.99) / log(1 - 0.5^5) = 145.07
+    assert_eq!(iterations_needed(0.99, 50, 100, 10_000), 145);
+    assert_eq!(iterations_needed(0.999, 100, 100, 10_000), 0);
+    assert_eq!(iterations_needed(0.999, 0, 100, 10_000), 10_000);
+    assert_eq!(iterations_needed(0.999, 20, 100, 10_000), 10_000);
+}
+
+/// `n` distinct correspondences on one line in each image.
+fn line_scene(n: usize) -> Vec<Correspondence> {
+    (0..n)
+        .map(|i| {
+            let s = i as f64 / n as f64;
+            [s - 0.5, 2.0 * s - 0.3, s - 0.45, 2.0 * s - 0.1]
+        })
+        .collect()
+}
+
+#[test]
+fn short_and_degenerate_input_is_an_error() {
+    let opts = RobustOptions::default();
+    let cases = robust_cases();
+    let good = &cases[0].corr;
+    let err = |corr: &[Correspondence], scores: Option<&[f64]>, o: &RobustOptions| {
+        robust_essential(corr, scores, o).expect_err("must be an error")
+    };
+    assert_eq!(
+        err(&good[..4], None, &opts),
+        GeometryError::TooFewPoints { needed: 5, got: 4 }
+    );
+    assert_eq!(
+        err(&[], None, &opts),
+        GeometryError::TooFewPoints { needed: 5, got: 0 }
+    );
+    let same = vec![[0.1, 0.2, 0.3, 0.4]; 100];
+    assert!(matches!(
+        err(&same, None, &opts),
+        GeometryError::Degenerate { .. }
+    ));
+    assert!(matches!(
+        err(&line_scene(100), None, &opts),
+        GeometryError::Degenerate { .. }
+    ));
+    // Collinear in image 1 only (a plane through the first camera centre).
+    let mut one = good.clone();
+    for (i, p) in one.iter_mut().enumerate() {
+        p[0] = 0.01 * i as f64;
+        p[1] = -0.5 * p[0] + 0.1;
+    }
+    assert!(matches!(
+        err(&one, None, &opts),
+        GeometryError::Degenerate { .. }
+    ));
+    let mut nan = good.clone();
+    nan[3][2] = f64::NAN;
+    assert!(matches!(
+        err(&nan, None, &opts),
+        GeometryError::NonFinite { index: 3, .. }
+    ));
+    assert!(matches!(
+        err(good, Some(&[1.0; 3]), &opts),
+        GeometryError::LengthMismatch { what: "scores", .. }
+    ));
+    for bad in [
+        RobustOptions {
+            threshold: 0.0,
+            ..opts
+        },
+        RobustOptions {
+            confidence: 1.0,
+            ..opts
+        },
+        RobustOptions {
+            max_iterations: 0,
+            ..opts
+        },
+    ] {
+        assert!(matches!(
+            err(good, None, &bad),
+            GeometryError::InvalidOption { .. }
+        ));
+    }
+}
+
+#[test]
+fn local_optimisation_improves_minimal_models() {
+    // From the best five-point model of five true inliers (what the search has when it
+    // first draws an all-inlier sample), local optimisation must lower the score (by
+    // construction) and the pose error (what it is for).
+    let (mut before, mut after) = (Vec::new(), Vec::new());
+    for c in robust_cases() {
+        let scorer = Scorer::new(&c.corr, RobustOptions::default().threshold);
+        let inl: Vec<usize> = (0..c.corr.len()).filter(|&k| c.is_inlier[k]).collect();
+        let sample = [inl[0], inl[1], inl[2], inl[3], inl[4]];
+        let mut cands = Vec::new();
+        five_point(&c.corr, &sample, &mut cands);
+        let Some(model) = cands
+            .iter()
+            .filter_map(|e| scorer.score_below(e, None))
+            .min_by(|a, b| a.score.total_cmp(&b.score))
+        else {
+            continue;
+        };
+        let refined = local_optimisation(&scorer, model, 5);
+        assert!(refined.score <= model.score);
+        let err = |m: &Model| {
+            let mask = scorer.inlier_mask(&m.essential);
+            let pose = recover_pose(&m.essential, &c.corr, Some(&mask)).unwrap();
+            degrees(pose_error(&pose.pose, &c.gt))
+        };
+        before.push(err(&model));
+        after.push(err(&refined));
+    }
+    assert!(before.len() >= 30, "too few cases gave a model");
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (b, a) = (median(&mut before), median(&mut after));
+    println!(
+        "median pose error {b:.3} deg from five inliers, {a:.3} after local optimisation ({} cases)",
+        before.len()
+    );
+    assert!(a < 0.5 * b, "local optimisation did not improve the pose");
+}
