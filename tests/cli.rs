@@ -364,12 +364,16 @@ fn floats(v: &serde_json::Value) -> Vec<f64> {
     }
 }
 
-fn count_true(v: &serde_json::Value) -> usize {
+fn bools(v: &serde_json::Value) -> Vec<bool> {
     v.as_array()
         .expect("a mask")
         .iter()
-        .filter(|m| m.as_bool().expect("bool"))
-        .count()
+        .map(|m| m.as_bool().expect("bool"))
+        .collect()
+}
+
+fn count_true(v: &serde_json::Value) -> usize {
+    bools(v).into_iter().filter(|&b| b).count()
 }
 
 /// Rotation angle of R and angle between t and (-1, 0, 0), in degrees.
@@ -401,12 +405,7 @@ fn robust_is_the_default_and_keeps_the_network_fields() {
     assert_eq!(r["robust"]["threshold"].as_f64(), Some(1e-3));
     // The network's own decision is still there, under its own name: ed < 1e-4.
     let ed = floats(&r["epipolar_distance"]);
-    let net: Vec<bool> = r["network_inlier_mask"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m.as_bool().unwrap())
-        .collect();
+    let net = bools(&r["network_inlier_mask"]);
     assert_eq!(net, ed.iter().map(|&d| d < 1e-4).collect::<Vec<_>>());
     assert_eq!(
         r["network_num_inliers"].as_u64().unwrap() as usize,
@@ -447,12 +446,7 @@ fn no_network_finds_the_motorcycle_pose_and_writes_npz() {
     let ArrayData::Bool(labels) = labels.data else {
         panic!("labels.npy is bool")
     };
-    let mask: Vec<bool> = r["inlier_mask"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|m| m.as_bool().unwrap())
-        .collect();
+    let mask = bools(&r["inlier_mask"]);
     let tp = mask.iter().zip(&labels).filter(|(&a, &b)| a && b).count();
     assert!(
         tp as f64 > 0.7 * mask.iter().filter(|&&m| m).count() as f64,

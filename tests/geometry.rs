@@ -7,6 +7,9 @@
 use std::f64::consts::PI;
 use std::path::PathBuf;
 
+mod common;
+
+use common::npz_read as read;
 use gctnet::geometry::*;
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
 
@@ -417,16 +420,6 @@ struct Cases {
     f: std::collections::HashMap<&'static str, Vec<f64>>,
     i: std::collections::HashMap<&'static str, Vec<i64>>,
     b: std::collections::HashMap<&'static str, Vec<bool>>,
-}
-
-type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
-
-fn read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
-    npz.by_name(name)
-        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
-        .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
-        .into_vec::<T>()
-        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
 }
 
 fn load() -> Cases {

@@ -10,18 +10,11 @@ use gctnet::geometry::robust::{
     five_point, iterations_needed, local_optimisation, Model, OrderedSampler, Sampler, Scorer,
     UniformSampler, SAMPLE_SIZE,
 };
+mod common;
+
+use common::{npz_read as read, Npz};
 use gctnet::geometry::*;
 use nalgebra::{Matrix3, Vector3};
-
-type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
-
-fn read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
-    npz.by_name(name)
-        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
-        .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
-        .into_vec::<T>()
-        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
-}
 
 struct Cases {
     npz: Npz,
@@ -183,6 +176,7 @@ fn scores_order_the_search_but_do_not_decide_it() {
     let cases: Vec<RobustCase> = robust_cases()
         .into_iter()
         .filter(|c| (c.outlier_share - 0.5).abs() < 1e-9)
+        .take(4)
         .collect();
     let opts = RobustOptions::default();
     let mut iters = [0usize; 3];

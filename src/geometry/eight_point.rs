@@ -26,6 +26,25 @@ fn row(p: &Correspondence) -> SVector<f64, 9> {
 }
 
 /// Rejects a correspondence with a NaN or infinite coordinate, naming its index.
+/// `values` has one finite entry per correspondence (`n` of them).
+pub(crate) fn check_per_correspondence(
+    what: &'static str,
+    values: &[f64],
+    n: usize,
+) -> Result<(), GeometryError> {
+    if values.len() != n {
+        return Err(GeometryError::LengthMismatch {
+            what,
+            expected: n,
+            got: values.len(),
+        });
+    }
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(GeometryError::NonFinite { array: what, index }),
+        None => Ok(()),
+    }
+}
+
 pub(crate) fn check_finite_corr(corr: &[Correspondence]) -> Result<(), GeometryError> {
     match corr.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
         Some(index) => Err(GeometryError::NonFinite {

@@ -10,7 +10,7 @@
 
 use nalgebra::{Matrix3, Matrix3x4, Matrix4, Vector3, Vector4};
 
-use super::eight_point::check_finite_corr;
+use super::eight_point::{check_finite_corr, check_per_correspondence};
 use super::svd::{smallest_right_singular_vector, svd3};
 use super::{Correspondence, GeometryError};
 
@@ -195,16 +195,7 @@ pub fn evaluation_pose(
     corr: &[Correspondence],
     ed: &[f64],
 ) -> Result<Option<RecoveredPose>, GeometryError> {
-    if ed.len() != corr.len() {
-        return Err(GeometryError::LengthMismatch {
-            what: "ed",
-            expected: corr.len(),
-            got: ed.len(),
-        });
-    }
-    if let Some(index) = ed.iter().position(|v| !v.is_finite()) {
-        return Err(GeometryError::NonFinite { array: "ed", index });
-    }
+    check_per_correspondence("ed", ed, corr.len())?;
     let k = (corr.len() / 10).max(1);
     if k >= corr.len() {
         return Ok(None);

@@ -190,3 +190,15 @@ impl Report {
         );
     }
 }
+
+/// A seeded-cases archive (`testdata/geometry/cases.npz`, `testdata/robust/cases.npz`).
+pub type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
+
+/// Array `name` of a cases archive, panicking with its name when absent or mistyped.
+pub fn npz_read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
+    npz.by_name(name)
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+        .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
+        .into_vec::<T>()
+        .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+}

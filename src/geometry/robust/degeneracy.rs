@@ -2,7 +2,7 @@
 //! search so that they give an error instead of a meaningless model. Degenerate minimal
 //! samples are left to the solver, which returns no model for them.
 
-use super::super::eight_point::check_finite_corr;
+use super::super::eight_point::{check_finite_corr, check_per_correspondence};
 use super::super::{Correspondence, GeometryError};
 use super::SAMPLE_SIZE;
 
@@ -50,19 +50,7 @@ pub fn check_input(corr: &[Correspondence], scores: Option<&[f64]>) -> Result<()
     }
     check_finite_corr(corr)?;
     if let Some(s) = scores {
-        if s.len() != corr.len() {
-            return Err(GeometryError::LengthMismatch {
-                what: "scores",
-                expected: corr.len(),
-                got: s.len(),
-            });
-        }
-        if let Some(index) = s.iter().position(|v| !v.is_finite()) {
-            return Err(GeometryError::NonFinite {
-                array: "scores",
-                index,
-            });
-        }
+        check_per_correspondence("scores", s, corr.len())?;
     }
     let mut distinct: Vec<[u64; 4]> = corr
         .iter()
