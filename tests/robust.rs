@@ -198,9 +198,25 @@ fn scores_order_the_search_but_do_not_decide_it() {
         within[1] >= within[0] && within[2] + 1 >= within[0],
         "guided search lost accuracy: {within:?}"
     );
+    // What ordering buys: early samples drawn from the confident matches. (The stopping
+    // rule is RANSAC's on all points, so the total sample count barely changes.)
+    let c = &cases[0];
+    let good: Vec<f64> = c.is_inlier.iter().map(|&b| b as u8 as f64).collect();
+    let all_inliers = |sampler: &mut dyn Sampler| {
+        let mut s = [0usize; SAMPLE_SIZE];
+        (0..200)
+            .filter(|_| {
+                sampler.draw(&mut s);
+                s.iter().all(|&i| c.is_inlier[i])
+            })
+            .count()
+    };
+    let ordered = all_inliers(&mut OrderedSampler::new(&good, opts.max_iterations, 0));
+    let uniform = all_inliers(&mut UniformSampler::new(c.corr.len(), 0));
+    println!("all-inlier samples among the first 200: ordered {ordered}, uniform {uniform}");
     assert!(
-        iters[1] <= iters[0],
-        "a perfect order should not need more samples: {iters:?}"
+        ordered >= 190 && uniform < 30,
+        "ordered {ordered}, uniform {uniform}"
     );
 }
 
