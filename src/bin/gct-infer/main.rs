@@ -15,12 +15,13 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
-use gctnet::geometry::Intrinsics;
+use gctnet::geometry::{robust_essential, Intrinsics, RobustOptions};
 use gctnet::io::{read_correspondences, read_npy};
 use gctnet::{Backend, InputError, Options, PoseFrom, Precision, Pruner, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
+  gct-infer testdata/motorcycle/pairs.npy --no-network --seed 3
   gct-infer testdata/motorcycle/pairs_px.npy --pixels --intrinsics testdata/motorcycle/K1K2.npy --json
   gct-infer matches/ --weights model.safetensors --output results.npz
   gct-infer bench --n 2000 --batch 1 --runs 10";
@@ -105,10 +106,28 @@ enum DtypeArg {
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 enum PoseArg {
-    /// The authors' protocol: the ~10 % smallest epipolar distances (at least 5).
+    /// Robust five-point estimation on all correspondences, sampled in the order of the
+    /// network's confidence (with --no-network: uniformly).
+    Robust,
+    /// The authors' "with RANSAC" protocol: robust estimation on the correspondences
+    /// below --threshold.
+    Prefiltered,
+    /// The authors' protocol: the network's E on the ~10 % smallest epipolar distances
+    /// (at least 5).
     Evaluation,
-    /// Every correspondence below --threshold.
+    /// The network's E on every correspondence below --threshold.
     Inliers,
+}
+
+impl PoseArg {
+    fn name(self) -> &'static str {
+        match self {
+            PoseArg::Robust => "robust",
+            PoseArg::Prefiltered => "prefiltered",
+            PoseArg::Evaluation => "evaluation",
+            PoseArg::Inliers => "inliers",
+        }
+    }
 }
 
 #[derive(Args, Debug)]
@@ -146,9 +165,25 @@ struct InferArgs {
     /// Inlier threshold on the symmetric epipolar distance.
     #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     threshold: f64,
-    /// Which correspondences the pose is recovered from.
-    #[arg(long, value_enum, default_value_t = PoseArg::Evaluation)]
+    /// How the essential matrix and pose are estimated.
+    #[arg(long, value_enum, default_value_t = PoseArg::Robust)]
     pose: PoseArg,
+    /// Robust estimation's inlier threshold on the Sampson error (camera-normalised
+    /// units, compared squared, as OpenCV's findEssentialMat threshold).
+    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().threshold)]
+    robust_threshold: f64,
+    /// Robust estimation's confidence (stops sampling once reached).
+    #[arg(long, value_name = "P", default_value_t = RobustOptions::default().confidence)]
+    robust_confidence: f64,
+    /// Robust estimation's largest number of minimal samples.
+    #[arg(long, value_name = "N", default_value_t = RobustOptions::default().max_iterations)]
+    robust_max_iterations: usize,
+    /// Seed of robust estimation's sampler (the same seed gives the same output).
+    #[arg(long, default_value_t = RobustOptions::default().seed)]
+    seed: u64,
+    /// Skip the network: robust estimation alone on the raw correspondences.
+    #[arg(long)]
+    no_network: bool,
     /// Write every result to a .json or .npz file (field names in README.md).
     #[arg(long, short, value_name = "FILE")]
     output: Option<PathBuf>,
@@ -368,7 +403,8 @@ fn infer_file(
     file: &Path,
     args: &InferArgs,
     k: Option<&(Intrinsics, Intrinsics)>,
-    pruner: &Pruner,
+    pruner: Option<&Pruner>,
+    robust: &RobustOptions,
     show_progress: bool,
 ) -> Result<Vec<output::PairOutput>> {
     let mut pairs = read_correspondences(file)?;
@@ -386,22 +422,37 @@ fn infer_file(
         ))
     });
     let start = Instant::now();
-    let pruned = pruner
-        .prune_batch(&pairs)
-        .map_err(|e| with_hint(e, args).context(file.display().to_string()));
+    let outcomes: Result<Vec<output::Outcome>> = match pruner {
+        Some(pruner) => pruner
+            .prune_batch(&pairs)
+            .map(|pruned| {
+                pruned
+                    .into_iter()
+                    .map(|p| output::Outcome::Network(Box::new(p)))
+                    .collect()
+            })
+            .map_err(|e| with_hint(e, args).context(file.display().to_string())),
+        None => pairs
+            .iter()
+            .enumerate()
+            .map(|(p, corr)| {
+                robust_essential(corr, None, robust)
+                    .map(|e| output::Outcome::RobustOnly(Box::new(e)))
+                    .with_context(|| format!("{} pair {p}", file.display()))
+            })
+            .collect(),
+    };
     drop(ticker);
     let ms = start.elapsed().as_secs_f64() * 1e3 / pairs.len() as f64;
-    Ok(pruned?
+    Ok(outcomes?
         .into_iter()
         .enumerate()
         .map(|(p, r)| output::PairOutput {
             file: file.to_path_buf(),
             pair: p,
             time_ms: ms,
-            pose_from: match args.pose {
-                PoseArg::Evaluation => "evaluation",
-                PoseArg::Inliers => "inliers",
-            },
+            pose_from: args.pose.name(),
+            robust: matches!(args.pose, PoseArg::Robust | PoseArg::Prefiltered).then_some(*robust),
             result: r,
         })
         .collect())
@@ -412,7 +463,8 @@ fn infer_file(
 fn infer_all(
     args: &InferArgs,
     k: Option<&(Intrinsics, Intrinsics)>,
-    pruner: &Pruner,
+    pruner: Option<&Pruner>,
+    robust: &RobustOptions,
 ) -> (Vec<output::PairOutput>, Vec<output::Failure>) {
     let files = input_files(&args.inputs);
     let total = files.len();
@@ -423,7 +475,7 @@ fn infer_all(
         if counter {
             eprint!("\r[{}/{total}] {}\x1b[K", i + 1, file.display());
         }
-        match listed.and_then(|()| infer_file(&file, args, k, pruner, terminal)) {
+        match listed.and_then(|()| infer_file(&file, args, k, pruner, robust, terminal)) {
             Ok(r) => results.extend(r),
             Err(e) => {
                 let message = one_line(&e);
@@ -481,15 +533,49 @@ fn infer(args: &InferArgs) -> Result<()> {
             );
         }
     }
+    let robust = RobustOptions {
+        threshold: args.robust_threshold,
+        confidence: args.robust_confidence,
+        max_iterations: args.robust_max_iterations,
+        seed: args.seed,
+        ..RobustOptions::default()
+    };
+    if !(robust.threshold > 0.0 && robust.threshold.is_finite()) {
+        usage!(
+            "--robust-threshold must be a positive number, got {}",
+            robust.threshold
+        );
+    }
+    if !(robust.confidence > 0.0 && robust.confidence < 1.0) {
+        usage!(
+            "--robust-confidence must lie strictly between 0 and 1, got {}",
+            robust.confidence
+        );
+    }
+    if robust.max_iterations == 0 {
+        usage!("--robust-max-iterations must be at least 1");
+    }
+    if args.no_network && args.pose != PoseArg::Robust {
+        usage!(
+            "--no-network estimates the pose robustly; it cannot be combined with --pose {}",
+            args.pose.name()
+        );
+    }
     let k = intrinsics(args)?;
-    let pruner = load(&args.model)?.with_options(Options {
-        threshold: args.threshold,
-        pose_from: match args.pose {
-            PoseArg::Evaluation => PoseFrom::Evaluation,
-            PoseArg::Inliers => PoseFrom::Inliers,
-        },
-    });
-    let (results, failures) = infer_all(args, k.as_ref(), &pruner);
+    let pruner = if args.no_network {
+        None
+    } else {
+        Some(load(&args.model)?.with_options(Options {
+            threshold: args.threshold,
+            pose_from: match args.pose {
+                PoseArg::Robust => PoseFrom::Robust(robust),
+                PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(robust),
+                PoseArg::Evaluation => PoseFrom::Evaluation,
+                PoseArg::Inliers => PoseFrom::Inliers,
+            },
+        }))
+    };
+    let (results, failures) = infer_all(args, k.as_ref(), pruner.as_ref(), &robust);
     if !results.is_empty() || failures.is_empty() {
         if let Some(path) = &args.output {
             output::write(path, &results, &failures)?;
@@ -497,7 +583,10 @@ fn infer(args: &InferArgs) -> Result<()> {
         if args.json {
             println!("{}", output::to_json(&results, &failures)?);
         } else if !args.quiet {
-            print!("{}", output::summary(&results, pruner.weights()));
+            print!(
+                "{}",
+                output::summary(&results, pruner.as_ref().map(|p| p.weights()))
+            );
         }
     }
     if failures.is_empty() {

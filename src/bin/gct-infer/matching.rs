@@ -9,10 +9,10 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use clap::Args;
-use gctnet::geometry::{normalize_correspondences, Intrinsics};
+use gctnet::geometry::{normalize_correspondences, Intrinsics, RobustOptions};
 use gctnet::io::{write_npz, Array, ArrayData};
 use gctnet::matching::{self, draw, GrayImage, ImageMatches, Keypoint, MatchOptions};
-use gctnet::{Options, PoseFrom, Trace};
+use gctnet::{Options, PoseFrom, Pruned, Trace};
 use serde_json::{json, Value};
 
 use crate::output::{self, PairOutput};
@@ -88,7 +88,7 @@ pub struct MatchArgs {
 /// The pose the command reports. The one place that names it: a new kind of pose for
 /// `match` is a change of this line.
 fn pose_from() -> (PoseFrom, &'static str) {
-    (PoseFrom::Evaluation, "evaluation")
+    (PoseFrom::Robust(RobustOptions::default()), "robust")
 }
 
 /// Milliseconds spent in each stage, in pipeline order.
@@ -286,8 +286,8 @@ fn write_result(path: &Path, p: &PairOutput, x: &MatchExtras) -> Result<()> {
     Ok(write_npz(path, &arrays)?)
 }
 
-fn pose_caption(p: &PairOutput) -> String {
-    match &p.result.pose {
+fn pose_caption(p: &PairOutput, pruned: &Pruned) -> String {
+    match &pruned.pose {
         Some(pose) => {
             let rot = nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
             let t = pose.pose.t;
@@ -368,10 +368,14 @@ pub fn run(args: &MatchArgs) -> Result<()> {
         pair: 0,
         time_ms: timing.ms("network") + timing.ms("pose"),
         pose_from: pose_name,
-        result,
+        robust: match pose_from {
+            PoseFrom::Robust(o) | PoseFrom::RobustPrefiltered(o) => Some(o),
+            PoseFrom::Evaluation | PoseFrom::Inliers => None,
+        },
+        result: output::Outcome::Network(Box::new(result.clone())),
     };
     if let Some(path) = &args.draw {
-        let mask = &p.result.inlier_mask;
+        let mask = &result.inlier_mask;
         let density = draw::DrawOptions::for_images(&img1, &img2);
         let shown = |want: bool, max: usize| {
             let all = mask.iter().filter(|&&m| m == want).count();
@@ -390,14 +394,14 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                 shown(false, density.max_rejected),
                 if guessed { ", intrinsics GUESSED" } else { "" }
             ),
-            pose_caption(&p),
+            pose_caption(&p, &result),
         ];
         timing.time("draw", || {
             let picture = draw::draw_matches(
                 &img1,
                 &img2,
                 &pixels,
-                &p.result.inlier_mask,
+                &result.inlier_mask,
                 &caption,
                 &density,
             );
@@ -467,7 +471,10 @@ fn summary(p: &PairOutput, x: &MatchExtras, pruner: &gctnet::Pruner) -> String {
     } else {
         let _ = writeln!(s, "intrinsics: given");
     }
-    s.push_str(&output::summary(std::slice::from_ref(p), pruner.weights()));
+    s.push_str(&output::summary(
+        std::slice::from_ref(p),
+        Some(pruner.weights()),
+    ));
     let _ = writeln!(
         s,
         "time (ms): {}",
