@@ -281,12 +281,6 @@ pub enum Error {
     /// An evaluation data set is unusable.
     #[error(transparent)]
     Dataset(#[from] DatasetError),
-    /// An evaluation method that this build does not provide.
-    #[error("evaluation method `{method}` is not available in this build (it has only `network`)")]
-    MethodUnavailable {
-        /// The method's name, as `gct-infer eval --methods` spells it.
-        method: &'static str,
-    },
     /// The geometry after the network failed for one pair (e.g. a degenerate system).
     #[error("pair {pair}: the geometry on the network's output failed: {source}")]
     Geometry {

@@ -20,11 +20,12 @@
 
 use std::time::Instant;
 
-use crate::api::{Options, PoseFrom, Pruner};
+use crate::api::{sampling_scores, Options, PoseFrom, Pruner};
 use crate::dataset::Pair;
-use crate::error::{DatasetErrorKind, Error, Result};
+use crate::error::{DatasetErrorKind, Result};
 use crate::geometry::{
-    map_at, median, pose_auc, pose_error, precision_recall_f1, Pose, Prf, FAILED_POSE_ERROR,
+    map_at, median, pose_auc, pose_error, precision_recall_f1, robust_essential, Pose, Prf,
+    RobustOptions, FAILED_POSE_ERROR,
 };
 
 /// How a pose and an inlier decision are obtained from a pair's correspondences.
@@ -61,11 +62,6 @@ impl Method {
     pub fn is_randomised(self) -> bool {
         !matches!(self, Method::Network)
     }
-
-    /// Whether this build implements it.
-    pub fn is_available(self) -> bool {
-        matches!(self, Method::Network)
-    }
 }
 
 impl std::fmt::Display for Method {
@@ -85,7 +81,23 @@ pub struct Estimate {
 
 /// Runs one method on one pair: the single place where methods differ.
 pub fn estimate(pruner: &Pruner, method: Method, pair: &Pair, seed: u64) -> Result<Estimate> {
-    let _ = seed; // only the randomised methods draw from it
+    let opts = RobustOptions {
+        seed,
+        ..RobustOptions::default()
+    };
+    // A robust search that finds no model (too few distinct points, a degenerate sample
+    // set) is a failed pair, as a missing evaluation pose is, not an error of the run.
+    let robust =
+        |scores: Option<&[f64]>| match robust_essential(&pair.correspondences, scores, &opts) {
+            Ok(r) => Estimate {
+                pose: Some(r.pose.pose),
+                inlier_mask: r.inlier_mask,
+            },
+            Err(_) => Estimate {
+                pose: None,
+                inlier_mask: vec![false; pair.correspondences.len()],
+            },
+        };
     match method {
         Method::Network => {
             let pruned = pruner.prune(&pair.correspondences)?;
@@ -94,9 +106,14 @@ pub fn estimate(pruner: &Pruner, method: Method, pair: &Pair, seed: u64) -> Resu
                 inlier_mask: pruned.inlier_mask,
             })
         }
-        Method::NetworkRobust | Method::Robust => Err(Error::MethodUnavailable {
-            method: method.name(),
-        }),
+        // What `PoseFrom::Robust` computes: samples ordered by the network's scores,
+        // consensus on every correspondence.
+        Method::NetworkRobust => {
+            let pruned = pruner.prune(&pair.correspondences)?;
+            let scores = sampling_scores(&pruned.stage_logits, &pruned.keep);
+            Ok(robust(Some(&scores)))
+        }
+        Method::Robust => Ok(robust(None)),
     }
 }
 
@@ -270,12 +287,8 @@ pub struct Evaluator {
 impl Evaluator {
     /// Evaluates `methods` (randomised ones with seeds `0 .. seeds`) with this network.
     /// The network's decisions follow the authors' evaluation: inliers `ed < 1e-4`, the
-    /// pose from [`PoseFrom::Evaluation`]. A method this build lacks is an error here,
-    /// before any pair is read.
+    /// pose from [`PoseFrom::Evaluation`].
     pub fn new(pruner: Pruner, methods: &[Method], seeds: usize) -> Result<Self> {
-        if let Some(m) = methods.iter().find(|m| !m.is_available()) {
-            return Err(Error::MethodUnavailable { method: m.name() });
-        }
         let pruner = pruner.with_options(Options {
             pose_from: PoseFrom::Evaluation,
             ..Options::default()
@@ -383,13 +396,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn method_names_round_trip_and_only_network_is_built() {
+    fn method_names_round_trip() {
         for m in Method::ALL {
             assert_eq!(Method::from_name(m.name()), Some(m));
         }
         assert_eq!(Method::from_name("ransac"), None);
-        assert!(Method::Network.is_available());
-        assert!(!Method::Robust.is_available() && !Method::NetworkRobust.is_available());
     }
 
     #[test]

@@ -408,14 +408,39 @@ fn cli_errors_name_file_group_and_pair_and_skip_bad_counts() {
 }
 
 #[test]
-fn cli_methods_without_an_implementation_are_refused_clearly() {
+fn cli_robust_methods_report_mean_and_spread_over_seeds() {
     let data = oanet("synthetic-default.hdf5");
     let data = data.to_str().unwrap();
-    for m in ["robust", "network,network+robust"] {
-        let (code, err) = eval_fails(&[data, "--methods", m]);
-        assert_eq!(code, 1, "{err}");
-        assert!(err.contains("has only `network`"), "{err}");
+    let args = [
+        data,
+        "--methods",
+        "network,network+robust,robust",
+        "--seeds",
+        "2",
+        "--limit",
+        "3",
+    ];
+    let v = eval_json(&args);
+    for m in ["network+robust", "robust"] {
+        let s = &v["methods"][m];
+        assert_eq!(s["seeds"], 2, "{v}");
+        for key in ["map5", "map20", "f1"] {
+            let (mean, std) = (s[key].as_f64().unwrap(), s["std"][key].as_f64().unwrap());
+            assert!((0.0..=1.0).contains(&mean) && std >= 0.0, "{m} {key}: {v}");
+        }
     }
+    // The network is not randomised: one run, no spread.
+    assert!(v["methods"]["network"].get("std").is_none(), "{v}");
+    // The same seeds give the same numbers (all but the timings).
+    let without_times = |mut s: Value| {
+        s.as_object_mut().unwrap().remove("ms_per_pair");
+        s["std"].as_object_mut().unwrap().remove("ms_per_pair");
+        s
+    };
+    assert_eq!(
+        without_times(v["methods"]["robust"].clone()),
+        without_times(eval_json(&args)["methods"]["robust"].clone())
+    );
     let (code, err) = eval_fails(&[data, "--methods", "magic"]);
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("network+robust"), "{err}");
