@@ -1,4 +1,4 @@
-"""OpenCV truth for the geometry module (issue 4; ARCHITECTURE.md § Geometry).
+"""OpenCV truth for the geometry module (ARCHITECTURE.md § Geometry).
 
 Seeded synthetic two-view scenes -> testdata/geometry/cases.npz + manifest.json:
 the correspondences, the E handed to cv2.recoverPose, OpenCV's outputs for three

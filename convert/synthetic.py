@@ -1,6 +1,6 @@
 """Synthetic two-view correspondence sets that look like SIFT nearest-neighbour matches.
 
-Training data for GCT-Net when no image collection is at hand (issue 7). Each pair:
+Training data for GCT-Net when no image collection is at hand. Each pair:
 
 * Cameras: image width 640-1600 px (landscape or portrait), focal 500-2000 px (with
   a field of view of at most ~100 deg), principal point near the centre; the second

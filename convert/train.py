@@ -169,7 +169,7 @@ def save_checkpoint(
     tmp.replace(path)
 
 
-PART_BYTES = 15 * 2**20  # under the device tool's 16 MiB per returned file
+PART_BYTES = 15 * 2**20  # parts under 16 MiB each
 
 
 def export_parts(

@@ -1,4 +1,4 @@
-//! Geometry against closed-form truth and OpenCV (issue 4; ARCHITECTURE.md § Geometry).
+//! Geometry against closed-form truth and OpenCV (ARCHITECTURE.md § Geometry).
 //!
 //! The OpenCV cases come from `convert/make_geometry_cases.py` (see
 //! `testdata/geometry/manifest.json`): `cargo test --release --test geometry -- --nocapture`
