@@ -17,7 +17,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{Matrix3, Point2};
 
-use crate::error::{Error, InputError, Result};
+use crate::error::{Error, GeometryStage, InputError, Result};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
 pub use crate::geometry::{robust_essential, RobustEstimate, RobustOptions};
 use crate::model::{self, Config, ForwardOutput, GctNet, Trace};
@@ -478,26 +478,33 @@ impl Pruner {
             ed.iter().map(|&d| d < self.options.threshold).collect();
         let inlier_mask = network_inlier_mask.clone();
         let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
-        let geometry_err = |source| Error::Geometry { pair: b, source };
+        let geometry_err = |stage| {
+            move |source| Error::Geometry {
+                pair: b,
+                stage,
+                source,
+            }
+        };
         let robust = match self.options.pose_from {
             PoseFrom::Robust(opts) => {
                 let scores = sampling_scores(&stage_logits, &keep);
-                Some(robust_essential(corr, Some(&scores), &opts).map_err(geometry_err)?)
+                Some(
+                    robust_essential(corr, Some(&scores), &opts)
+                        .map_err(geometry_err(GeometryStage::Robust))?,
+                )
             }
-            PoseFrom::RobustPrefiltered(opts) => {
-                prefiltered(corr, &network_inlier_mask, &opts).map_err(geometry_err)?
-            }
+            PoseFrom::RobustPrefiltered(opts) => prefiltered(corr, &network_inlier_mask, &opts)
+                .map_err(geometry_err(GeometryStage::Robust))?,
             _ => None,
         };
         let pose = match self.options.pose_from {
-            PoseFrom::Evaluation => {
-                geometry::evaluation_pose(&essential, corr, &ed).map_err(geometry_err)?
-            }
+            PoseFrom::Evaluation => geometry::evaluation_pose(&essential, corr, &ed)
+                .map_err(geometry_err(GeometryStage::Pose))?,
             PoseFrom::Inliers => {
                 if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
                     Some(
                         geometry::recover_pose(&essential, corr, Some(&inlier_mask))
-                            .map_err(geometry_err)?,
+                            .map_err(geometry_err(GeometryStage::Pose))?,
                     )
                 } else {
                     None

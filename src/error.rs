@@ -281,12 +281,15 @@ pub enum Error {
     /// An evaluation data set is unusable.
     #[error(transparent)]
     Dataset(#[from] DatasetError),
-    /// The geometry after the network failed for one pair (e.g. a degenerate system).
-    #[error("pair {pair}: the geometry on the network's output failed: {source}")]
+    /// The geometry failed for one pair (e.g. a degenerate system); `stage` says which
+    /// step, and the message says what went wrong in terms of the input and the network.
+    #[error("pair {pair}: {stage} failed: {}", in_user_terms(*stage, source))]
     Geometry {
         /// The pair within the batch.
         pair: usize,
-        /// What the geometry reported.
+        /// The step that failed.
+        stage: GeometryStage,
+        /// What the geometry reported (its indices count within that step's input).
         #[source]
         source: GeometryError,
     },
@@ -310,3 +313,47 @@ pub enum Error {
 
 /// `Result` with the library's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The geometric step at which a pair failed ([`Error::Geometry`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GeometryStage {
+    /// The weighted eight-point step inside the forward pass, on the correspondences the
+    /// second DS block kept (ARCHITECTURE.md, "Weighted eight-point").
+    EightPoint,
+    /// Robust estimation on all of the pair's correspondences.
+    Robust,
+    /// The pose recovered from the network's essential matrix.
+    Pose,
+}
+
+impl std::fmt::Display for GeometryStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            GeometryStage::EightPoint => "the network's weighted eight-point step",
+            GeometryStage::Robust => "robust estimation",
+            GeometryStage::Pose => "the pose recovery from the network's essential matrix",
+        })
+    }
+}
+
+/// The geometry's own message, restated where its wording would mislead: inside the
+/// eight-point step "weights" are the network's outputs on the kept subset, not the
+/// weights file, and their indices are not the input's.
+fn in_user_terms(stage: GeometryStage, source: &GeometryError) -> String {
+    match (stage, source) {
+        (GeometryStage::EightPoint, GeometryError::NonFinite { .. }) => {
+            "the network's output for this pair is not finite (NaN or infinity), so no \
+             essential matrix can be solved; the weights file may not suit this input"
+                .to_string()
+        }
+        (GeometryStage::EightPoint, GeometryError::AllWeightsZero { count }) => format!(
+            "the network gave zero weight to all {count} correspondences that reached this \
+             step: it sees no consistent motion in this pair"
+        ),
+        (GeometryStage::EightPoint, GeometryError::TooFewPoints { needed, got }) => format!(
+            "the network gave a non-zero weight to only {got} of the correspondences that \
+             reached this step; the eight-point step needs {needed}"
+        ),
+        _ => source.to_string(),
+    }
+}

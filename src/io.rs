@@ -113,18 +113,21 @@ fn check_header(bytes: &[u8]) -> Result<Checked<'_>, String> {
     // and 3) must fit in the file: the parser allocates that many bytes before reading.
     let declared = match bytes {
         [0x93, b'N', b'U', b'M', b'P', b'Y', 1, _, a, b, ..] => {
-            Some(10 + u16::from_le_bytes([*a, *b]) as u64)
+            Some((10, 10 + u16::from_le_bytes([*a, *b]) as u64))
         }
         [0x93, b'N', b'U', b'M', b'P', b'Y', 2 | 3, _, a, b, c, d, ..] => {
-            Some(12 + u32::from_le_bytes([*a, *b, *c, *d]) as u64)
+            Some((12, 12 + u32::from_le_bytes([*a, *b, *c, *d]) as u64))
         }
         _ => None,
     };
-    if let Some(end) = declared.filter(|&end| end > bytes.len() as u64) {
-        return Err(format!(
-            "the header's length field says it ends at byte {end}, but the file has {} bytes (truncated?)",
-            bytes.len()
-        ));
+    if let Some((start, end)) = declared {
+        if end > bytes.len() as u64 {
+            return Err(format!(
+                "the header's length field says it ends at byte {end}, but the file has {} bytes (truncated?)",
+                bytes.len()
+            ));
+        }
+        check_shape_text(&bytes[start..end as usize])?;
     }
     let mut data = bytes;
     let header = npyz::NpyHeader::from_reader(&mut data)
@@ -160,6 +163,41 @@ fn check_header(bytes: &[u8]) -> Result<Checked<'_>, String> {
         shape,
         data,
     })
+}
+
+/// Checks the header dictionary's `'shape'` tuple before the npy parser sees it: the
+/// parser multiplies the dimensions without an overflow check (a panic in builds with
+/// overflow checks on, a wrapped count otherwise). A shape this cannot read is left to
+/// the parser's own error.
+fn check_shape_text(header: &[u8]) -> Result<(), String> {
+    let text = String::from_utf8_lossy(header);
+    let Some(tuple) = text
+        .split_once("'shape'")
+        .and_then(|(_, rest)| rest.split_once('('))
+        .and_then(|(_, rest)| rest.split_once(')'))
+        .map(|(inside, _)| inside)
+    else {
+        return Ok(());
+    };
+    let dims: Result<Vec<u64>, _> = tuple
+        .split(',')
+        .map(str::trim)
+        .filter(|d| !d.is_empty())
+        .map(str::parse::<u64>)
+        .collect();
+    match dims {
+        Ok(dims)
+            if dims
+                .iter()
+                .try_fold(1u64, |n, &d| n.checked_mul(d))
+                .is_none() =>
+        {
+            Err(format!(
+                "the header's shape {dims:?} has more elements than any file can hold"
+            ))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Decodes checked data into the element type of the file.

@@ -34,7 +34,8 @@ pub mod weights;
 
 pub use api::{Backend, Matches, Network, Options, PoseFrom, Precision, Pruned, Pruner};
 pub use error::{
-    ConfigError, DataError, DatasetError, DatasetErrorKind, Error, InputError, Result, WeightsError,
+    ConfigError, DataError, DatasetError, DatasetErrorKind, Error, GeometryStage, InputError,
+    Result, WeightsError,
 };
 pub use model::{Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -405,6 +405,12 @@ fn crafted_npy_headers_are_refused_before_allocating() {
             "(4294967296, 1073741824, 4)",
             "the header's shape [4294967296, 1073741824, 4] has more elements than any file can hold",
         ),
+        // Wraps to exactly 0 in 64 bits; the npy parser's own product used to panic in
+        // builds with overflow checks.
+        (
+            "(4294967296, 4294967296, 4)",
+            "the header's shape [4294967296, 4294967296, 4] has more elements than any file can hold",
+        ),
         (
             "(1000000000, 4)",
             "the header's shape [1000000000, 4] of float64 needs 32000000000 bytes of data, but the file holds 64 after the header (truncated?)",
@@ -506,24 +512,40 @@ fn pixel_coordinates_without_pixels_say_so() {
 #[test]
 fn geometry_errors_name_the_file_and_pair() {
     let s = Scratch::new();
-    // A head whose weight logit is -1000 for every correspondence leaves the eight-point
-    // step no weight: exp(-1000) = 0 in f64.
-    let bytes = common::rewrite_fixture(|t, _| {
-        for e in t.iter_mut().filter(|e| e.0.starts_with("linear.")) {
-            e.3.iter_mut().for_each(|b| *b = 0);
-            if e.0 == "linear.bias" {
-                e.3[4..8].copy_from_slice(&(-1000f32).to_le_bytes());
-            }
-        }
-    });
-    let weights = s.path("zero-head.safetensors");
-    std::fs::write(&weights, bytes).unwrap();
     let input = motorcycle("pairs.npy");
-    fails(
-        &[&input, "--weights", weights.to_str().unwrap()],
-        1,
-        &format!("error: {input}: pair 0: the geometry on the network's output failed: all 500 weights are zero"),
-    );
+    // A head whose weight logit is the same for every correspondence: -1000 leaves the
+    // eight-point step no weight (exp(-1000) = 0 in f64); +1000 overflows exp, so the
+    // normalised weights are inf / inf.
+    for (logit, message) in [
+        (
+            -1000f32,
+            "the network gave zero weight to all 500 correspondences that reached this step: \
+             it sees no consistent motion in this pair",
+        ),
+        (
+            1000f32,
+            "the network's output for this pair is not finite (NaN or infinity), so no \
+             essential matrix can be solved; the weights file may not suit this input",
+        ),
+    ] {
+        let bytes = common::rewrite_fixture(|t, _| {
+            for e in t.iter_mut().filter(|e| e.0.starts_with("linear.")) {
+                e.3.iter_mut().for_each(|b| *b = 0);
+                if e.0 == "linear.bias" {
+                    e.3[4..8].copy_from_slice(&logit.to_le_bytes());
+                }
+            }
+        });
+        let weights = s.path(&format!("head-{logit}.safetensors"));
+        std::fs::write(&weights, bytes).unwrap();
+        fails(
+            &[&input, "--weights", weights.to_str().unwrap()],
+            1,
+            &format!(
+                "error: {input}: pair 0: the network's weighted eight-point step failed: {message}"
+            ),
+        );
+    }
 }
 
 #[test]

@@ -11,7 +11,7 @@ use super::cpu::{self, Mat, Real};
 use super::ds_block::{DsBlock, DsOutput, DsPair};
 use super::nn::{dispatch, Conv1x1};
 use super::{Config, Trace};
-use crate::error::{Error, InputError, Result};
+use crate::error::{Error, GeometryStage, InputError, Result};
 use crate::geometry::{self, Correspondence};
 
 /// The largest coordinate magnitude accepted as camera-normalised. A normalised
@@ -203,8 +203,11 @@ impl GctNet {
             .enumerate()
             .map(|(pair, (c, l))| {
                 let l: Vec<[f64; 2]> = l[0].iter().zip(&l[1]).map(|(&a, &b)| [a, b]).collect();
-                geometry::eight_point_from_logits(c, &l)
-                    .map_err(|source| Error::Geometry { pair, source })
+                geometry::eight_point_from_logits(c, &l).map_err(|source| Error::Geometry {
+                    pair,
+                    stage: GeometryStage::EightPoint,
+                    source,
+                })
             })
             .collect()
     }
