@@ -39,11 +39,10 @@ fn intrinsics(dir: &str) -> (Intrinsics, Intrinsics) {
     (k(0).expect("K1"), k(1).expect("K2"))
 }
 
-/// The rendered pair's pose (`X2 = R X1 + t`, t unit length).
-fn rendered_pose() -> Pose {
+/// A bundled pair's ground-truth pose from its `gt.json` (`X2 = R X1 + t`, t unit length).
+fn gt_pose(dir: &str) -> Pose {
     let gt: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(data("rendered", "gt.json")).unwrap())
-            .unwrap();
+        serde_json::from_str(&std::fs::read_to_string(data(dir, "gt.json")).unwrap()).unwrap();
     let num = |v: &serde_json::Value| v.as_f64().expect("number");
     let r = Matrix3::from_fn(|i, j| num(&gt["R"][i][j]));
     let t = Vector3::from_fn(|i, _| num(&gt["t"][i]));
@@ -92,7 +91,7 @@ fn rendered_pair_matches_follow_the_known_motion() {
     assert!(m.len() > 500, "only {} matches", m.len());
     let (k1, k2) = intrinsics("rendered");
     let corr = gctnet::geometry::normalize_correspondences(&m.pixels(), &k1, &k2);
-    let gt = rendered_pose();
+    let gt = gt_pose("rendered");
     let share = share_consistent(&corr, &gt.essential(), k1.fx, 1.0);
     // A motion with the translation turned by 90 degrees: the same matches must fit it far
     // worse, or the test above says nothing about the motion.
@@ -136,7 +135,7 @@ fn rendered_pair_pose_through_the_network() {
         "prune_images matches as the steps do"
     );
     assert_eq!(pruned.inlier_mask.len(), m.len());
-    let gt = rendered_pose();
+    let gt = gt_pose("rendered");
     let pose = pruned.pose.expect("a pose").pose;
     let (er, et) = (
         rotation_error_deg(&pose.r, &gt.r),
@@ -418,4 +417,32 @@ fn flags_are_checked() {
         let o = run_match(&good, &good, flags);
         assert_eq!(o.status.code(), Some(2), "{flags:?}: {}", stderr(&o));
     }
+}
+
+/// A real pair: OpenCV's stereo chessboard sample 01, undistorted with the rig's
+/// calibration, whose pose is the calibrated one (testdata/chessboard/README.md). The
+/// command a user runs, with its default robust pose.
+#[test]
+fn chessboard_pair_pose_against_the_calibration() {
+    let o = run_match(
+        &data("chessboard", "left.png"),
+        &data("chessboard", "right.png"),
+        &[
+            "--intrinsics",
+            data("chessboard", "K1K2.npy").to_str().unwrap(),
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let out: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let pose = &out["results"][0]["pose"];
+    let num = |v: &serde_json::Value| v.as_f64().expect("number");
+    let r = Matrix3::from_fn(|i, j| num(&pose["R"][i][j]));
+    let t = Vector3::from_fn(|i, _| num(&pose["t"][i]));
+    let gt = gt_pose("chessboard");
+    let (er, et) = (rotation_error_deg(&r, &gt.r), angle_deg(&t, &gt.t));
+    assert!(
+        er < 1.0 && et < 3.0,
+        "rotation {er:.2} deg, translation {et:.2} deg off"
+    );
 }
