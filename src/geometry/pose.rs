@@ -178,15 +178,15 @@ pub fn recover_pose_candidates(
     }))
 }
 
-/// The authors' evaluation pose (spec § Geometry, "Pose"): keep the correspondences
-/// whose `ed` is at most the value at ascending sorted position `max(1, N / 10)`, and if
-/// at least five are kept, [`recover_pose`] on those alone.
+/// The authors' evaluation pose (docs/architecture.md, "Pose, as the authors' evaluation
+/// computes it"): keep the correspondences whose `ed` is at most the value at ascending
+/// sorted position `max(1, N / 10)`, and if at least five are kept, [`recover_pose`] on
+/// those alone.
 ///
 /// "At most" is the authors' `scores >= np.sort(scores)[::-1][num_top]` with
-/// `scores = -ed`, so position `max(1, N / 10)` itself is kept (and any ties with it).
-/// ARCHITECTURE.md says "below"; the inclusive form is kept deliberately: with ties at
-/// that value (exact zeros in noise-free data) a strict test keeps fewer than the ~10 %
-/// intended, possibly none, and the authors' published numbers come from `>=`.
+/// `scores = -ed`, so position `max(1, N / 10)` itself is kept (and any ties with it):
+/// with ties at that value (exact zeros in noise-free data) a strict test would keep
+/// fewer than the ~10 % intended, possibly none.
 /// `Ok(None)` is the spec's failed pair (fewer than five kept, including `N < 2` where
 /// that position does not exist). The returned mask is over the kept subset, in
 /// input order, as OpenCV returns it for the subset it was given.
