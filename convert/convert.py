@@ -7,8 +7,8 @@ Accepts the authors' training checkpoint (a dict with ``epoch``, ``state_dict``,
 (DataParallel). The file is read with ``torch.load(weights_only=True)``: a
 checkpoint can never run code while it is read.
 
-Every tensor is checked against the architecture (spec: shared/spec/ARCHITECTURE.md,
-key list testdata/gctnet-state-dict.txt) before anything is written; any
+Every tensor is checked against the architecture (docs/architecture.md, key list
+testdata/gctnet-state-dict.txt) before anything is written; any
 missing, unexpected or mis-shaped tensor is reported by name and the exit code
 is non-zero, with no output file left behind. ``num_batches_tracked`` is dropped;
 every other tensor keeps its checkpoint name, the name the Rust modules ask for
@@ -38,7 +38,7 @@ FORMAT_VERSION = "1"
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
 DROPPED_SUFFIX = "num_batches_tracked"
 DATA_PARALLEL_PREFIX = "module."
-# Keys whose shapes determine the configuration (spec, Blocks).
+# Keys whose shapes determine the configuration (docs/architecture.md, "Blocks").
 CHANNELS_KEY = "ds_0.conv.0.weight"  # [C, 4, 1, 1]
 GCET_CLUSTERS_KEY = "ds_0.gc.conv_group1.3.weight"  # [M, C, 1, 1]
 GCGT_CLUSTERS_KEY = "ds_0.gsg.conv_group1.3.weight"  # [M, C, 1, 1]
@@ -202,7 +202,7 @@ def strip_data_parallel(state: dict) -> dict:
 def infer_config(state: dict) -> GCTNetConfig:
     """Channels, cluster counts and ResNet depth from tensor shapes; the rest from defaults.
 
-    k, keep rate and sample rate cannot be read from shapes: the spec fixes them
+    k, keep rate and sample rate cannot be read from shapes: the architecture fixes them
     (k = 9 is implied by GCET's two (1,3) convolutions).
     """
     for key in (CHANNELS_KEY, GCET_CLUSTERS_KEY, GCGT_CLUSTERS_KEY):

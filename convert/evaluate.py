@@ -10,7 +10,7 @@ A model is `name=PATH` with PATH an authors'-format checkpoint (.pth/.pt, the
 freshly initialised network. Models run through the PyTorch reference
 (convert/reference.py) in float32 on the CPU unless --device says otherwise.
 
-Metrics (ARCHITECTURE.md "Pose, as the authors' evaluation computes it"):
+Metrics (docs/architecture.md, "Pose, as the authors' evaluation computes it"):
 * mAP@X: mean over thresholds 5, 10, ..., X deg of the share of pairs with
   max(err_q, err_t) below the threshold; a failed pair counts err_q = 180 deg,
   err_t = 90 deg.
@@ -21,7 +21,7 @@ Metrics (ARCHITECTURE.md "Pose, as the authors' evaluation computes it"):
   prob 0.999, threshold 1e-3 as in the authors' RANSAC baseline), then
   recoverPose on its inlier mask. Several stacked solutions: the first is used.
 * Inlier precision / recall / F against the GT labels, per pair then averaged.
-  GCT-Net's decision is ed < 1e-4 under its E (the spec's default threshold);
+  GCT-Net's decision is ed < 1e-4 under its E (the authors' default threshold);
   OpenCV's is its inlier mask. A pair with no predicted inlier has precision 0.
 """
 
@@ -114,7 +114,7 @@ def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
 def pose_errors(
     r: np.ndarray, t: np.ndarray, r_gt: np.ndarray, t_gt: np.ndarray
 ) -> tuple[float, float]:
-    """(err_q, err_t) in degrees, the spec's formulas (eps = 1e-15)."""
+    """(err_q, err_t) in degrees, the formulas of docs/architecture.md (eps = 1e-15)."""
     eps = 1e-15
     q = rotation_to_quaternion(r)
     q_gt = rotation_to_quaternion(r_gt)
@@ -253,7 +253,7 @@ def load_model(spec: str, device="cpu"):
     if spec.startswith("random:"):
         torch.manual_seed(int(spec.split(":", 1)[1]))
         return reference.GCTNet().to(device).eval()
-    path = pathlib.Path(spec)
+    path = pathlib.Path(docs / architecture.md)
     if not path.is_file():
         raise SystemExit(f"evaluate: {path}: no such file")
     config = None

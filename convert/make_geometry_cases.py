@@ -1,4 +1,4 @@
-"""OpenCV truth for the geometry module (ARCHITECTURE.md § Geometry).
+"""OpenCV truth for the geometry module (docs/architecture.md, "Geometry").
 
 Seeded synthetic two-view scenes -> testdata/geometry/cases.npz + manifest.json:
 the correspondences, the E handed to cv2.recoverPose, OpenCV's outputs for three
@@ -76,7 +76,7 @@ def skew(t):
 
 
 def symmetric_epipolar_distance(corr, e):
-    """ARCHITECTURE.md § Geometry, with its 1e-15 terms."""
+    """docs/architecture.md, "Geometry", with its 1e-15 terms."""
     x1 = np.c_[corr[:, :2], np.ones(len(corr))]
     x2 = np.c_[corr[:, 2:], np.ones(len(corr))]
     l2 = x1 @ e.T  # rows: E x1
@@ -89,7 +89,7 @@ def symmetric_epipolar_distance(corr, e):
 
 
 def weighted_eight_point(corr, w):
-    """ARCHITECTURE.md § Geometry: smallest eigenvector of A = sum w row^T row (float64)."""
+    """docs/architecture.md, "Geometry": smallest eigenvector of A = sum w row^T row (float64)."""
     x1, y1, x2, y2 = corr.T
     rows = np.stack(
         [x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, np.ones_like(x1)], 1
@@ -151,7 +151,7 @@ def quaternion_from_matrix(r):
 
 
 def pose_error(r, t, r_gt, t_gt):
-    """(err_q, err_t) in radians, the spec's formulas (the authors' evaluate_R_t)."""
+    """(err_q, err_t) in radians, the formulas of docs/architecture.md (the authors' evaluate_R_t)."""
     q, q_gt = quaternion_from_matrix(r), quaternion_from_matrix(r_gt)
     dq = dot(q, q_gt)
     loss_q = max(EPS, 1.0 - dq * dq)

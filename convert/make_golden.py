@@ -16,7 +16,7 @@
 3. Inputs are synthetic two-view scenes: random 3-D points seen by two
    calibrated cameras, camera-normalised coordinates, pixel noise and 60-85 %
    outliers.
-4. Goldens (spec: shared/spec/ARCHITECTURE.md; names in GOLDEN_MEANINGS) for two
+4. Goldens (docs/architecture.md; names in GOLDEN_MEANINGS) for two
    sets, B=2 N=256 (every block's inputs and outputs and the discrete choices)
    and B=1 N=2000 (end to end), each in float64 (the tight truth) and float32.
 5. The reference's own float32 sensitivity to 1e-7 input noise, which the Rust
@@ -51,7 +51,7 @@ DEFAULT_SEED = 2024
 FIXTURE_F32 = "testdata/fixture/gctnet-random.safetensors"
 FIXTURE_F16 = "testdata/fixture/gctnet-random-f16.safetensors"
 PTH_NAME = "gctnet-random.pth"
-INLIER_THRESHOLD = 1e-4  # spec, Geometry: inlier iff ed < 1e-4
+INLIER_THRESHOLD = 1e-4  # docs/architecture.md, "Geometry": inlier iff ed < 1e-4
 
 # Weight draw (see randomize()).
 BN_WEIGHT_RANGE = (0.6, 1.4)
@@ -73,7 +73,7 @@ CONV_SCALES = {
     "proj_q": 0.5,
     "proj_k": 0.5,
 }
-# Interaction logits q^T k are not scaled by 1/sqrt(d) (spec); q, k are ReLU
+# Interaction logits q^T k are not scaled by 1/sqrt(d) (docs/architecture.md); q, k are ReLU
 # outputs, so their BN gains set how peaked the softmax over M is.
 BN_WEIGHT_SCALES = {"attq.1": 0.8, "attk.1": 0.8}
 # Output heads: each output channel is rescaled on the calibration scene to

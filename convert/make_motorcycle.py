@@ -9,7 +9,7 @@ image, with no ratio test. A ratio test would discard most outliers before the
 network sees them; GCT-Net is meant to receive the raw nearest-neighbour set
 (paper, "Implementation details": N = 2000 SIFT correspondences).
 
-Ground truth (rectified stereo, ARCHITECTURE.md "Geometry" conventions):
+Ground truth (rectified stereo, docs/architecture.md, "Geometry" conventions):
 * R = I and X2 = X1 + t with t = (-baseline, 0, 0): the right camera sits
   `baseline` along +x of the left one, so x2 = x1 - baseline / Z.
 * A match (u1, v1) -> (u2, v2) is an inlier iff the left disparity map has a
@@ -66,7 +66,7 @@ def essential(r: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def symmetric_epipolar_distance(pairs: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """ARCHITECTURE.md "Symmetric epipolar distance" for [N, 4] normalised rows."""
+    """docs/architecture.md, "Symmetric epipolar distance" for [N, 4] normalised rows."""
     ones = np.ones((pairs.shape[0], 1))
     x1 = np.concatenate([pairs[:, 0:2], ones], axis=1)
     x2 = np.concatenate([pairs[:, 2:4], ones], axis=1)

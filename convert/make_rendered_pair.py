@@ -7,7 +7,7 @@ the scikit-image wheel ships, so nothing is downloaded. Each view is ray cast at
 SUPERSAMPLE x the output resolution, the texture sampled bilinearly, then
 averaged down (INTER_AREA), which keeps the textures free of aliasing.
 
-Conventions (ARCHITECTURE.md "Geometry"): camera 1 is the world frame, camera 2
+Conventions (docs/architecture.md, "Geometry"): camera 1 is the world frame, camera 2
 has X2 = R X1 + t, so x2^T E x1 = 0 with E = [t]x R; t is stored unit-length.
 
 Run:  .venv/bin/python convert/make_rendered_pair.py [--out testdata/rendered]

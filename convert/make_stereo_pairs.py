@@ -22,7 +22,7 @@ Motorcycle): 2000 strongest SIFT keypoints per image, each left keypoint's neare
 neighbour in the right image, no ratio test. Keypoints are undistorted and normalised
 with the calibrated intrinsics and distortion (`cv2.undistortPoints`).
 
-Labels: the authors' rule, GT symmetric epipolar distance < 1e-4 (ARCHITECTURE.md
+Labels: the authors' rule, GT symmetric epipolar distance < 1e-4 (docs/architecture.md,
 "Symmetric epipolar distance") to `E = [t]x R`; `ys` holds that distance per match.
 
 Each pair is one `.npz` with `xs [N, 4]` float64 (x1, y1, x2, y2), `R [3, 3]`, `t [3]`,

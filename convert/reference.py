@@ -1,7 +1,7 @@
 """PyTorch reference implementation of GCT-Net (Guo et al., AAAI 2024).
 
-Written from shared/spec/ARCHITECTURE.md ("GCT-Net as the released checkpoints
-compute it"); where the paper and the spec differ, the spec wins. The module tree
+Computes what docs/architecture.md describes: the network as the released checkpoints
+compute it, which wins where the paper differs. The module tree
 mirrors the authors' checkpoints exactly (including the indices of parameterless
 layers inside ``nn.Sequential``), so ``GCTNet().state_dict()`` has the names,
 shapes and dtypes of testdata/gctnet-state-dict.txt and an authors' checkpoint
@@ -41,14 +41,14 @@ Trace = Optional[dict]
 # ("ds_0.gc.knn", "ds_0.sample", "ds_0.keep", ...).
 Forced = Optional[dict]
 
-# Eight-point weight normalisation and epipolar-distance guards (spec, Geometry).
+# Eight-point weight normalisation and epipolar-distance guards (docs/architecture.md, "Geometry").
 EIGHT_POINT_EPS = 1e-5
 EPISYM_EPS = 1e-15
 
 
 @dataclass
 class GCTNetConfig:
-    """Architecture hyper-parameters of one checkpoint (spec, DS block / GCT-Net).
+    """Architecture hyper-parameters of one checkpoint (docs/architecture.md, "DS block / GCT-Net").
 
     ``keep_rate`` is the checkpoint's ``sr`` (fraction kept by each DS block);
     ``sample_rate`` is the GCGT guidance sample rate, fixed at 0.2 in the authors'
@@ -106,7 +106,7 @@ class GCTNetConfig:
 
 @dataclass
 class ForwardOutput:
-    """Final outputs of GCTNet.forward (spec, GCT-Net top level).
+    """Final outputs of GCTNet.forward (docs/architecture.md, "GCT-Net top level").
 
     logits: [ds_0.w0 [B,N], ds_0.w1 [B,N], ds_1.w0 [B,N1], ds_1.w1 [B,N1]];
         ds_0's index the input order, ds_1's the order of ds_0's kept points.

@@ -18,12 +18,12 @@ Training data for GCT-Net when no image collection is at hand. Each pair:
   true match displaced by a per-pair period vector times +-1 or +-2) and
   near-epipolar (the true match slid along its epipolar line and pushed just off
   it, to a GT symmetric epipolar distance of ~1.4-16x the threshold).
-* Labels as the authors define them: GT symmetric epipolar distance (ARCHITECTURE.md
+* Labels as the authors define them: GT symmetric epipolar distance (docs/architecture.md,
   "Symmetric epipolar distance") < 1e-4 on the noisy normalised coordinates. So an
   outlier that by chance lies on its epipolar line is labelled an inlier, as in
   the authors' data.
 
-Convention (ARCHITECTURE.md "Geometry"): X2 = R X1 + t, E = [t]x R, x2^T E x1 = 0,
+Convention (docs/architecture.md, "Geometry"): X2 = R X1 + t, E = [t]x R, x2^T E x1 = 0,
 rows (x1, y1, x2, y2) in camera-normalised coordinates. t is returned unit length.
 
 Everything is batched torch in float64 on the generator's device, so the same code
@@ -135,7 +135,7 @@ def essential_from_pose(r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
 
 
 def symmetric_epipolar_distance(x: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
-    """x [B,N,4], e [B,3,3] -> [B,N] (ARCHITECTURE.md "Symmetric epipolar distance")."""
+    """x [B,N,4], e [B,3,3] -> [B,N] (docs/architecture.md, "Symmetric epipolar distance")."""
     ones = torch.ones_like(x[..., :1])
     x1 = torch.cat([x[..., 0:2], ones], -1)
     x2 = torch.cat([x[..., 2:4], ones], -1)

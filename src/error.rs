@@ -318,7 +318,7 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GeometryStage {
     /// The weighted eight-point step inside the forward pass, on the correspondences the
-    /// second DS block kept (ARCHITECTURE.md, "Weighted eight-point").
+    /// second DS block kept (docs/architecture.md, "Weighted eight-point").
     EightPoint,
     /// Robust estimation on all of the pair's correspondences.
     Robust,

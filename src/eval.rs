@@ -1,5 +1,5 @@
 //! Pose and inlier evaluation over data sets with ground truth: the metrics that the
-//! paper's table reports (ARCHITECTURE.md § Geometry, "Pose, as the authors' evaluation
+//! paper's table reports (docs/architecture.md, "Pose, as the authors' evaluation
 //! computes it") plus the exact AUC that SuperGlue-style papers report.
 //!
 //! ```no_run

@@ -1,4 +1,4 @@
-//! Geometry against closed-form truth and OpenCV (ARCHITECTURE.md § Geometry).
+//! Geometry against closed-form truth and OpenCV (docs/architecture.md, "Geometry").
 //!
 //! The OpenCV cases come from `convert/make_geometry_cases.py` (see
 //! `testdata/geometry/manifest.json`): `cargo test --release --test geometry -- --nocapture`
@@ -105,7 +105,7 @@ fn noise_free_scenes_recover_e_r_t() {
 }
 
 #[test]
-fn network_weights_follow_the_spec_form() {
+fn network_weights_follow_the_documented_form() {
     let logits: [[f64; 2]; 3] = [[0.0, 0.0], [2.0, -1.0], [-3.0, 0.5]];
     let raw: Vec<f64> = logits
         .iter()
@@ -200,7 +200,7 @@ fn distances_match_the_closed_form() {
             "sampson {i}"
         );
     }
-    // General E: the spec's ed is the sum of the squared point-to-line distances in
+    // General E: the documented ed is the sum of the squared point-to-line distances in
     // both images (up to its 1e-15 terms), measured here with explicit line geometry.
     let mut rng = Rng(13);
     let (corr, gt) = scene(&mut rng, 40, 15.0);
@@ -375,7 +375,7 @@ fn degenerate_input_is_an_error() {
             index: 2
         }
     );
-    // exp overflow in the spec's weight formula is caught, not solved.
+    // exp overflow in the documented weight formula is caught, not solved.
     l[2] = [0.0, 1000.0];
     assert!(eight_point_from_logits(&corr, &l).is_err());
 
@@ -392,7 +392,7 @@ fn degenerate_input_is_an_error() {
     let mut edn = ed.clone();
     edn[0] = f64::NAN;
     assert!(evaluation_pose(&e, &corr, &edn).is_err());
-    // Too few selected is the spec's failure, not an error.
+    // Too few selected is the protocol's failure, not an error.
     assert!(evaluation_pose(&e, &corr[..4], &ed[..4]).unwrap().is_none());
     assert!(evaluation_pose(&e, &corr[..1], &ed[..1]).unwrap().is_none());
 }

@@ -10,7 +10,7 @@
 //!   distance).
 //!
 //! Pairs are read on demand, so memory does not grow with the file (the OANet training
-//! files are 5-33 GB). Conventions are the project's (ARCHITECTURE.md § Geometry):
+//! files are 5-33 GB). Conventions are the project's (docs/architecture.md, "Geometry"):
 //! camera-normalised rows `(x1, y1, x2, y2)`, `X2 = R X1 + t`.
 
 mod hdf5;

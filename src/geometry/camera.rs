@@ -1,5 +1,5 @@
 //! Pinhole intrinsics: pixels to the camera-normalised coordinates that every other
-//! function here (and the network's input, ARCHITECTURE.md § Geometry) uses.
+//! function here (and the network's input, docs/architecture.md, "Geometry") uses.
 
 use nalgebra::Matrix3;
 

@@ -1,10 +1,10 @@
-//! Weighted eight-point solve, ARCHITECTURE.md § Geometry, "Weighted eight-point".
+//! Weighted eight-point solve, docs/architecture.md, "Weighted eight-point".
 //!
 //! `A = sum_p w_p row(p)^T row(p)` with
 //! `row(p) = [x2*x1, x2*y1, x2, y2*x1, y2*y1, y2, x1, y1, 1]`; `E` is the
 //! eigenvector of the smallest eigenvalue of the symmetric 9x9 `A`, reshaped
 //! row-major, with unit Frobenius norm. The authors solve in float32; this solves in
-//! float64, which the spec calls the better answer (parity about 1e-4 in float32).
+//! float64, the better answer (parity about 1e-4 in float32).
 
 use nalgebra::{Matrix3, SMatrix, SVector, SymmetricEigen, Vector3};
 
@@ -18,7 +18,7 @@ const MIN_POINTS: usize = 8;
 /// hitting the cap means the input is not a usable symmetric matrix.
 const EIGEN_MAX_ITER: usize = 10_000;
 
-/// One row of the linear system, in the spec's order, so that `row . vec(E) = x2^T E x1`
+/// One row of the linear system, in the order of docs/architecture.md, so that `row . vec(E) = x2^T E x1`
 /// for `E` stored row-major.
 fn row(p: &Correspondence) -> SVector<f64, 9> {
     let [x1, y1, x2, y2] = *p;
@@ -148,7 +148,7 @@ pub fn eight_point_system(corr: &[Correspondence], weights: &[f64]) -> SMatrix<f
     a
 }
 
-/// The network's weights from the last DS block's two logit channels (spec form):
+/// The network's weights from the last DS block's two logit channels (docs/architecture.md, "Weighted eight-point"):
 /// `m = sigmoid(l0); w = exp(l1) * m; w / (sum(w) + 1e-5)`.
 ///
 /// Large `l1` overflows `exp` exactly as the formula does; the eight-point solve then
@@ -186,7 +186,7 @@ pub fn eight_point_from_logits(
 /// The essential matrix closest to `e` in Frobenius norm: with `e = U diag(s0, s1, s2) V^T`
 /// (descending), returns `U diag(s, s, 0) V^T` with `s = (s0 + s1) / 2`.
 ///
-/// This is a separate step: the network's E (spec) is the raw eight-point solution,
+/// This is a separate step: the network's E (docs/architecture.md) is the raw eight-point solution,
 /// and `recover_pose` works from either, as OpenCV's does. The norm of the result is
 /// `sqrt(2) * s`, not 1. A non-finite input is returned unchanged (its SVD is undefined).
 pub fn project_to_essential(e: &Matrix3<f64>) -> Matrix3<f64> {

@@ -1,4 +1,4 @@
-//! Epipolar distances, ARCHITECTURE.md § Geometry, "Symmetric epipolar distance".
+//! Epipolar distances, docs/architecture.md, "Symmetric epipolar distance".
 //!
 //! Convention `x2^T E x1 = 0` with homogeneous `x1 = (x1, y1, 1)`, `x2 = (x2, y2, 1)`.
 
@@ -16,10 +16,10 @@ fn lines(p: &Correspondence, e: &Matrix3<f64>) -> (f64, Vector3<f64>, Vector3<f6
     (x2.dot(&l2), l2, l1)
 }
 
-/// The spec's symmetric epipolar distance, one value per correspondence:
+/// The symmetric epipolar distance of docs/architecture.md, one value per correspondence:
 /// `(x2^T E x1)^2 * (1 / ((E x1)_0^2 + (E x1)_1^2 + 1e-15) + 1 / ((E^T x2)_0^2 + (E^T x2)_1^2 + 1e-15))`.
 ///
-/// The `1e-15` terms are the spec's, so the value is always finite for finite input.
+/// The `1e-15` terms are the authors', so the value is always finite for finite input.
 /// It is a squared distance (in normalised image units); the training inlier label and
 /// the default inlier test are `ed < 1e-4`.
 pub fn symmetric_epipolar_distance(corr: &[Correspondence], e: &Matrix3<f64>) -> Vec<f64> {

@@ -1,4 +1,4 @@
-//! Evaluation metrics, ARCHITECTURE.md § Geometry, "Pose, as the authors' evaluation
+//! Evaluation metrics, docs/architecture.md, "Pose, as the authors' evaluation
 //! computes it": quaternion rotation error, sign-free translation direction error,
 //! mAP@X over pairs, and precision / recall / F1 of an inlier mask.
 
@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Vector3, Vector4};
 
 use super::{GeometryError, Pose};
 
-/// The spec's `eps`.
+/// The `eps` of docs/architecture.md.
 const EPS: f64 = 1e-15;
 
 /// Left-to-right sum of products. Near the `eps` floor the errors amplify rounding in
@@ -18,7 +18,7 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).fold(0.0, |s, (x, y)| s + x * y)
 }
 
-/// The error the spec assigns to a pair without a pose: `(err_q, err_t) = (pi, pi/2)`.
+/// The error the authors' evaluation assigns to a pair without a pose: `(err_q, err_t) = (pi, pi/2)`.
 pub const FAILED_POSE_ERROR: (f64, f64) = (PI, PI / 2.0);
 
 /// Unit quaternion `(w, x, y, z)` of a rotation matrix (Shepperd's method: the branch
@@ -63,7 +63,7 @@ pub fn quaternion_from_matrix(r: &Matrix3<f64>) -> Vector4<f64> {
     q / (dot(q.as_slice(), q.as_slice()).sqrt() + EPS)
 }
 
-/// `(err_q, err_t)` in radians, the spec's formulas:
+/// `(err_q, err_t)` in radians, the formulas of docs/architecture.md:
 /// `err_q = arccos(1 - 2 max(eps, 1 - (q . q_gt)^2))`,
 /// `err_t = arccos(sqrt(1 - max(eps, 1 - (t . t_gt)^2)))`, unit `t`, `eps = 1e-15`.
 ///

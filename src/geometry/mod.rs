@@ -1,6 +1,6 @@
 //! Two-view geometry in f64 with nalgebra: everything after the network.
 //!
-//! Implements ARCHITECTURE.md § Geometry: the weighted eight-point solve that turns
+//! Implements docs/architecture.md, "Geometry": the weighted eight-point solve that turns
 //! the network's last logits into an essential matrix, the symmetric epipolar
 //! distance used for verification and inlier decisions, the relative pose with
 //! OpenCV `recoverPose` semantics, the evaluation metrics (pose errors, mAP,

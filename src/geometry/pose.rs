@@ -1,5 +1,5 @@
 //! Relative pose from an essential matrix with OpenCV `recoverPose` semantics,
-//! ARCHITECTURE.md § Geometry, "Pose, as the authors' evaluation computes it".
+//! docs/architecture.md, "Pose, as the authors' evaluation computes it".
 //!
 //! Decomposition as `cv::decomposeEssentialMat` (SVD, sign-fixed `U` and `V`,
 //! `R1 = U W V^T`, `R2 = U W^T V^T`, `t = u_2`), then for each of the four candidates
@@ -187,7 +187,7 @@ pub fn recover_pose_candidates(
 /// `scores = -ed`, so position `max(1, N / 10)` itself is kept (and any ties with it):
 /// with ties at that value (exact zeros in noise-free data) a strict test would keep
 /// fewer than the ~10 % intended, possibly none.
-/// `Ok(None)` is the spec's failed pair (fewer than five kept, including `N < 2` where
+/// `Ok(None)` is the protocol's failed pair (fewer than five kept, including `N < 2` where
 /// that position does not exist). The returned mask is over the kept subset, in
 /// input order, as OpenCV returns it for the subset it was given.
 pub fn evaluation_pose(

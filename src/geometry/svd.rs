@@ -1,4 +1,4 @@
-//! Small dense SVDs for the geometry module (ARCHITECTURE.md § Geometry: projection
+//! Small dense SVDs for the geometry module (docs/architecture.md, "Geometry": projection
 //! onto the essential manifold, decomposition of E, linear triangulation).
 //!
 //! One-sided (Hestenes) Jacobi: orthogonalise the columns of `A` by plane rotations

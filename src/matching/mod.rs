@@ -1,7 +1,7 @@
 //! Images in, putative matches out: SIFT detection and description
 //! ([kornia-imgproc](https://docs.rs/kornia-imgproc), a pure-Rust port of OpenCV's SIFT)
 //! and nearest-neighbour matching, the way the authors' data pipeline builds GCT-Net's
-//! input (spec, "Input"; paper, "Implementation details": N = 2000 SIFT correspondences).
+//! input (docs/architecture.md, "Input"; paper, "Implementation details": N = 2000 SIFT correspondences).
 //!
 //! This module feeds [`crate::api`] and knows nothing of the network: its output is
 //! matches in pixels, which [`crate::Pruner::prune_pixels`] normalises and prunes. Each
