@@ -253,7 +253,7 @@ def load_model(spec: str, device="cpu"):
     if spec.startswith("random:"):
         torch.manual_seed(int(spec.split(":", 1)[1]))
         return reference.GCTNet().to(device).eval()
-    path = pathlib.Path(docs / architecture.md)
+    path = pathlib.Path(spec)
     if not path.is_file():
         raise SystemExit(f"evaluate: {path}: no such file")
     config = None

@@ -48,7 +48,7 @@ EPISYM_EPS = 1e-15
 
 @dataclass
 class GCTNetConfig:
-    """Architecture hyper-parameters of one checkpoint (docs/architecture.md, "DS block / GCT-Net").
+    """Architecture hyper-parameters of one checkpoint (docs/architecture.md, "DS block" and "GCT-Net (top level)").
 
     ``keep_rate`` is the checkpoint's ``sr`` (fraction kept by each DS block);
     ``sample_rate`` is the GCGT guidance sample rate, fixed at 0.2 in the authors'
@@ -106,7 +106,7 @@ class GCTNetConfig:
 
 @dataclass
 class ForwardOutput:
-    """Final outputs of GCTNet.forward (docs/architecture.md, "GCT-Net top level").
+    """Final outputs of GCTNet.forward (docs/architecture.md, "GCT-Net (top level)").
 
     logits: [ds_0.w0 [B,N], ds_0.w1 [B,N], ds_1.w0 [B,N1], ds_1.w1 [B,N1]];
         ds_0's index the input order, ds_1's the order of ds_0's kept points.
