@@ -3,10 +3,12 @@ it falls on a fixed batch, checkpoints have the authors' format, and resuming
 reproduces an uninterrupted run exactly."""
 
 import json
+import pathlib
 
 import pytest
 import torch
 
+import evaluate
 import reference
 import synthetic
 import train
@@ -214,3 +216,16 @@ def test_curriculum_widens_the_outlier_range_to_the_full_one():
         tuple((a + b) / 2 for a, b in zip(train.CURRICULUM_START, full))
     )
     assert train.curriculum_config(100, 100).outlier_ratio == full
+
+
+def test_load_model_reads_a_converted_file_and_refuses_a_missing_one():
+    fixture = pathlib.Path(__file__).resolve().parents[2] / "testdata" / "fixture"
+    from safetensors.torch import load_file
+
+    path = fixture / "gctnet-random.safetensors"
+    model = evaluate.load_model(str(path))
+    stored = load_file(str(path))
+    state = model.state_dict()
+    assert all(torch.equal(state[k], v.float()) for k, v in stored.items())
+    with pytest.raises(SystemExit, match="no such file"):
+        evaluate.load_model(str(fixture / "absent.safetensors"))
