@@ -1,17 +1,21 @@
-"""Side-by-side CPU benchmark of the Rust engine (`gct-infer bench`) and the PyTorch
-reference (`convert/reference.py`, via bench/torch_forward.py) on the same converted
-weights, the same inputs and the same thread count.
+"""Side-by-side CPU benchmark of the Rust engine (`gct-infer bench`), the PyTorch
+reference (`convert/reference.py`, via bench/torch_forward.py) and the reference exported
+to OpenVINO in f32 and bf16 (bench/openvino_forward.py), on the same converted weights,
+the same inputs and the same thread count; and how far each engine's outputs are from a
+float64 run of the reference (bench/agreement.py).
 
-For every (N, B) both engines run in fresh processes, alternating (Rust, PyTorch, Rust,
-PyTorch, ...), each process doing warm-up runs and then timed runs of one forward pass.
-The table reports the median over all timed runs, the spread (p25-p75, min-max), the
-ratio of the medians (PyTorch / Rust) and each process's peak resident memory (VmHWM,
-which includes the loaded weights and, for PyTorch, the torch libraries).
+For every (N, B) the engines run in fresh processes, alternating (gct-infer, PyTorch,
+OpenVINO f32, OpenVINO bf16, gct-infer, ...), each process doing warm-up runs and then
+timed runs of one forward pass. The table reports the median over all timed runs, the
+spread (p25-p75, min-max), the ratio of each engine's median to gct-infer f32's and each
+process's peak resident memory (VmHWM, which includes the loaded weights and the engine's
+libraries).
 
-    .venv/bin/python bench/run.py            # the grid and the scaling run, ~10 min on 2 cores
+    .venv/bin/python bench/run.py            # the grid and the scaling run
     .venv/bin/python bench/run.py --quick    # N = 2000, B = 1 only
 
-Writes bench/results/{results.json, results.md, scaling.png}.
+Writes bench/results/{results.json, results.md, scaling.png} (results-quick.* with
+--quick).
 """
 
 from __future__ import annotations
@@ -35,6 +39,16 @@ DEFAULT_WEIGHTS = REPO / "testdata" / "fixture" / "gctnet-random.safetensors"
 GRID_N = [500, 1000, 2000, 4000, 8000]
 GRID_B = [1, 8]
 SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
+# The agreement columns are measured on this (N, B)'s input.
+AGREEMENT_CASE = (2000, 1)
+# Engine key (results.json) -> its name in the tables, in the order the engines alternate.
+LABELS = {
+    "rust": "gct-infer f32",
+    "rust-bf16": "gct-infer bf16",
+    "pytorch": "PyTorch f32",
+    "openvino-f32": "OpenVINO f32",
+    "openvino-bf16": "OpenVINO bf16",
+}
 
 
 def runs_for(n: int, b: int) -> tuple[int, int]:
@@ -79,28 +93,73 @@ def timing_args(inp: Path, weights: Path, threads: int, runs: int) -> list:
     ]
 
 
-def rust(inp: Path, weights: Path, threads: int, runs: int, env: dict) -> dict:
-    cmd = [str(BIN), "bench", *timing_args(inp, weights, threads, runs), "--json"]
-    return run_json(cmd, env)
+def script(name: str) -> str:
+    return str(REPO / "bench" / name)
 
 
-def torch_ref(inp: Path, weights: Path, threads: int, runs: int, env: dict) -> dict:
-    script = str(REPO / "bench" / "torch_forward.py")
-    return run_json(
-        [sys.executable, script, *timing_args(inp, weights, threads, runs)], env
+def has_precision_flag(*subcommand: str) -> bool:
+    """Whether this gct-infer takes `--precision f32|bf16` (after `subcommand`)."""
+    res = subprocess.run(
+        [str(BIN), *subcommand, "--help"], capture_output=True, text=True
     )
+    return res.returncode == 0 and "--precision" in res.stdout
 
 
-def measure(n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict) -> dict:
-    rng = np.random.default_rng(1000 * n + b)
+def engines(rust_bf16: bool) -> dict:
+    """Engine key -> the command (before the timing flags) that times it."""
+    out = {"rust": [str(BIN), "bench"]}
+    if rust_bf16:
+        out["rust-bf16"] = [str(BIN), "bench", "--precision", "bf16"]
+    out["pytorch"] = [sys.executable, script("torch_forward.py")]
+    for p in ("f32", "bf16"):
+        out[f"openvino-{p}"] = [
+            sys.executable,
+            script("openvino_forward.py"),
+            "--precision",
+            p,
+        ]
+    return out
+
+
+def time_engine(cmd: list, inp: Path, weights: Path, threads: int, runs: int, env):
+    args = timing_args(inp, weights, threads, runs)
+    return run_json(cmd + args + (["--json"] if cmd[0] == str(BIN) else []), env)
+
+
+def input_file(n: int, b: int, tmp: Path) -> Path:
+    """The seeded input of this (N, B), written once."""
     inp = tmp / f"x_b{b}_n{n}.npy"
-    np.save(inp, rng.uniform(-1.0, 1.0, size=(b, n, 4)).astype(np.float32))
+    if not inp.exists():
+        rng = np.random.default_rng(1000 * n + b)
+        np.save(inp, rng.uniform(-1.0, 1.0, size=(b, n, 4)).astype(np.float32))
+    return inp
+
+
+def export_openvino(n: int, b: int, weights: Path, tmp: Path, env: dict) -> None:
+    """Exports (or finds in the cache) the OpenVINO IR of this shape before any timing."""
+    started = time.time()
+    cmd = [sys.executable, script("openvino_forward.py"), "--export-only"]
+    res = subprocess.run(
+        cmd + ["--weights", str(weights), "--input", str(input_file(n, b, tmp))],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
+    if res.returncode != 0:
+        raise SystemExit(f"OpenVINO export of N={n}, B={b} failed:\n{res.stderr}")
+    print(f"OpenVINO IR for N={n:>5} B={b}: {time.time() - started:.0f} s", flush=True)
+
+
+def measure(
+    n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict, cmds: dict
+) -> dict:
+    inp = input_file(n, b, tmp)
     rounds, runs = runs_for(n, b)
-    times = {"rust": [], "pytorch": []}
-    rss = {"rust": [], "pytorch": []}
+    times = {name: [] for name in cmds}
+    rss = {name: [] for name in cmds}
     for _ in range(rounds):
-        for name, fn in (("rust", rust), ("pytorch", torch_ref)):
-            r = fn(inp, weights, threads, runs, env)
+        for name, cmd in cmds.items():
+            r = time_engine(cmd, inp, weights, threads, runs, env)
             times[name] += r["times_ms"]
             rss[name].append(r["peak_rss_mib"])
     row = {"n": n, "batch": b, "rounds": rounds, "runs_per_round": runs}
@@ -115,15 +174,66 @@ def measure(n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict) -
             "times_ms": t,
             "peak_rss_mib": max(rss[name]),
         }
-    row["ratio"] = row["pytorch"]["median_ms"] / row["rust"]["median_ms"]
-    row["rss_ratio"] = row["pytorch"]["peak_rss_mib"] / row["rust"]["peak_rss_mib"]
+    for name in times:
+        # Each engine's median time relative to gct-infer f32's (> 1: slower).
+        row[name]["ratio"] = row[name]["median_ms"] / row["rust"]["median_ms"]
     print(
-        f"N={n:>5} B={b}: rust {row['rust']['median_ms']:9.1f} ms, "
-        f"pytorch {row['pytorch']['median_ms']:9.1f} ms, ratio {row['ratio']:.2f}x; "
-        f"RSS {row['rust']['peak_rss_mib']:.0f} / {row['pytorch']['peak_rss_mib']:.0f} MiB",
+        f"N={n:>5} B={b}: "
+        + ", ".join(
+            f"{LABELS[k]} {row[k]['median_ms']:.1f} ms ({row[k]['ratio']:.2f}x, "
+            f"{row[k]['peak_rss_mib']:.0f} MiB)"
+            for k in cmds
+        ),
         flush=True,
     )
     return row
+
+
+def agreement_rows(
+    n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict, rust_bf16: bool
+) -> dict:
+    """Engine key -> agreement columns against a float64 run of the reference, each
+    engine run once (no warm-up) on this (N, B)'s input; pair 0's outputs compared."""
+    from agreement import agreement, load_outputs
+
+    inp = input_file(n, b, tmp)
+    once = ["--input", str(inp), "--weights", str(weights), "--threads", str(threads)]
+    once += ["--warmup", "0", "--runs", "1"]
+    torch_cmd = [sys.executable, script("torch_forward.py"), *once]
+    ov_cmd = [sys.executable, script("openvino_forward.py"), *once]
+    # gct-infer's main command: `--pose evaluation` keeps the network's own E and its
+    # decision (epipolar distance < 1e-4) as `essential` and `inlier_mask`.
+    rust_cmd = [str(BIN), str(inp), "--weights", str(weights), "--threads"]
+    rust_cmd += [str(threads), "--pose", "evaluation", "--quiet"]
+    runs = {
+        "pytorch-f64": torch_cmd + ["--dtype", "f64"],
+        "rust": rust_cmd,
+        "rust-f64": rust_cmd + ["--dtype", "f64"],
+        "pytorch": torch_cmd,
+        "openvino-f32": ov_cmd + ["--precision", "f32"],
+        "openvino-bf16": ov_cmd + ["--precision", "bf16"],
+    }
+    if rust_bf16:
+        runs["rust-bf16"] = rust_cmd + ["--precision", "bf16"]
+    outs = {}
+    for name, cmd in runs.items():
+        path = tmp / f"agreement-{name}.npz"
+        flag = "--output" if cmd[0] == str(BIN) else "--dump"
+        res = subprocess.run(
+            cmd + [flag, str(path)], capture_output=True, text=True, env=env
+        )
+        if res.returncode != 0:
+            raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
+        outs[name] = load_outputs(path)
+    ref = outs.pop("pytorch-f64")
+    rows = {name: agreement(out, ref) for name, out in outs.items()}
+    for name, r in rows.items():
+        print(
+            f"agreement N={n} B={b} {name}: "
+            + ", ".join(f"{k} {v:.3g}" for k, v in r.items()),
+            flush=True,
+        )
+    return rows
 
 
 def machine() -> dict:
@@ -135,6 +245,12 @@ def machine() -> dict:
     flags = Path("/proc/cpuinfo").read_text()
     import torch
 
+    ov = subprocess.run(
+        [sys.executable, "-c", "import openvino; print(openvino.__version__)"],
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
+
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"],
         capture_output=True,
@@ -145,8 +261,10 @@ def machine() -> dict:
         "cpu": cpu,
         "cores": os.cpu_count(),
         "avx512f": " avx512f" in flags,
+        "amx_bf16": " amx_bf16" in flags,
         "os": platform.platform(),
         "torch": torch.__version__,
+        "openvino": ov,
         "rustc": subprocess.run(
             ["rustc", "--version"], capture_output=True, text=True
         ).stdout.strip(),
@@ -155,29 +273,40 @@ def machine() -> dict:
     }
 
 
-def cell(r: dict) -> str:
-    return (
-        f"{r['median_ms']:.1f} ({r['p25_ms']:.1f}-{r['p75_ms']:.1f}; "
-        f"{r['min_ms']:.1f}-{r['max_ms']:.1f})"
-    )
-
-
-def table(rows: list) -> str:
+def table(rows: list, names: list) -> str:
     out = [
-        "| N | B | Rust ms: median (p25-p75; min-max) | PyTorch ms: median (p25-p75; min-max) "
-        "| ratio | Rust peak RSS MiB | PyTorch peak RSS MiB |",
-        "|---:|---:|---|---|---:|---:|---:|",
+        "| N | B | engine | median ms | p25-p75 ms | min-max ms | time / gct-infer f32 "
+        "| peak RSS MiB |",
+        "|---:|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
+        for k in names:
+            e = r[k]
+            out.append(
+                f"| {r['n']} | {r['batch']} | {LABELS[k]} | {e['median_ms']:.1f} "
+                f"| {e['p25_ms']:.1f}-{e['p75_ms']:.1f} | {e['min_ms']:.1f}-{e['max_ms']:.1f} "
+                f"| **{e['ratio']:.2f}x** | {e['peak_rss_mib']:.0f} |"
+            )
+    return "\n".join(out)
+
+
+def agreement_table(rows: dict) -> str:
+    labels = dict(LABELS, **{"rust-f64": "gct-infer f64 (check)"})
+    out = [
+        "| engine | ds_0 w0: max abs diff | ds_0 w1: max abs diff | ds_0 kept set: "
+        "differs | E: sign-aligned diff | inlier decisions: differ |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for k, r in rows.items():
         out.append(
-            f"| {r['n']} | {r['batch']} | {cell(r['rust'])} | {cell(r['pytorch'])} "
-            f"| **{r['ratio']:.2f}x** | {r['rust']['peak_rss_mib']:.0f} "
-            f"| {r['pytorch']['peak_rss_mib']:.0f} |"
+            f"| {labels[k]} | {r['w0_max_abs']:.3g} | {r['w1_max_abs']:.3g} "
+            f"| {100 * r['keep_0_differ']:.2f} % | {r['essential_diff']:.3g} "
+            f"| {100 * r['inliers_differ']:.2f} % |"
         )
     return "\n".join(out)
 
 
-def plot(rows: list, path: Path) -> None:
+def plot(rows: list, names: list, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,15 +315,16 @@ def plot(rows: list, path: Path) -> None:
     rows = sorted((r for r in rows if r["batch"] == 1), key=lambda r: r["n"])
     n = [r["n"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for name, style in (("rust", "o-"), ("pytorch", "s--")):
-        a.plot(n, [r[name]["median_ms"] for r in rows], style, label=name)
+    styles = ["o-", "o:", "s--", "^-.", "v-."]
+    for name, style in zip(names, styles):
+        a.plot(n, [r[name]["median_ms"] for r in rows], style, label=LABELS[name])
         a.fill_between(
             n,
             [r[name]["p25_ms"] for r in rows],
             [r[name]["p75_ms"] for r in rows],
             alpha=0.2,
         )
-        b.plot(n, [r[name]["peak_rss_mib"] for r in rows], style, label=name)
+        b.plot(n, [r[name]["peak_rss_mib"] for r in rows], style, label=LABELS[name])
     for ax, title, unit in (
         (a, "forward time, B = 1", "ms (median, p25-p75 band)"),
         (b, "peak resident memory, B = 1", "MiB (process VmHWM)"),
@@ -222,25 +352,37 @@ def main(argv=None) -> int:
         subprocess.run(
             ["cargo", "build", "--release", "--bin", "gct-infer"], cwd=REPO, check=True
         )
-    # Both engines see the same pinned thread count and otherwise their defaults (an
+    # All engines see the same pinned thread count and otherwise their defaults (an
     # OMP_WAIT_POLICY=PASSIVE, for one, slowed PyTorch by ~25% at N = 2000).
     env = dict(os.environ, OMP_NUM_THREADS=str(args.threads))
     env.pop("OMP_WAIT_POLICY", None)
     env.pop("RAYON_NUM_THREADS", None)
     env.pop("CANDLE_NUM_THREADS", None)
+    rust_bf16 = has_precision_flag("bench") and has_precision_flag()
+    if not rust_bf16:
+        print(f"{BIN.name} has no --precision flag: no gct-infer bf16 row", flush=True)
+    cmds = engines(rust_bf16)
     info = machine()
     started = time.time()
     grid = [(2000, 1)] if args.quick else [(n, b) for b in GRID_B for n in GRID_N]
+    shapes = grid + ([] if args.quick else [(n, 1) for n in SCALING_N])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for n, b in dict.fromkeys(shapes):
+            export_openvino(n, b, args.weights, tmp, env)
+        info["export_s"] = time.time() - started
+        agree = agreement_rows(
+            *AGREEMENT_CASE, args.weights, args.threads, tmp, env, rust_bf16
+        )
         for n, b in grid:
-            rows.append(measure(n, b, args.weights, args.threads, Path(tmp), env))
+            rows.append(measure(n, b, args.weights, args.threads, tmp, env, cmds))
         scaling = [r for r in rows if r["batch"] == 1]
         if not args.quick:
             for n in SCALING_N:
                 if not any(r["n"] == n for r in scaling):
                     scaling.append(
-                        measure(n, 1, args.weights, args.threads, Path(tmp), env)
+                        measure(n, 1, args.weights, args.threads, tmp, env, cmds)
                     )
     info["loadavg_end"] = os.getloadavg()
     info["wall_s"] = time.time() - started
@@ -253,22 +395,39 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     suffix = "-quick" if args.quick else ""
     (args.out / f"results{suffix}.json").write_text(
-        json.dumps({"machine": info, "grid": rows, "scaling": scaling}, indent=1)
+        json.dumps(
+            {
+                "machine": info,
+                "agreement_case": {"n": AGREEMENT_CASE[0], "batch": AGREEMENT_CASE[1]},
+                "agreement": agree,
+                "grid": rows,
+                "scaling": scaling,
+            },
+            indent=1,
+        )
     )
+    names = list(cmds)
     scaling = sorted(scaling, key=lambda r: r["n"])
     md = [
-        f"Machine: {info['cpu']}, {info['cores']} cores (AVX-512: {info['avx512f']}), "
-        f"{info['os']}; torch {info['torch']}, {info['rustc']}; commit {info['commit']}; "
+        f"Machine: {info['cpu']}, {info['cores']} cores (AVX-512: {info['avx512f']}, "
+        f"AMX-BF16: {info['amx_bf16']}), {info['os']}; torch {info['torch']}, "
+        f"OpenVINO {info['openvino']}, {info['rustc']}; commit {info['commit']}; "
         f"{args.threads} threads each; load average {info['loadavg_start'][0]:.2f} at start, "
-        f"{info['loadavg_end'][0]:.2f} at end; harness wall time {info['wall_s']:.0f} s.",
+        f"{info['loadavg_end'][0]:.2f} at end; harness wall time {info['wall_s']:.0f} s "
+        f"(of it {info['export_s']:.0f} s OpenVINO export or cache lookup).",
+        "",
+        f"### Agreement with the float64 reference (N = {AGREEMENT_CASE[0]}, "
+        f"B = {AGREEMENT_CASE[1]})",
+        "",
+        agreement_table(agree),
         "",
         "### Grid",
         "",
-        table(rows),
+        table(rows, names),
     ]
     if not args.quick:
-        md += ["", "### Scaling (B = 1)", "", table(scaling)]
-        plot(scaling, args.out / "scaling.png")
+        md += ["", "### Scaling (B = 1)", "", table(scaling, names)]
+        plot(scaling, names, args.out / "scaling.png")
     (args.out / f"results{suffix}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0

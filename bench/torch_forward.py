@@ -3,6 +3,9 @@
 in one process, eval mode, no autograd, a pinned thread count. Prints one JSON object.
 
     python bench/torch_forward.py --weights W.safetensors --input pairs.npy --threads 2
+
+`--dtype f64` runs the reference in float64 (the truth of bench/agreement.py); `--dump`
+writes the last run's outputs for it.
 """
 
 from __future__ import annotations
@@ -19,16 +22,10 @@ from safetensors.torch import load_file
 
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "convert"))
+sys.path.insert(0, str(REPO / "bench"))
 
+from common import peak_rss_mib, save_outputs  # noqa: E402
 from reference import GCTNet, GCTNetConfig  # noqa: E402
-
-
-def peak_rss_mib() -> float:
-    """Peak resident set size of this process (Linux VmHWM), MiB."""
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    raise RuntimeError("no VmHWM in /proc/self/status")
 
 
 def load(path: Path) -> GCTNet:
@@ -57,11 +54,18 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--dtype", choices=["f32", "f64"], default="f32")
+    p.add_argument(
+        "--dump", type=Path, help="write pair 0's outputs of the last run (.npz)"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_num_interop_threads(1)
     model = load(args.weights)
-    x = np.load(args.input).astype(np.float32)
+    dtype = np.float64 if args.dtype == "f64" else np.float32
+    if args.dtype == "f64":
+        model = model.double()
+    x = np.load(args.input).astype(dtype)
     if x.ndim == 2:
         x = x[None]
     b, n, _ = x.shape
@@ -70,20 +74,31 @@ def main(argv=None) -> int:
     with torch.inference_mode():
         for i in range(args.warmup + args.runs):
             t0 = time.perf_counter()
-            model(xt)
+            out = model(xt)
             dt = (time.perf_counter() - t0) * 1e3
             if i >= args.warmup:
                 times.append(dt)
+    rss = peak_rss_mib()
+    if args.dump:
+        save_outputs(
+            args.dump,
+            out.logits[0][0],
+            out.logits[1][0],
+            out.keep[0][0],
+            out.e_hat[0],
+            out.ed[0],
+        )
     print(
         json.dumps(
             {
                 "engine": "pytorch",
+                "dtype": args.dtype,
                 "torch": torch.__version__,
                 "n": n,
                 "batch": b,
                 "threads": torch.get_num_threads(),
                 "times_ms": times,
-                "peak_rss_mib": peak_rss_mib(),
+                "peak_rss_mib": rss,
             }
         )
     )
