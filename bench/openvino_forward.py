@@ -14,7 +14,6 @@ process so that its memory does not count here, and cached under --cache.
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
@@ -27,7 +26,7 @@ import openvino
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "bench"))
 
-from common import peak_rss_mib, save_outputs  # noqa: E402
+from common import load_input, peak_rss_mib, save_outputs, timing_parser  # noqa: E402
 from export_openvino import cache_key, essential_and_distances  # noqa: E402
 
 
@@ -51,12 +50,7 @@ def ir_for(weights: Path, batch: int, n: int, cache: Path) -> Path:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", type=Path, required=True)
-    p.add_argument("--input", type=Path, required=True, help="[B, N, 4] float .npy")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--runs", type=int, default=5)
+    p = timing_parser(__doc__.splitlines()[0])
     p.add_argument("--precision", choices=["f32", "bf16"], default="f32")
     p.add_argument(
         "--cache",
@@ -65,15 +59,10 @@ def main(argv=None) -> int:
         help="IR cache",
     )
     p.add_argument(
-        "--dump", type=Path, help="write pair 0's outputs of the last run (.npz)"
-    )
-    p.add_argument(
         "--export-only", action="store_true", help="export the IR if absent and exit"
     )
     args = p.parse_args(argv)
-    x = np.load(args.input).astype(np.float32)
-    if x.ndim == 2:
-        x = x[None]
+    x = load_input(args.input, np.float32)
     b, n, _ = x.shape
     xml = ir_for(args.weights, b, n, args.cache)
     if args.export_only:

@@ -39,8 +39,12 @@ DEFAULT_WEIGHTS = REPO / "testdata" / "fixture" / "gctnet-random.safetensors"
 GRID_N = [500, 1000, 2000, 4000, 8000]
 GRID_B = [1, 8]
 SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
-# The agreement columns are measured on this (N, B)'s input.
-AGREEMENT_CASE = (2000, 1)
+# The agreement columns are measured on the benchmark's own N = 2000, B = 1 input with
+# --weights, and on a real pair (camera-normalised, 36 % inliers) with the bundled
+# demonstration weights, trained on synthetic pairs (testdata/models/README.md).
+AGREEMENT_N = 2000
+MOTORCYCLE = REPO / "testdata" / "motorcycle" / "pairs.npy"
+DEMO_WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"
 # Engine key (results.json) -> its name in the tables, in the order the engines alternate.
 LABELS = {
     "rust": "gct-infer f32",
@@ -135,19 +139,23 @@ def input_file(n: int, b: int, tmp: Path) -> Path:
     return inp
 
 
-def export_openvino(n: int, b: int, weights: Path, tmp: Path, env: dict) -> None:
-    """Exports (or finds in the cache) the OpenVINO IR of this shape before any timing."""
+def export_openvino(inp: Path, weights: Path, env: dict) -> None:
+    """Exports (or finds in the cache) the OpenVINO IR of this input's shape and these
+    weights before any timing."""
     started = time.time()
     cmd = [sys.executable, script("openvino_forward.py"), "--export-only"]
     res = subprocess.run(
-        cmd + ["--weights", str(weights), "--input", str(input_file(n, b, tmp))],
+        cmd + ["--weights", str(weights), "--input", str(inp)],
         capture_output=True,
         text=True,
         env=env,
     )
     if res.returncode != 0:
-        raise SystemExit(f"OpenVINO export of N={n}, B={b} failed:\n{res.stderr}")
-    print(f"OpenVINO IR for N={n:>5} B={b}: {time.time() - started:.0f} s", flush=True)
+        raise SystemExit(f"OpenVINO export for {inp}, {weights} failed:\n{res.stderr}")
+    print(
+        f"OpenVINO IR for {inp.name}, {weights.name}: {time.time() - started:.0f} s",
+        flush=True,
+    )
 
 
 def measure(
@@ -190,13 +198,12 @@ def measure(
 
 
 def agreement_rows(
-    n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict, rust_bf16: bool
+    inp: Path, weights: Path, threads: int, tmp: Path, env: dict, rust_bf16: bool
 ) -> dict:
     """Engine key -> agreement columns against a float64 run of the reference, each
-    engine run once (no warm-up) on this (N, B)'s input; pair 0's outputs compared."""
+    engine run once (no warm-up) on `inp`; pair 0's outputs compared."""
     from agreement import agreement, load_outputs
 
-    inp = input_file(n, b, tmp)
     once = ["--input", str(inp), "--weights", str(weights), "--threads", str(threads)]
     once += ["--warmup", "0", "--runs", "1"]
     torch_cmd = [sys.executable, script("torch_forward.py"), *once]
@@ -217,7 +224,7 @@ def agreement_rows(
         runs["rust-bf16"] = rust_cmd + ["--precision", "bf16"]
     outs = {}
     for name, cmd in runs.items():
-        path = tmp / f"agreement-{name}.npz"
+        path = tmp / f"agreement-{inp.stem}-{weights.stem}-{name}.npz"
         flag = "--output" if cmd[0] == str(BIN) else "--dump"
         res = subprocess.run(
             cmd + [flag, str(path)], capture_output=True, text=True, env=env
@@ -229,11 +236,17 @@ def agreement_rows(
     rows = {name: agreement(out, ref) for name, out in outs.items()}
     for name, r in rows.items():
         print(
-            f"agreement N={n} B={b} {name}: "
+            f"agreement {inp.name}, {weights.name}, {name}: "
             + ", ".join(f"{k} {v:.3g}" for k, v in r.items()),
             flush=True,
         )
     return rows
+
+
+def rel(path: Path) -> str:
+    """`path` relative to the repository where it lies inside it."""
+    path = Path(path)
+    return str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
 
 
 def machine() -> dict:
@@ -369,12 +382,31 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
+        cases = [
+            {
+                "name": f"{args.weights.name}, seeded uniform input "
+                f"N = {AGREEMENT_N}, B = 1",
+                "input": input_file(AGREEMENT_N, 1, tmp),
+                "weights": args.weights,
+            },
+            {
+                "name": f"{DEMO_WEIGHTS.name} (demonstration weights), "
+                f"Motorcycle pair {MOTORCYCLE.relative_to(REPO)} (N = 2000)",
+                "input": MOTORCYCLE,
+                "weights": DEMO_WEIGHTS,
+            },
+        ]
         for n, b in dict.fromkeys(shapes):
-            export_openvino(n, b, args.weights, tmp, env)
+            export_openvino(input_file(n, b, tmp), args.weights, env)
+        for case in cases:
+            export_openvino(case["input"], case["weights"], env)
         info["export_s"] = time.time() - started
-        agree = agreement_rows(
-            *AGREEMENT_CASE, args.weights, args.threads, tmp, env, rust_bf16
-        )
+        for case in cases:
+            case["rows"] = agreement_rows(
+                case["input"], case["weights"], args.threads, tmp, env, rust_bf16
+            )
+            case["input"] = rel(case["input"])
+            case["weights"] = rel(case["weights"])
         for n, b in grid:
             rows.append(measure(n, b, args.weights, args.threads, tmp, env, cmds))
         scaling = [r for r in rows if r["batch"] == 1]
@@ -387,19 +419,14 @@ def main(argv=None) -> int:
     info["loadavg_end"] = os.getloadavg()
     info["wall_s"] = time.time() - started
     info["threads"] = args.threads
-    info["weights"] = str(
-        args.weights.relative_to(REPO)
-        if args.weights.is_relative_to(REPO)
-        else args.weights
-    )
+    info["weights"] = rel(args.weights)
     args.out.mkdir(parents=True, exist_ok=True)
     suffix = "-quick" if args.quick else ""
     (args.out / f"results{suffix}.json").write_text(
         json.dumps(
             {
                 "machine": info,
-                "agreement_case": {"n": AGREEMENT_CASE[0], "batch": AGREEMENT_CASE[1]},
-                "agreement": agree,
+                "agreement": cases,
                 "grid": rows,
                 "scaling": scaling,
             },
@@ -416,11 +443,12 @@ def main(argv=None) -> int:
         f"{info['loadavg_end'][0]:.2f} at end; harness wall time {info['wall_s']:.0f} s "
         f"(of it {info['export_s']:.0f} s OpenVINO export or cache lookup).",
         "",
-        f"### Agreement with the float64 reference (N = {AGREEMENT_CASE[0]}, "
-        f"B = {AGREEMENT_CASE[1]})",
+        "### Agreement with the float64 reference",
         "",
-        agreement_table(agree),
-        "",
+    ]
+    for case in cases:
+        md += [f"{case['name']}:", "", agreement_table(case["rows"]), ""]
+    md += [
         "### Grid",
         "",
         table(rows, names),

@@ -10,7 +10,6 @@ writes the last run's outputs for it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -24,7 +23,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "convert"))
 sys.path.insert(0, str(REPO / "bench"))
 
-from common import peak_rss_mib, save_outputs  # noqa: E402
+from common import load_input, peak_rss_mib, save_outputs, timing_parser  # noqa: E402
 from reference import GCTNet, GCTNetConfig  # noqa: E402
 
 
@@ -48,16 +47,8 @@ def load(path: Path) -> GCTNet:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--weights", type=Path, required=True)
-    p.add_argument("--input", type=Path, required=True, help="[B, N, 4] float .npy")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--warmup", type=int, default=1)
-    p.add_argument("--runs", type=int, default=5)
+    p = timing_parser(__doc__.splitlines()[0])
     p.add_argument("--dtype", choices=["f32", "f64"], default="f32")
-    p.add_argument(
-        "--dump", type=Path, help="write pair 0's outputs of the last run (.npz)"
-    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_num_interop_threads(1)
@@ -65,9 +56,7 @@ def main(argv=None) -> int:
     dtype = np.float64 if args.dtype == "f64" else np.float32
     if args.dtype == "f64":
         model = model.double()
-    x = np.load(args.input).astype(dtype)
-    if x.ndim == 2:
-        x = x[None]
+    x = load_input(args.input, dtype)
     b, n, _ = x.shape
     xt = torch.from_numpy(x).view(b, 1, n, 4)
     times = []

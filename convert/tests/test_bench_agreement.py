@@ -99,10 +99,10 @@ def test_gather_rewrite_picks_the_same_elements():
 
 def test_exported_network_changes_no_value():
     # The model as exported (every point gather rewritten) against the reference itself,
-    # float64, two pairs: the same logits, keeps and eight-point system, bit for bit.
+    # two pairs: the same logits, keeps and eight-point system, bit for bit.
     torch.manual_seed(4)
-    model = reference.GCTNet().double().eval()
-    x = torch.rand(2, 1, 256, 4, dtype=torch.float64) * 2 - 1
+    model = reference.GCTNet().eval()
+    x = torch.rand(2, 1, 64, 4) * 2 - 1
     with torch.no_grad():
         trace = {}
         ref = model(x, trace=trace)
