@@ -97,7 +97,16 @@ def test_gather_rewrite_picks_the_same_elements():
         assert torch.equal(got, want)
 
 
-def test_exported_network_changes_no_value():
+@pytest.fixture
+def one_thread():
+    # A small forward pass: one thread is faster than two contending on a busy machine.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_exported_network_changes_no_value(one_thread):
     # The model as exported (every point gather rewritten) against the reference itself,
     # two pairs: the same logits, keeps and eight-point system, bit for bit.
     torch.manual_seed(4)
