@@ -396,10 +396,10 @@ def main(argv=None) -> int:
                 "weights": DEMO_WEIGHTS,
             },
         ]
-        for n, b in dict.fromkeys(shapes):
-            export_openvino(input_file(n, b, tmp), args.weights, env)
-        for case in cases:
-            export_openvino(case["input"], case["weights"], env)
+        irs = [(input_file(n, b, tmp), args.weights) for n, b in shapes]
+        irs += [(case["input"], case["weights"]) for case in cases]
+        for inp, weights in dict.fromkeys(irs):
+            export_openvino(inp, weights, env)
         info["export_s"] = time.time() - started
         for case in cases:
             case["rows"] = agreement_rows(
