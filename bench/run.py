@@ -439,7 +439,7 @@ def main(argv=None) -> int:
         f"Machine: {info['cpu']}, {info['cores']} cores (AVX-512: {info['avx512f']}, "
         f"AMX-BF16: {info['amx_bf16']}), {info['os']}; torch {info['torch']}, "
         f"OpenVINO {info['openvino']}, {info['rustc']}; commit {info['commit']}; "
-        f"{args.threads} threads each; load average {info['loadavg_start'][0]:.2f} at start, "
+        f"threads: {args.threads} per engine; load average {info['loadavg_start'][0]:.2f} at start, "
         f"{info['loadavg_end'][0]:.2f} at end; harness wall time {info['wall_s']:.0f} s "
         f"(of it {info['export_s']:.0f} s OpenVINO export or cache lookup).",
         "",
