@@ -23,8 +23,8 @@ pub use crate::geometry::{robust_essential, RobustEstimate, RobustOptions};
 use crate::model::{self, Config, ForwardOutput, GctNet, Trace};
 use crate::weights::Weights;
 
-/// The dtype the network computes in. `F32` is what users run; `F64` makes outputs
-/// comparable with a float64 PyTorch run to about 1e-9.
+/// The precision the network computes in. `F32` is what users run; `F64` makes outputs
+/// comparable with a float64 PyTorch run to about 1e-9; `Bf16` trades accuracy for speed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Precision {
     /// Single precision (the default).
@@ -32,12 +32,22 @@ pub enum Precision {
     F32,
     /// Double precision.
     F64,
+    /// The matrix products of the convolutions and linear layers with bf16 operands and
+    /// f32 accumulation, everything else in f32 (fused engine only). It runs on AMX tiles
+    /// where the CPU has them and as a portable emulation with the same values (up to
+    /// f32 summation order) elsewhere; [`Pruner::bf16_kernel`] says which. Its measured
+    /// agreement with f32 is in bench/README.md ("bf16 matrix products").
+    Bf16,
+    /// [`Precision::Bf16`] with each operand split into two bf16 parts, `hi + lo`, and
+    /// three bf16 products per f32 one (`hi hi + hi lo + lo hi`): 16 significant bits per
+    /// operand instead of 8, at three times the product work.
+    Bf16x3,
 }
 
 impl Precision {
     fn dtype(self) -> DType {
         match self {
-            Precision::F32 => DType::F32,
+            Precision::F32 | Precision::Bf16 | Precision::Bf16x3 => DType::F32,
             Precision::F64 => DType::F64,
         }
     }
@@ -351,13 +361,44 @@ impl Pruner {
     }
 
     /// Builds from validated weights in the given precision on the given backend.
+    /// [`Precision::Bf16`] and [`Precision::Bf16x3`] run on the fused engine only
+    /// ([`Error::Unsupported`] on the candle backend).
     pub fn with_backend(weights: Weights, precision: Precision, backend: Backend) -> Result<Self> {
-        let net = Network::build(&weights, precision.dtype(), &backend)?;
+        let terms = match precision {
+            Precision::Bf16 => Some(model::Terms::One),
+            Precision::Bf16x3 => Some(model::Terms::Three),
+            Precision::F32 | Precision::F64 => None,
+        };
+        let net = match (terms, &backend) {
+            (Some(terms), Backend::Fused) => {
+                let cfg = weights.config().clone();
+                let kernel = model::Bf16Kernel::best();
+                Network::Fused(Box::new(weights.build(DType::F32, |vb| {
+                    GctNet::with_bf16_products(vb, &cfg, kernel, terms)
+                })?))
+            }
+            (Some(_), Backend::Candle(_)) => {
+                return Err(Error::Unsupported(
+                    "bf16 precision runs on the fused engine only (--backend fused)".into(),
+                ))
+            }
+            _ => Network::build(&weights, precision.dtype(), &backend)?,
+        };
         Ok(Self {
             net,
             weights,
             options: Options::default(),
         })
+    }
+
+    /// The kernel of the bf16 matrix products ([`Precision::Bf16`] and
+    /// [`Precision::Bf16x3`] only): AMX tiles, or the portable emulation where the CPU or
+    /// the operating system lacks them.
+    pub fn bf16_kernel(&self) -> Option<model::Bf16Kernel> {
+        match &self.net {
+            Network::Fused(n) => n.bf16_products().map(|(k, _)| k),
+            Network::Candle(_) => None,
+        }
     }
 
     /// The same network with other decision options.

@@ -299,6 +299,10 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
+    /// A combination of options this build or backend does not offer (e.g. bf16
+    /// precision on the candle backend).
+    #[error("unsupported: {0}")]
+    Unsupported(String),
     /// An image cannot be read or matched (feature `images`).
     #[cfg(feature = "images")]
     #[error(transparent)]

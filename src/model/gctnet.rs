@@ -7,7 +7,7 @@ use candle_core::{DType, Result as CandleResult, Tensor};
 use candle_nn::VarBuilder;
 use nalgebra::Matrix3;
 
-use super::cpu::{self, Mat, Real};
+use super::cpu::{self, Bf16Kernel, Mat, Real, Terms};
 use super::ds_block::{DsBlock, DsOutput, DsPair};
 use super::nn::{dispatch, Conv1x1};
 use super::{Config, Trace};
@@ -105,6 +105,7 @@ pub struct GctNet {
     pub linear: Conv1x1,
     config: Config,
     dtype: DType,
+    bf16: Option<(Bf16Kernel, Terms)>,
 }
 
 impl GctNet {
@@ -117,7 +118,34 @@ impl GctNet {
             linear: Conv1x1::new(vb.pp("linear"), config.channels, 2)?,
             config: config.clone(),
             dtype: vb.dtype(),
+            bf16: None,
         })
+    }
+
+    /// [`GctNet::new`] with the matrix products of every convolution and linear layer in
+    /// bf16 (operands split into `terms` bf16 products, f32 accumulation) on `kernel`;
+    /// everything else (norms, softmax, kNN distances, the eight-point step) stays f32.
+    /// The builder must be F32. Measured accuracy: bench/README.md, "bf16 matrix
+    /// products".
+    pub fn with_bf16_products(
+        vb: VarBuilder,
+        config: &Config,
+        kernel: Bf16Kernel,
+        terms: Terms,
+    ) -> CandleResult<Self> {
+        if vb.dtype() != DType::F32 {
+            candle_core::bail!("bf16 products need an F32 network, not {:?}", vb.dtype());
+        }
+        let bf16 = Some((kernel, terms));
+        let mut net = cpu::with_bf16_weights(bf16, || Self::new(vb, config))?;
+        net.bf16 = bf16;
+        Ok(net)
+    }
+
+    /// The kernel and terms of the bf16 matrix products, when the network was built with
+    /// them.
+    pub fn bf16_products(&self) -> Option<(Bf16Kernel, Terms)> {
+        self.bf16
     }
 
     /// The architecture configuration.

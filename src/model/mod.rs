@@ -26,6 +26,7 @@ pub mod layers;
 pub mod nn;
 mod trace;
 
+pub use cpu::{amx_available, Bf16Kernel, Terms};
 pub use gctnet::{ForwardOutput, GctNet, MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 pub use trace::Trace;
 

@@ -14,7 +14,7 @@
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cpu::{self, mats, stack, top_k_of, Buf, Mat, Real, View};
+use super::cpu::{self, mats, stack, top_k_of, Bf16Weight, Buf, Mat, Real, View};
 
 /// Runs `$body` with `$t` the Rust type of `$dtype` (f32 or f64).
 macro_rules! dispatch {
@@ -102,6 +102,8 @@ pub(crate) fn bn_affine(vb: &VarBuilder, channels: usize) -> Result<(Vec<f64>, V
 #[derive(Debug, Clone)]
 pub struct Conv1x1 {
     weight: Buf,
+    /// The weight prepared for bf16 products, in a network loaded for them.
+    bf16: Option<Bf16Weight>,
     bias: Buf,
     in_channels: usize,
 }
@@ -125,8 +127,16 @@ impl Conv1x1 {
     }
 
     pub(crate) fn from_f64(w: &[f64], b: &[f64], in_channels: usize, dtype: DType) -> Result<Self> {
+        let weight = Buf::new(w, dtype)?;
+        let bf16 = match (&weight, cpu::bf16_weights_kernel()) {
+            (Buf::F32(w32), Some((kernel, terms))) => {
+                Some(Bf16Weight::new(w32, b.len(), in_channels, kernel, terms))
+            }
+            _ => None,
+        };
         Ok(Self {
-            weight: Buf::new(w, dtype)?,
+            weight,
+            bf16,
             bias: Buf::new(b, dtype)?,
             in_channels,
         })
@@ -152,12 +162,23 @@ impl Conv1x1 {
     }
 
     pub(crate) fn run<T: Real>(&self, x: View<T>) -> Mat<T> {
-        cpu::affine(T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine(
+            T::slice(&self.weight),
+            self.bf16.as_ref(),
+            T::slice(&self.bias),
+            x,
+        )
     }
 
     /// [`Conv1x1::run`] into `dst`, a dense `[out, L]` slice.
     pub(crate) fn run_into<T: Real>(&self, x: View<T>, dst: &mut [T]) {
-        cpu::affine_into(dst, T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine_into(
+            dst,
+            T::slice(&self.weight),
+            self.bf16.as_ref(),
+            T::slice(&self.bias),
+            x,
+        )
     }
 
     pub(crate) fn in_channels(&self) -> usize {
@@ -174,7 +195,12 @@ impl Conv1x1 {
 
     /// `(W x + b)^T`, `[L, out]`.
     pub(crate) fn run_t<T: Real>(&self, x: View<T>) -> Mat<T> {
-        cpu::affine_t(T::slice(&self.weight), T::slice(&self.bias), x)
+        cpu::affine_t(
+            T::slice(&self.weight),
+            self.bf16.as_ref(),
+            T::slice(&self.bias),
+            x,
+        )
     }
 }
 

@@ -127,6 +127,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "{}",
             json!({
                 "n": n, "batch": b, "dtype": format!("{:?}", args.model.dtype).to_lowercase(),
+                "precision": format!("{:?}", args.model.precision).to_lowercase(),
+                "bf16_kernel": pruner.bf16_kernel().map(|k| format!("{k:?}").to_lowercase()),
                 "threads": threads, "warmup": args.warmup, "runs": args.runs,
                 "median_ms": median, "p25_ms": p25, "p75_ms": p75,
                 "min_ms": times[0], "max_ms": times[times.len() - 1],
@@ -136,8 +138,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         );
     } else {
         println!(
-            "forward B={b} N={n} {:?} threads={threads}: median {median:.1} ms (p25 {p25:.1}, p75 {p75:.1}, min {:.1}, max {:.1}) over {} runs after {} warm-up; peak RSS {}",
+            "forward B={b} N={n} {:?} products {:?}{} threads={threads}: median {median:.1} ms (p25 {p25:.1}, p75 {p75:.1}, min {:.1}, max {:.1}) over {} runs after {} warm-up; peak RSS {}",
             args.model.dtype,
+            args.model.precision,
+            pruner
+                .bf16_kernel()
+                .map_or(String::new(), |k| format!(" ({k:?})")),
             times[0],
             times[times.len() - 1],
             args.runs,

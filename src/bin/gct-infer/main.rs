@@ -78,6 +78,12 @@ struct ModelArgs {
     /// Precision of the forward pass; f64 reproduces a float64 PyTorch run to ~1e-9.
     #[arg(long, value_enum, default_value_t = DtypeArg::F32)]
     dtype: DtypeArg,
+    /// Precision of the matrix products (f32 dtype, fused engine): bf16 rounds their
+    /// operands to bf16 and accumulates in f32, on AMX where the CPU has it; bf16x3 splits
+    /// each operand into two bf16 parts (three products). Their measured accuracy is in
+    /// bench/README.md.
+    #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
+    precision: PrecisionArg,
     /// Worker threads (matrix products and element-wise kernels). Default: all cores; more
     /// than the machine runs at once are capped to that, with a warning.
     #[arg(long, value_name = "N")]
@@ -96,6 +102,13 @@ struct ModelArgs {
 enum BackendArg {
     Fused,
     Candle,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+enum PrecisionArg {
+    F32,
+    Bf16,
+    Bf16x3,
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -272,9 +285,14 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
             "no --weights given, and this build has no bundled weights (feature `bundled-weights`)"
         ),
     };
-    let precision = match model.dtype {
-        DtypeArg::F32 => Precision::F32,
-        DtypeArg::F64 => Precision::F64,
+    let precision = match (model.dtype, model.precision) {
+        (DtypeArg::F32, PrecisionArg::F32) => Precision::F32,
+        (DtypeArg::F32, PrecisionArg::Bf16) => Precision::Bf16,
+        (DtypeArg::F32, PrecisionArg::Bf16x3) => Precision::Bf16x3,
+        (DtypeArg::F64, PrecisionArg::F32) => Precision::F64,
+        (DtypeArg::F64, _) => {
+            usage!("--precision bf16 and bf16x3 compute in f32: not with --dtype f64")
+        }
     };
     let backend = match model.backend {
         BackendArg::Fused => "fused",

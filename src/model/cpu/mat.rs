@@ -151,6 +151,17 @@ impl<'a, T> View<'a, T> {
     }
 }
 
+/// `x` as an f32 view when `T` is f32.
+pub fn f32_view<T: Real>(x: View<'_, T>) -> Option<View<'_, f32>> {
+    Some(View {
+        data: T::as_f32(x.data)?,
+        rows: x.rows,
+        cols: x.cols,
+        rs: x.rs,
+        cs: x.cs,
+    })
+}
+
 /// Parallel mutable rows of a dense matrix with `cols` columns.
 pub(crate) fn rows_mut<T: Send>(data: &mut [T], cols: usize) -> rayon::slice::ChunksMut<'_, T> {
     data.par_chunks_mut(cols.max(1))

@@ -3,7 +3,8 @@
 
 use rayon::prelude::*;
 
-use super::mat::{filled, rows_mut, Mat, View};
+use super::amx::Bf16Weight;
+use super::mat::{f32_view, filled, rows_mut, Mat, View};
 use super::param::Real;
 
 /// `dst (+)= a b`, `dst` a dense row-major `[a.rows, b.cols]` slice.
@@ -74,29 +75,54 @@ pub fn matmul<T: Real>(a: View<T>, b: View<T>) -> Mat<T> {
     out
 }
 
+/// `dst += w x` for `w [O, I]` (dense), `x [I, L]`: with the weight's bf16 form when it has
+/// one (and `T` is f32), in f32 otherwise.
+fn weight_product<T: Real>(dst: &mut [T], w: &[T], bf16: Option<&Bf16Weight>, x: View<T>) {
+    let o = dst.len() / x.cols.max(1);
+    if let Some(p) = bf16 {
+        if let (Some(d), Some(xv)) = (T::as_f32_mut(dst), f32_view(x)) {
+            p.left_product(d, xv, true);
+            return;
+        }
+    }
+    matmul_into(dst, View::dense(w, o, x.rows), x, true);
+}
+
 /// `y = w x + b` for `w [O, I]`, `x [I, L]`: the bias is written first and the product
-/// accumulated onto it.
-pub fn affine<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
+/// accumulated onto it (in bf16 when `bf16` is given, see [`weight_product`]).
+pub fn affine<T: Real>(w: &[T], bf16: Option<&Bf16Weight>, bias: &[T], x: View<T>) -> Mat<T> {
     let (o, l) = (bias.len(), x.cols);
     let mut data = filled(o, l, |r, _| bias[r]);
-    matmul_into(&mut data, View::dense(w, o, x.rows), x, true);
+    weight_product(&mut data, w, bf16, x);
     Mat::from_vec(o, l, data)
 }
 
 /// [`affine`] into `dst`, a dense `[O, L]` slice.
-pub fn affine_into<T: Real>(dst: &mut [T], w: &[T], bias: &[T], x: View<T>) {
+pub fn affine_into<T: Real>(
+    dst: &mut [T],
+    w: &[T],
+    bf16: Option<&Bf16Weight>,
+    bias: &[T],
+    x: View<T>,
+) {
     let l = x.cols;
     rows_mut(dst, l)
         .zip(bias.par_iter())
         .for_each(|(r, &b)| r.fill(b));
-    matmul_into(dst, View::dense(w, bias.len(), x.rows), x, true);
+    weight_product(dst, w, bf16, x);
 }
 
 /// `y = (w x)^T + b` for `w [O, I]`, `x [I, L]`: `[L, O]`, the bias added to every row.
-pub fn affine_t<T: Real>(w: &[T], bias: &[T], x: View<T>) -> Mat<T> {
+pub fn affine_t<T: Real>(w: &[T], bf16: Option<&Bf16Weight>, bias: &[T], x: View<T>) -> Mat<T> {
     let o = bias.len();
     let l = x.cols;
     let mut data = filled(l, o, |_, c| bias[c]);
+    if let Some(p) = bf16 {
+        if let (Some(d), Some(xv)) = (T::as_f32_mut(&mut data), f32_view(x.t())) {
+            p.right_product(d, xv, true);
+            return Mat::from_vec(l, o, data);
+        }
+    }
     matmul_into(&mut data, x.t(), View::dense(w, o, x.rows).t(), true);
     Mat::from_vec(l, o, data)
 }

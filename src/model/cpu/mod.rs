@@ -8,6 +8,7 @@
 //! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
 //! than the arithmetic (bench/README.md, "Profile").
 
+mod amx;
 mod elementwise;
 mod exp;
 mod mat;
@@ -19,6 +20,9 @@ mod simd;
 mod softmax;
 mod topk;
 
+pub use amx::{
+    amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
+};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
 pub use matmul::{affine, affine_into, affine_t, matmul, matmul_into_with};

@@ -15,13 +15,23 @@ pub trait Real: WithDType + std::ops::Neg<Output = Self> + std::iter::Sum {
     fn maxv(self, other: Self) -> Self;
     fn total_order(&self, other: &Self) -> Ordering;
     fn slice(b: &Buf) -> &[Self];
+    /// The slice as f32 when `Self` is f32 (the only type the bf16 products take).
+    fn as_f32(s: &[Self]) -> Option<&[f32]>;
+    /// The same, mutable.
+    fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
     /// This thread's pool of [`Scratch`] buffers (`None` while the thread shuts down).
     fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R>;
 }
 
 macro_rules! real {
-    ($t:ty, $variant:ident, $exp:path) => {
+    ($t:ty, $variant:ident, $exp:path, $as_f32:path, $as_f32_mut:path) => {
         impl Real for $t {
+            fn as_f32(s: &[Self]) -> Option<&[f32]> {
+                $as_f32(s)
+            }
+            fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]> {
+                $as_f32_mut(s)
+            }
             #[inline(always)]
             fn exp(self) -> Self {
                 $exp(self)
@@ -60,8 +70,17 @@ macro_rules! real {
         }
     };
 }
-real!(f32, F32, exp_f32);
-real!(f64, F64, f64::exp);
+fn same<T>(s: T) -> Option<T> {
+    Some(s)
+}
+fn not_f32<T>(_: T) -> Option<&'static mut [f32]> {
+    None
+}
+fn not_f32_ref<T>(_: T) -> Option<&'static [f32]> {
+    None
+}
+real!(f32, F32, exp_f32, same, same);
+real!(f64, F64, f64::exp, not_f32_ref, not_f32);
 
 /// A parameter in the network's dtype.
 #[derive(Debug, Clone)]

@@ -1,0 +1,1223 @@
+//! Matrix products with bf16 operands and f32 accumulation: on Intel AMX tiles where the
+//! CPU and the operating system provide them (`tdpbf16ps`), and otherwise as a portable
+//! emulation that rounds both operands to bf16 and multiplies them in f32 through the
+//! ordinary product. A product of two bf16 values is exact in f32 (8 + 8 significant bits),
+//! so the two kernels compute the same sums of the same exact terms and differ only in the
+//! order of the f32 additions.
+//!
+//! Rounding is to nearest, ties to even, as PyTorch's and OpenVINO's f32 -> bf16 casts
+//! round. The weights are rounded and laid out once, at load ([`Bf16Weight`]); the
+//! activations are rounded as they are packed, inside each product.
+//!
+//! Tile layouts (all zero-padded, each tile 16 rows of 64 bytes, 1 KiB, contiguous):
+//! - left operand `A [M, K]`: tile `(mb, kb)` holds rows `16 mb ..`, columns `32 kb ..`,
+//!   row-major, tiles ordered `mb`-major; `M` padded to a multiple of 32 and `K` of 32.
+//! - right operand `B [K, N]` in the pair-interleaved (VNNI) layout `tdpbf16ps` reads:
+//!   tile `(nb, kb)` row `p` holds, for the 16 columns `16 nb ..`, the pairs
+//!   `(B[32 kb + 2p, n], B[32 kb + 2p + 1, n])`, tiles ordered `nb`-major; `N` padded to a
+//!   multiple of 32.
+
+use rayon::prelude::*;
+
+use super::mat::View;
+use super::matmul::matmul_into_with;
+use super::scratch::Scratch;
+use super::simd::simd;
+
+/// Which kernel computes the bf16 products.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// Intel AMX tiles (`tdpbf16ps`), f32 accumulation.
+    Amx,
+    /// Operands rounded to bf16, products in f32 through the ordinary matrix product: the
+    /// same values as [`Bf16Kernel::Amx`] up to the order of the f32 additions, on any CPU.
+    Emulated,
+}
+
+impl Bf16Kernel {
+    /// AMX where this CPU has AMX-BF16 and AMX-TILE and the operating system granted the
+    /// tile state, the emulation otherwise.
+    pub fn best() -> Self {
+        if amx_available() {
+            Bf16Kernel::Amx
+        } else {
+            Bf16Kernel::Emulated
+        }
+    }
+}
+
+thread_local! {
+    /// The kernel for which the convolutions built on this thread prepare bf16 weights
+    /// (`None`: f32 products), set by [`with_bf16_weights`] for the time of a load.
+    static LOADING: std::cell::Cell<Option<(Bf16Kernel, Terms)>> =
+        const { std::cell::Cell::new(None) };
+}
+
+/// Runs `build` (the construction of a network) so that every weight matrix it loads is
+/// also prepared for bf16 products by `kernel` with `terms` (`None`: f32 products only,
+/// the default). The setting covers this thread for the time of the call; construction
+/// is sequential.
+pub fn with_bf16_weights<R>(bf16: Option<(Bf16Kernel, Terms)>, build: impl FnOnce() -> R) -> R {
+    struct Restore(Option<(Bf16Kernel, Terms)>);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            LOADING.set(self.0);
+        }
+    }
+    let _restore = Restore(LOADING.replace(bf16));
+    build()
+}
+
+/// The kernel and terms set by an enclosing [`with_bf16_weights`], if any.
+pub fn bf16_weights_kernel() -> Option<(Bf16Kernel, Terms)> {
+    LOADING.get()
+}
+
+/// `x` rounded to bf16 (nearest, ties to even), as the upper half of its f32 bits. NaNs
+/// stay NaNs (quieted); infinities and values that round past the largest bf16 become
+/// infinities.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let rounded = b.wrapping_add(0x7fff + ((b >> 16) & 1)) >> 16;
+    let nan = (b >> 16) | 0x40;
+    (if x.is_nan() { nan } else { rounded }) as u16
+}
+
+/// `x` rounded to bf16 and widened back to f32 (exactly).
+#[inline(always)]
+pub fn round_bf16(x: f32) -> f32 {
+    f32::from_bits((bf16_bits(x) as u32) << 16)
+}
+
+/// Which bf16 part of an f32 value an operand section holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Part {
+    /// `hi(x)`: `x` rounded to bf16.
+    Hi,
+    /// `lo(x)`: the rounding error `x - hi(x)` (exact in f32), itself rounded to bf16.
+    Lo,
+}
+
+impl Part {
+    /// This part of `x`, in bf16 bits.
+    #[inline(always)]
+    fn bits(self, x: f32) -> u16 {
+        match self {
+            Part::Hi => bf16_bits(x),
+            Part::Lo => bf16_bits(x - round_bf16(x)),
+        }
+    }
+
+    /// This part of `x`, widened to f32 (exactly).
+    #[inline(always)]
+    fn of(self, x: f32) -> f32 {
+        f32::from_bits((self.bits(x) as u32) << 16)
+    }
+}
+
+/// How many bf16 products stand for one f32 product.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Terms {
+    /// `hi(a) hi(b)`: both operands rounded to bf16 (8 significant bits).
+    One,
+    /// `hi(a) hi(b) + hi(a) lo(b) + lo(a) hi(b)`: each operand as the sum of two bf16
+    /// values (16 significant bits), the product's terms down to `2^-16` of it; the
+    /// dropped `lo(a) lo(b)` is below `2^-16` of the product.
+    Three,
+}
+
+impl Terms {
+    /// The parts of the left and of the right operand, section by section along `K`: the
+    /// product is the sum over sections of `part_a(A) part_b(B)`.
+    fn parts(self) -> (&'static [Part], &'static [Part]) {
+        match self {
+            Terms::One => (&[Part::Hi], &[Part::Hi]),
+            Terms::Three => (
+                &[Part::Hi, Part::Hi, Part::Lo],
+                &[Part::Hi, Part::Lo, Part::Hi],
+            ),
+        }
+    }
+}
+
+/// Two bf16 values as one 32-bit pair, `lo` in the low half (the VNNI order).
+#[inline(always)]
+fn pair(part: Part, lo: f32, hi: f32) -> u32 {
+    part.bits(lo) as u32 | (part.bits(hi) as u32) << 16
+}
+
+/// The vector form of the packing's conversions (AVX-512F and BW, which every AMX CPU
+/// has): the same bits as [`Part::bits`] and [`pair`], 16 lanes at a time.
+#[cfg(target_arch = "x86_64")]
+mod vector {
+    use super::Part;
+    use std::arch::x86_64::*;
+
+    /// Per lane, the f32 bits whose upper half is `x` in bf16 ([`super::bf16_bits`]:
+    /// round to nearest even, NaNs quieted).
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn round(x: __m512) -> __m512i {
+        let b = _mm512_castps_si512(x);
+        let lsb = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+        let r = _mm512_add_epi32(b, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7fff)));
+        let nan = _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x);
+        let quiet = _mm512_or_si512(b, _mm512_set1_epi32(0x0040_0000));
+        _mm512_mask_blend_epi32(nan, r, quiet)
+    }
+
+    /// [`round`] of `part(x)`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    #[inline]
+    unsafe fn rounded(x: __m512, part: Part) -> __m512i {
+        // SAFETY: the same features as this function's.
+        let hi = unsafe { round(x) };
+        match part {
+            Part::Hi => hi,
+            Part::Lo => {
+                let mask = _mm512_set1_epi32(0xffff_0000u32 as i32);
+                let hi_f = _mm512_castsi512_ps(_mm512_and_si512(hi, mask));
+                // SAFETY: as above.
+                unsafe { round(_mm512_sub_ps(x, hi_f)) }
+            }
+        }
+    }
+
+    /// `dst[j] = pair(part, lo[j], hi[j])` for 16 lanes.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX-512BW.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub unsafe fn pairs_of_rows(dst: &mut [u32; 16], lo: &[f32; 16], hi: &[f32; 16], part: Part) {
+        // SAFETY: the arrays hold 16 lanes each; unaligned loads and stores.
+        unsafe {
+            let a = rounded(_mm512_loadu_ps(lo.as_ptr()), part);
+            let b = rounded(_mm512_loadu_ps(hi.as_ptr()), part);
+            let v = _mm512_or_si512(
+                _mm512_srli_epi32::<16>(a),
+                _mm512_and_si512(b, _mm512_set1_epi32(0xffff_0000u32 as i32)),
+            );
+            _mm512_storeu_si512(dst.as_mut_ptr().cast(), v);
+        }
+    }
+
+    /// `dst[q] = pair(part, src[2q], src[2q + 1])` for 16 pairs.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F and AVX-512BW.
+    #[target_feature(enable = "avx512f,avx512bw")]
+    pub unsafe fn pairs_of_row(dst: &mut [u32; 16], src: &[f32; 32], part: Part) {
+        // SAFETY: `src` holds 32 lanes, `dst` 16; unaligned loads and stores. The
+        // permutation takes the upper 16-bit half of every 32-bit lane of `a` then `b`.
+        unsafe {
+            let a = rounded(_mm512_loadu_ps(src.as_ptr()), part);
+            let b = rounded(_mm512_loadu_ps(src.as_ptr().add(16)), part);
+            let idx: [i16; 32] = std::array::from_fn(|j| (2 * j + 1) as i16);
+            let idx = _mm512_loadu_si512(idx.as_ptr().cast());
+            let v = _mm512_permutex2var_epi16(a, idx, b);
+            _mm512_storeu_si512(dst.as_mut_ptr().cast(), v);
+        }
+    }
+}
+
+/// Whether the vector conversions can run (detected once).
+fn has_avx512bw() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bw")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+const TILE_ROWS: usize = 16;
+/// bf16 values per tile row (64 bytes).
+const TILE_K: usize = 32;
+/// u32 pairs per tile (16 rows of 16 pairs).
+const TILE_PAIRS: usize = 256;
+/// The micro-kernel's output block: 2 x 2 tiles.
+const BLOCK: usize = 32;
+
+fn round_up(v: usize, to: usize) -> usize {
+    v.div_ceil(to) * to
+}
+
+/// Tile blocks along `K` of one operand section.
+fn k_blocks_of(k: usize) -> usize {
+    k.div_ceil(TILE_K).max(1)
+}
+
+/// Packs the strided left operand `a [M, K]` into `pairs` as tiles (see the module's
+/// layout), one section of `K` tile blocks per part, reusing the allocation. Returns the
+/// tile blocks along the whole (sectioned) `K`.
+fn pack_a_into(pairs: &mut Vec<u32>, a: View<f32>, parts: &[Part]) -> usize {
+    let (m, k) = (a.rows, a.cols);
+    let kb1 = k_blocks_of(k);
+    let k_blocks = kb1 * parts.len();
+    let m_pad = round_up(m.max(1), BLOCK);
+    pairs.clear();
+    pairs.resize(m_pad * k_blocks * TILE_K / 2, 0);
+    let at = |r: usize, c: usize| a.data[r * a.rs as usize + c * a.cs as usize];
+    let vector = has_avx512bw();
+    simd(
+        #[inline(always)]
+        || {
+            for (si, &part) in parts.iter().enumerate() {
+                for r in 0..m {
+                    let (mb, row) = (r / TILE_ROWS, r % TILE_ROWS);
+                    for kb in 0..kb1 {
+                        let tile = (mb * k_blocks + si * kb1 + kb) * TILE_PAIRS + row * 16;
+                        let dst = &mut pairs[tile..tile + 16];
+                        let c0 = kb * TILE_K;
+                        if a.cs == 1 && c0 + TILE_K <= k {
+                            let src = &a.data[r * a.rs as usize + c0..][..TILE_K];
+                            #[cfg(target_arch = "x86_64")]
+                            if vector {
+                                // SAFETY: `vector` is true only with AVX-512F and BW.
+                                unsafe {
+                                    vector::pairs_of_row(
+                                        dst.try_into().expect("16 pairs"),
+                                        src.try_into().expect("32 lanes"),
+                                        part,
+                                    )
+                                };
+                                continue;
+                            }
+                            for (d, s) in dst.iter_mut().zip(src.chunks_exact(2)) {
+                                *d = pair(part, s[0], s[1]);
+                            }
+                        } else {
+                            for (q, d) in dst.iter_mut().enumerate() {
+                                let (c, c1) = (c0 + 2 * q, c0 + 2 * q + 1);
+                                let lo = if c < k { at(r, c) } else { 0.0 };
+                                let hi = if c1 < k { at(r, c1) } else { 0.0 };
+                                *d = pair(part, lo, hi);
+                            }
+                        }
+                    }
+                }
+            }
+        },
+    );
+    k_blocks
+}
+
+/// Packs the strided right operand `b [K, N]`, columns `n0 .. n0 + width` (`width` a
+/// multiple of 32; columns past `N` are zero), into `pairs` in the VNNI layout, one
+/// section of `K` tile blocks per part. Returns the tile blocks along the sectioned `K`.
+fn pack_b_into(
+    pairs: &mut Vec<u32>,
+    b: View<f32>,
+    n0: usize,
+    width: usize,
+    parts: &[Part],
+) -> usize {
+    let (k, n) = (b.rows, b.cols);
+    let kb1 = k_blocks_of(k);
+    let k_blocks = kb1 * parts.len();
+    pairs.clear();
+    pairs.resize(width * k_blocks * TILE_K / 2, 0);
+    let valid = n.saturating_sub(n0).min(width);
+    let at = |r: usize, c: usize| b.data[r * b.rs as usize + c * b.cs as usize];
+    let vector = has_avx512bw();
+    simd(
+        #[inline(always)]
+        || {
+            for (si, &part) in parts.iter().enumerate() {
+                for kp in 0..k.div_ceil(2) {
+                    let (r0, r1) = (2 * kp, 2 * kp + 1);
+                    let (kb, p) = (si * kb1 + r0 / TILE_K, (r0 % TILE_K) / 2);
+                    for nb in 0..width / 16 {
+                        let c0 = nb * 16;
+                        if c0 >= valid {
+                            break;
+                        }
+                        let tile = (nb * k_blocks + kb) * TILE_PAIRS + p * 16;
+                        let dst = &mut pairs[tile..tile + 16];
+                        if b.cs == 1 && c0 + 16 <= valid && r1 < k {
+                            let s0 = &b.data[r0 * b.rs as usize + n0 + c0..][..16];
+                            let s1 = &b.data[r1 * b.rs as usize + n0 + c0..][..16];
+                            #[cfg(target_arch = "x86_64")]
+                            if vector {
+                                // SAFETY: `vector` is true only with AVX-512F and BW.
+                                unsafe {
+                                    vector::pairs_of_rows(
+                                        dst.try_into().expect("16 lanes"),
+                                        s0.try_into().expect("16 lanes"),
+                                        s1.try_into().expect("16 lanes"),
+                                        part,
+                                    )
+                                };
+                                continue;
+                            }
+                            for ((d, &lo), &hi) in dst.iter_mut().zip(s0).zip(s1) {
+                                *d = pair(part, lo, hi);
+                            }
+                        } else {
+                            for (j, d) in dst.iter_mut().enumerate() {
+                                let c = c0 + j;
+                                if c < valid {
+                                    let lo = at(r0, n0 + c);
+                                    let hi = if r1 < k { at(r1, n0 + c) } else { 0.0 };
+                                    *d = pair(part, lo, hi);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        },
+    );
+    k_blocks
+}
+
+/// A weight matrix `W [O, I]` prepared at load for bf16 products, by the kernel and the
+/// number of terms chosen then: as AMX tiles (`W` as a left operand for `W x`, `W^T` as
+/// a right operand for `x^T W^T`), or as its bf16 parts in f32 for the emulation.
+#[derive(Debug, Clone)]
+pub struct Bf16Weight {
+    rows: usize,
+    cols: usize,
+    terms: Terms,
+    form: Form,
+}
+
+#[derive(Debug, Clone)]
+enum Form {
+    Amx {
+        /// `W` as left operand tiles.
+        left: Vec<u32>,
+        /// `W^T [I, O]` in the VNNI layout.
+        right_t: Vec<u32>,
+    },
+    /// `[O, S I]`: the parts of `W` as the left operand, sections side by side, and as
+    /// the right operand (`W^T`'s parts, stored transposed).
+    Emulated { left: Vec<f32>, right_t: Vec<f32> },
+}
+
+impl Bf16Weight {
+    /// Prepares the row-major `w [rows, cols]` for `kernel` with `terms`.
+    pub fn new(w: &[f32], rows: usize, cols: usize, kernel: Bf16Kernel, terms: Terms) -> Self {
+        assert_eq!(w.len(), rows * cols, "weight shape");
+        let dense = View::dense(w, rows, cols);
+        let (a_parts, b_parts) = terms.parts();
+        let form = match kernel {
+            Bf16Kernel::Amx => {
+                let mut left = Vec::new();
+                pack_a_into(&mut left, dense, a_parts);
+                let mut right_t = Vec::new();
+                pack_b_into(
+                    &mut right_t,
+                    dense.t(),
+                    0,
+                    round_up(rows.max(1), BLOCK),
+                    b_parts,
+                );
+                Form::Amx { left, right_t }
+            }
+            Bf16Kernel::Emulated => Form::Emulated {
+                left: sections_along_cols(dense, a_parts).to_vec(),
+                right_t: sections_along_cols(dense, b_parts).to_vec(),
+            },
+        };
+        Self {
+            rows,
+            cols,
+            terms,
+            form,
+        }
+    }
+
+    /// `dst += W x` for `x [cols, L]`, `dst` dense `[rows, L]`.
+    pub fn left_product(&self, dst: &mut [f32], x: View<f32>, parallel: bool) {
+        assert!(
+            x.rows == self.cols && dst.len() == self.rows * x.cols && x.fits(),
+            "bf16 product operands do not fit"
+        );
+        let (_, b_parts) = self.terms.parts();
+        match &self.form {
+            Form::Emulated { left, .. } => {
+                let s = b_parts.len();
+                let xr = sections_along_rows(x, b_parts);
+                let xv = View::dense(&xr, s * x.rows, x.cols);
+                let wv = View::dense(left, self.rows, s * self.cols);
+                matmul_into_with(dst, wv, xv, true, parallel);
+            }
+            Form::Amx { left, .. } => amx_left(dst, self.rows, left, x, b_parts, parallel),
+        }
+    }
+
+    /// `dst += x W^T` for `x [L, cols]`, `dst` dense `[L, rows]`.
+    pub fn right_product(&self, dst: &mut [f32], x: View<f32>, parallel: bool) {
+        assert!(
+            x.cols == self.cols && dst.len() == x.rows * self.rows && x.fits(),
+            "bf16 product operands do not fit"
+        );
+        let (a_parts, _) = self.terms.parts();
+        match &self.form {
+            Form::Emulated { right_t, .. } => {
+                let s = a_parts.len();
+                let xr = sections_along_cols(x, a_parts);
+                let xv = View::dense(&xr, x.rows, s * x.cols);
+                let wt = View::dense(right_t, self.rows, s * self.cols).t();
+                matmul_into_with(dst, xv, wt, true, parallel);
+            }
+            Form::Amx { right_t, .. } => amx_right(dst, self.rows, right_t, x, a_parts, parallel),
+        }
+    }
+}
+
+/// `[part_0(x); part_1(x); ..]`: the parts of `x [R, C]` stacked along the rows,
+/// `[S R, C]`, dense.
+fn sections_along_rows(x: View<f32>, parts: &[Part]) -> Scratch<f32> {
+    let (r, c) = (x.rows, x.cols);
+    let mut out = Scratch::<f32>::new(parts.len() * r * c);
+    out.par_chunks_mut(c.max(1))
+        .enumerate()
+        .for_each(|(i, row)| part_row(row, x, i % r.max(1), 0, parts[i / r.max(1)]));
+    out
+}
+
+/// `[part_0(x), part_1(x), ..]`: the parts of `x [R, C]` side by side, `[R, S C]`, dense.
+fn sections_along_cols(x: View<f32>, parts: &[Part]) -> Scratch<f32> {
+    let (r, c) = (x.rows, x.cols);
+    let s = parts.len();
+    let mut out = Scratch::<f32>::new(r * s * c);
+    out.par_chunks_mut((s * c).max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            for (si, sec) in row.chunks_mut(c.max(1)).enumerate() {
+                part_row(sec, x, i, 0, parts[si]);
+            }
+        });
+    out
+}
+
+/// `dst[j] = part(x[r, c0 + j])`.
+fn part_row(dst: &mut [f32], x: View<f32>, r: usize, c0: usize, part: Part) {
+    let base = r * x.rs as usize;
+    simd(
+        #[inline(always)]
+        || {
+            if x.cs == 1 {
+                let src = &x.data[base + c0..base + c0 + dst.len()];
+                for (o, &v) in dst.iter_mut().zip(src) {
+                    *o = part.of(v);
+                }
+            } else {
+                for (j, o) in dst.iter_mut().enumerate() {
+                    *o = part.of(x.data[base + (c0 + j) * x.cs as usize]);
+                }
+            }
+        },
+    )
+}
+
+/// Columns (or rows) of the output each parallel task computes: a multiple of the
+/// 32-wide block.
+const CHUNK: usize = 128;
+
+/// One operand of the micro-kernel: where its first tile starts and how to step.
+#[derive(Clone, Copy)]
+struct Operand<'a> {
+    /// The whole packed operand (the bounds every tile read is checked against).
+    pairs: &'a [u32],
+    /// Offset (in pairs) of the first tile of the block's first 16-row or 16-column strip.
+    first: usize,
+    /// Offset from the first strip's tile to the second strip's.
+    next: usize,
+    /// Row stride of a tile.
+    stride: usize,
+    /// Offset from one tile to the next along `K`.
+    k_step: usize,
+}
+
+impl Operand<'_> {
+    /// The one past the last pair any tile of the block reads: 16 rows of 16 pairs.
+    fn end(&self, k_blocks: usize) -> usize {
+        self.first + self.next + (k_blocks - 1) * self.k_step + 15 * self.stride + 16
+    }
+}
+
+/// The activation `x [K, N]` as a right operand: row `r` of the result holds, for every
+/// column `n`, the pair of rows `2 r, 2 r + 1` of the section `part` belongs to (pairs
+/// past `K` or `N` are zero), `[k_blocks * 16, N padded to 32]`. Rows are converted in
+/// parallel, each read and written in order. The pairs are stored as f32 bit patterns in
+/// a pooled buffer (only ever moved, never used as floats).
+fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
+    let (k, n) = (x.rows, x.cols);
+    let kb1 = k_blocks_of(k);
+    let width = round_up(n.max(1), BLOCK);
+    let rows = kb1 * parts.len() * 16;
+    let mut out = Scratch::<f32>::new(rows * width);
+    let vector = has_avx512bw();
+    out.par_chunks_mut(width)
+        .enumerate()
+        .for_each(|(row, dst)| {
+            let (part, kp) = (parts[row / (kb1 * 16)], row % (kb1 * 16));
+            let (r0, r1) = (2 * kp, 2 * kp + 1);
+            let get = |r: usize, c: usize| {
+                if r < k && c < n {
+                    x.data[r * x.rs as usize + c * x.cs as usize]
+                } else {
+                    0.0
+                }
+            };
+            let mut c0 = 0;
+            if x.cs == 1 && r1 < k {
+                let (s0, s1) = (
+                    &x.data[r0 * x.rs as usize..][..n],
+                    &x.data[r1 * x.rs as usize..][..n],
+                );
+                #[cfg(target_arch = "x86_64")]
+                if vector {
+                    let mut lanes = [0u32; 16];
+                    while c0 + 16 <= n {
+                        // SAFETY: `vector` is true only with AVX-512F and BW.
+                        unsafe {
+                            vector::pairs_of_rows(
+                                &mut lanes,
+                                s0[c0..c0 + 16].try_into().expect("16 lanes"),
+                                s1[c0..c0 + 16].try_into().expect("16 lanes"),
+                                part,
+                            )
+                        };
+                        for (d, &v) in dst[c0..c0 + 16].iter_mut().zip(&lanes) {
+                            *d = f32::from_bits(v);
+                        }
+                        c0 += 16;
+                    }
+                }
+            }
+            simd(
+                #[inline(always)]
+                || {
+                    for (c, d) in dst.iter_mut().enumerate().skip(c0) {
+                        *d = f32::from_bits(pair(part, get(r0, c), get(r1, c)));
+                    }
+                },
+            );
+        });
+    (out, width)
+}
+
+/// The activation `x [M, K]` as a left operand: row `r` holds the pairs of consecutive
+/// columns of every section, `[M padded to 32, k_blocks * 16]`, zero past `M` and `K`;
+/// stored as [`pairs_of_right`] stores its pairs.
+fn pairs_of_left(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
+    let (m, k) = (x.rows, x.cols);
+    let kb1 = k_blocks_of(k);
+    let width = kb1 * parts.len() * 16;
+    let rows = round_up(m.max(1), BLOCK);
+    let mut out = Scratch::<f32>::new(rows * width);
+    let vector = has_avx512bw();
+    out.par_chunks_mut(width).enumerate().for_each(|(r, dst)| {
+        for (si, &part) in parts.iter().enumerate() {
+            let sec = &mut dst[si * kb1 * 16..(si + 1) * kb1 * 16];
+            if r >= m {
+                sec.fill(0.0);
+                continue;
+            }
+            let get = |c: usize| {
+                if c < k {
+                    x.data[r * x.rs as usize + c * x.cs as usize]
+                } else {
+                    0.0
+                }
+            };
+            let mut q0 = 0;
+            #[cfg(target_arch = "x86_64")]
+            if vector && x.cs == 1 {
+                let src = &x.data[r * x.rs as usize..][..k];
+                let mut lanes = [0u32; 16];
+                while 2 * q0 + 32 <= k {
+                    // SAFETY: `vector` is true only with AVX-512F and BW.
+                    unsafe {
+                        vector::pairs_of_row(
+                            &mut lanes,
+                            src[2 * q0..2 * q0 + 32].try_into().expect("32 lanes"),
+                            part,
+                        )
+                    };
+                    for (d, &v) in sec[q0..q0 + 16].iter_mut().zip(&lanes) {
+                        *d = f32::from_bits(v);
+                    }
+                    q0 += 16;
+                }
+            }
+            for (q, d) in sec.iter_mut().enumerate().skip(q0) {
+                *d = f32::from_bits(pair(part, get(2 * q), get(2 * q + 1)));
+            }
+        }
+    });
+    (out, width)
+}
+
+/// The pairs of a buffer that [`pairs_of_right`] or [`pairs_of_left`] filled.
+fn as_pairs(v: &[f32]) -> &[u32] {
+    // SAFETY: f32 and u32 have the same size and alignment, and every bit pattern is a
+    // valid u32.
+    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u32>(), v.len()) }
+}
+
+/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` converted here.
+fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
+    let n = x.cols;
+    if m == 0 || n == 0 {
+        return;
+    }
+    let k_blocks = k_blocks_of(x.rows) * parts.len();
+    assert!(
+        a.len() == round_up(m, BLOCK) * k_blocks * TILE_K / 2 && dst.len() == m * n,
+        "AMX operand layout"
+    );
+    let (b, width) = pairs_of_right(x, parts);
+    let b = as_pairs(&b);
+    let out = SharedOut {
+        ptr: dst.as_mut_ptr(),
+        len: dst.len(),
+    };
+    let task = |chunk: usize| {
+        let n0 = chunk * CHUNK;
+        let tiles = Tiles::start();
+        for c0 in (n0..(n0 + CHUNK).min(n)).step_by(BLOCK) {
+            let bo = Operand {
+                pairs: b,
+                first: c0,
+                next: 16,
+                stride: width,
+                k_step: 16 * width,
+            };
+            for r0 in (0..m).step_by(BLOCK) {
+                let ao = Operand {
+                    pairs: a,
+                    first: (r0 / TILE_ROWS) * k_blocks * TILE_PAIRS,
+                    next: k_blocks * TILE_PAIRS,
+                    stride: 16,
+                    k_step: TILE_PAIRS,
+                };
+                // SAFETY: the chunks write disjoint column ranges of `dst` (`n0 ..`),
+                // and `dst` outlives every task (the parallel loop joins before return).
+                unsafe { tiles.block(ao, bo, k_blocks, &out, m, n, r0, c0) };
+            }
+        }
+    };
+    let chunks = n.div_ceil(CHUNK);
+    if parallel && chunks > 1 && rayon::current_num_threads() > 1 {
+        (0..chunks).into_par_iter().for_each(task);
+    } else {
+        (0..chunks).for_each(task);
+    }
+}
+
+/// `dst [L, O] += x B` on AMX, `x [L, K]` converted here, `B [K, O]` packed at load.
+fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
+    let l = x.rows;
+    if l == 0 || o == 0 {
+        return;
+    }
+    let k_blocks = k_blocks_of(x.cols) * parts.len();
+    assert!(
+        b.len() == round_up(o, BLOCK) * k_blocks * TILE_K / 2 && dst.len() == l * o,
+        "AMX operand layout"
+    );
+    let (a, width) = pairs_of_left(x, parts);
+    let a = as_pairs(&a);
+    let out = SharedOut {
+        ptr: dst.as_mut_ptr(),
+        len: dst.len(),
+    };
+    let task = |chunk: usize| {
+        let r_start = chunk * CHUNK;
+        let tiles = Tiles::start();
+        for r0 in (r_start..(r_start + CHUNK).min(l)).step_by(BLOCK) {
+            let ao = Operand {
+                pairs: a,
+                first: r0 * width,
+                next: 16 * width,
+                stride: width,
+                k_step: 16,
+            };
+            for c0 in (0..o).step_by(BLOCK) {
+                let bo = Operand {
+                    pairs: b,
+                    first: (c0 / 16) * k_blocks * TILE_PAIRS,
+                    next: k_blocks * TILE_PAIRS,
+                    stride: 16,
+                    k_step: TILE_PAIRS,
+                };
+                // SAFETY: the chunks write disjoint row ranges of `dst`, which outlives
+                // every task.
+                unsafe { tiles.block(ao, bo, k_blocks, &out, l, o, r0, c0) };
+            }
+        }
+    };
+    let chunks = l.div_ceil(CHUNK);
+    if parallel && chunks > 1 && rayon::current_num_threads() > 1 {
+        (0..chunks).into_par_iter().for_each(task);
+    } else {
+        (0..chunks).for_each(task);
+    }
+}
+
+/// The output matrix of a product, shared by tasks that write disjoint parts of it.
+struct SharedOut {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: tasks holding a `SharedOut` write disjoint elements (the callers' contract), and
+// the matrix outlives them.
+unsafe impl Sync for SharedOut {}
+
+/// This thread's tile registers, configured for the 16 x 64-byte tiles of the layouts
+/// above; released when dropped. Only [`Tiles::start`] creates one, and only after
+/// [`amx_available`] returned true.
+struct Tiles {
+    /// Not `Send`: the tile configuration belongs to the thread that loaded it.
+    _thread: std::marker::PhantomData<*const ()>,
+}
+
+/// The 64-byte operand of `ldtilecfg`: palette 1, eight tiles of 16 rows x 64 bytes.
+#[repr(C, align(64))]
+struct TileConfig {
+    palette: u8,
+    start_row: u8,
+    reserved: [u8; 14],
+    colsb: [u16; 16],
+    rows: [u8; 16],
+}
+
+impl Tiles {
+    fn start() -> Self {
+        assert!(amx_available(), "AMX tiles used without AMX");
+        let mut cfg = TileConfig {
+            palette: 1,
+            start_row: 0,
+            reserved: [0; 14],
+            colsb: [0; 16],
+            rows: [0; 16],
+        };
+        for t in 0..8 {
+            cfg.colsb[t] = 64;
+            cfg.rows[t] = TILE_ROWS as u8;
+        }
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the CPU has AMX-TILE and the OS granted the tile state (checked above);
+        // `cfg` is a valid palette-1 configuration (every tile within 16 rows x 64 bytes)
+        // read from 64 aligned bytes. `ldtilecfg` writes no memory and no general register.
+        unsafe {
+            std::arch::asm!("ldtilecfg [{}]", in(reg) &cfg, options(nostack, readonly));
+        }
+        Self {
+            _thread: std::marker::PhantomData,
+        }
+    }
+
+    /// `out[r0 .. r0 + 32, c0 .. c0 + 32] += A B` (clipped to `rows x cols`), for `a` the
+    /// block's two 16-row strips of the left operand and `b` its two 16-column strips of
+    /// the right one, `k_blocks` tiles each.
+    ///
+    /// # Safety
+    /// `out` must point to a live dense `rows x cols` f32 matrix (`len == rows * cols`)
+    /// whose block `[r0 .., c0 ..]` no other thread accesses during the call.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn block(
+        &self,
+        a: Operand,
+        b: Operand,
+        k_blocks: usize,
+        out: &SharedOut,
+        rows: usize,
+        cols: usize,
+        r0: usize,
+        c0: usize,
+    ) {
+        assert!(
+            k_blocks > 0
+                && a.end(k_blocks) <= a.pairs.len()
+                && b.end(k_blocks) <= b.pairs.len()
+                && a.stride >= 16
+                && b.stride >= 16
+                && out.len == rows * cols
+                && r0 < rows
+                && c0 < cols,
+            "AMX block out of bounds"
+        );
+        let full = r0 + BLOCK <= rows && c0 + BLOCK <= cols;
+        let mut tmp = [0.0f32; BLOCK * BLOCK];
+        let (c, ldc) = if full {
+            // SAFETY: `r0 * cols + c0` < `len` (checked above).
+            (unsafe { out.ptr.add(r0 * cols + c0) }, cols * 4)
+        } else {
+            for r in 0..(rows - r0).min(BLOCK) {
+                for j in 0..(cols - c0).min(BLOCK) {
+                    // SAFETY: inside the matrix (clipped above).
+                    tmp[r * BLOCK + j] = unsafe { *out.ptr.add((r0 + r) * cols + c0 + j) };
+                }
+            }
+            (tmp.as_mut_ptr(), BLOCK * 4)
+        };
+        let base_a = a.pairs.as_ptr();
+        let base_b = b.pairs.as_ptr();
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: tiles are configured (`Tiles::start`) as 16 rows x 64 bytes (16 pairs).
+        // Each tile load reads 16 rows of 16 pairs at its operand's stride, from
+        // `first (+ next) + kb k_step` for kb < k_blocks: inside the operand's slice by
+        // the `end` check above. The C tiles are read and written at `c` with row stride
+        // `ldc`: 32 rows of 128 bytes, inside the matrix for a full block (`r0 + 32 <=
+        // rows`, `c0 + 32 <= cols`) and inside `tmp` otherwise. No other memory is
+        // touched, the stack is not used, and only the named registers change (and the
+        // flags).
+        unsafe {
+            std::arch::asm!(
+                "tileloadd tmm0, [{c} + {ldc}*1]",
+                "lea {t}, [{c} + 64]",
+                "tileloadd tmm1, [{t} + {ldc}*1]",
+                "mov {t}, {ldc}",
+                "shl {t}, 4",
+                "add {t}, {c}",
+                "tileloadd tmm2, [{t} + {ldc}*1]",
+                "add {t}, 64",
+                "tileloadd tmm3, [{t} + {ldc}*1]",
+                "2:",
+                "tileloadd tmm4, [{a0} + {sa}*1]",
+                "tileloadd tmm5, [{a1} + {sa}*1]",
+                "tileloadd tmm6, [{b0} + {sb}*1]",
+                "tileloadd tmm7, [{b1} + {sb}*1]",
+                "tdpbf16ps tmm0, tmm4, tmm6",
+                "tdpbf16ps tmm1, tmm4, tmm7",
+                "tdpbf16ps tmm2, tmm5, tmm6",
+                "tdpbf16ps tmm3, tmm5, tmm7",
+                "add {a0}, {ka}",
+                "add {a1}, {ka}",
+                "add {b0}, {kb_}",
+                "add {b1}, {kb_}",
+                "dec {kb}",
+                "jnz 2b",
+                "tilestored [{c} + {ldc}*1], tmm0",
+                "lea {t}, [{c} + 64]",
+                "tilestored [{t} + {ldc}*1], tmm1",
+                "mov {t}, {ldc}",
+                "shl {t}, 4",
+                "add {t}, {c}",
+                "tilestored [{t} + {ldc}*1], tmm2",
+                "add {t}, 64",
+                "tilestored [{t} + {ldc}*1], tmm3",
+                c = in(reg) c,
+                ldc = in(reg) ldc,
+                t = out(reg) _,
+                a0 = inout(reg) base_a.add(a.first) => _,
+                a1 = inout(reg) base_a.add(a.first + a.next) => _,
+                b0 = inout(reg) base_b.add(b.first) => _,
+                b1 = inout(reg) base_b.add(b.first + b.next) => _,
+                sa = in(reg) a.stride * 4,
+                sb = in(reg) b.stride * 4,
+                ka = in(reg) a.k_step * 4,
+                kb_ = in(reg) b.k_step * 4,
+                kb = inout(reg) k_blocks => _,
+                options(nostack),
+            );
+        }
+        if !full {
+            for r in 0..(rows - r0).min(BLOCK) {
+                for j in 0..(cols - c0).min(BLOCK) {
+                    // SAFETY: inside the matrix (clipped above).
+                    unsafe { *out.ptr.add((r0 + r) * cols + c0 + j) = tmp[r * BLOCK + j] };
+                }
+            }
+        }
+    }
+}
+
+impl Drop for Tiles {
+    fn drop(&mut self) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the tile state was configured by `start` on this thread (the type is not
+        // `Send`); `tilerelease` returns it to the init state and touches nothing else.
+        unsafe {
+            std::arch::asm!("tilerelease", options(nostack, nomem));
+        }
+    }
+}
+
+/// Whether AMX bf16 products can run here: the CPU reports AMX-BF16 and AMX-TILE
+/// (CPUID leaf 7, EDX bits 22 and 24), and Linux granted this process the tile data state
+/// (`arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`, requested once). The
+/// environment variable `GCTNET_NO_AMX` (any value) turns it off.
+pub fn amx_available() -> bool {
+    static READY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *READY.get_or_init(|| std::env::var_os("GCTNET_NO_AMX").is_none() && detect())
+}
+
+#[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+fn detect() -> bool {
+    // SAFETY: CPUID is present on every x86-64 CPU; leaf 7 exists when leaf 0 reports it.
+    // (Newer compilers treat `__cpuid` as safe; the block keeps older ones building.)
+    #[allow(unused_unsafe)]
+    let leaf7 = unsafe {
+        if std::arch::x86_64::__cpuid(0).eax < 7 {
+            return false;
+        }
+        std::arch::x86_64::__cpuid_count(7, 0)
+    };
+    let (amx_bf16, amx_tile) = (leaf7.edx >> 22 & 1 == 1, leaf7.edx >> 24 & 1 == 1);
+    if !(amx_bf16 && amx_tile) {
+        return false;
+    }
+    const SYS_ARCH_PRCTL: usize = 158;
+    const ARCH_GET_XCOMP_PERM: usize = 0x1022;
+    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
+    const XFEATURE_XTILEDATA: usize = 18;
+    let request: isize;
+    // SAFETY: the raw Linux system call arch_prctl(ARCH_REQ_XCOMP_PERM, 18), which asks
+    // the kernel to let this process use the AMX tile data state; it takes two integers,
+    // reads and writes no user memory, and clobbers only rax (its result), rcx and r11.
+    unsafe {
+        std::arch::asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => request,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    if request != 0 {
+        return false;
+    }
+    let mut granted: u64 = 0;
+    let status: isize;
+    // SAFETY: arch_prctl(ARCH_GET_XCOMP_PERM, &granted) writes the permitted feature mask
+    // (8 bytes) to `granted`, a live local; rcx and r11 are clobbered by `syscall`.
+    unsafe {
+        std::arch::asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL => status,
+            in("rdi") ARCH_GET_XCOMP_PERM,
+            in("rsi") &mut granted as *mut u64,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    status == 0 && granted >> XFEATURE_XTILEDATA & 1 == 1
+}
+
+#[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+fn detect() -> bool {
+    false
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(len: usize, seed: u32) -> Vec<f32> {
+        (0..len)
+            .map(|i| {
+                let h = (i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8;
+                (h % 20001) as f32 / 10000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// Against the `half` crate's conversion, including ties, the largest values and NaN.
+    #[test]
+    fn rounding_is_nearest_even() {
+        let mut xs = data(10000, 3);
+        xs.extend([
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+            -1.0 - 1.0 / 256.0,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            0.0,
+            -0.0,
+            1e-40,
+            3.0e38,
+        ]);
+        for x in xs {
+            assert_eq!(bf16_bits(x), half::bf16::from_f32(x).to_bits(), "{x}");
+        }
+        assert_eq!(round_bf16(1.0 + 1.0 / 256.0), 1.0);
+        assert_eq!(round_bf16(1.0 + 3.0 / 256.0), 1.0 + 1.0 / 64.0);
+        assert!(round_bf16(f32::NAN).is_nan());
+        // hi + lo carries 16 significant bits: within 2^-16 of x (relative).
+        for x in data(1000, 5) {
+            let (hi, lo) = (Part::Hi.of(x), Part::Lo.of(x));
+            assert!(((hi + lo) - x).abs() <= x.abs() * 2f32.powi(-16), "{x}");
+        }
+    }
+
+    /// `W x` and `x W^T` of the bf16-rounded operands in f64, with the bound on f32
+    /// summation error: `K` ulps of the sum of magnitudes.
+    fn check(kernel: Bf16Kernel, terms: Terms, o: usize, i: usize, l: usize, transposed_x: bool) {
+        let w = data(o * i, 1);
+        let xd = data(i * l, 2);
+        let weight = Bf16Weight::new(&w, o, i, kernel, terms);
+        let (pa, pb) = terms.parts();
+        // x [I, L], either dense or the transpose of a dense [L, I].
+        let x = if transposed_x {
+            View::dense(&xd, l, i).t()
+        } else {
+            View::dense(&xd, i, l)
+        };
+        let xv = |r: usize, c: usize| x.data[r * x.rs as usize + c * x.cs as usize];
+        let bias = data(o * l, 9);
+        let mut left = bias.clone();
+        weight.left_product(&mut left, x, true);
+        let mut right = bias.clone();
+        weight.right_product(&mut right, x.t(), true);
+        for oc in 0..o {
+            for c in 0..l {
+                let (mut sum, mut mag) = (0.0f64, 0.0f64);
+                for ic in 0..i {
+                    let (wv, x) = (w[oc * i + ic], xv(ic, c));
+                    for (a, b) in pa.iter().zip(pb) {
+                        let p = a.of(wv) as f64 * b.of(x) as f64;
+                        sum += p;
+                        mag += p.abs();
+                    }
+                }
+                let bound = (pa.len() * i + 2) as f64 * f32::EPSILON as f64 * (mag + 2.0);
+                let want_left = bias[oc * l + c] as f64 + sum;
+                let want_right = bias[c * o + oc] as f64 + sum;
+                let got_left = left[oc * l + c] as f64;
+                let got_right = right[c * o + oc] as f64;
+                assert!(
+                    (got_left - want_left).abs() <= bound && (got_right - want_right).abs() <= bound,
+                    "{kernel:?} {o}x{i}x{l} at ({oc}, {c}): {got_left} / {got_right}, want {want_left} / {want_right}"
+                );
+            }
+        }
+    }
+
+    const SHAPES: [(usize, usize, usize); 6] = [
+        (128, 128, 300),
+        (1, 128, 77),
+        (2, 256, 129),
+        (33, 40, 31),
+        (256, 6, 1000),
+        (64, 512, 17),
+    ];
+
+    #[test]
+    fn emulation_is_the_bf16_product() {
+        for (o, i, l) in SHAPES {
+            for terms in [Terms::One, Terms::Three] {
+                check(Bf16Kernel::Emulated, terms, o, i, l, false);
+                check(Bf16Kernel::Emulated, terms, o, i, l, true);
+            }
+        }
+    }
+
+    /// Runs only where AMX is available, and says so when it skips.
+    #[test]
+    fn amx_is_the_bf16_product() {
+        if !amx_available() {
+            eprintln!("amx_is_the_bf16_product: skipped, no AMX on this machine");
+            return;
+        }
+        for (o, i, l) in SHAPES {
+            for terms in [Terms::One, Terms::Three] {
+                check(Bf16Kernel::Amx, terms, o, i, l, false);
+                check(Bf16Kernel::Amx, terms, o, i, l, true);
+            }
+        }
+    }
+
+    /// Where AMX runs, it and the emulation agree to the f32 summation-order bound.
+    #[test]
+    fn amx_agrees_with_the_emulation() {
+        if !amx_available() {
+            eprintln!("amx_agrees_with_the_emulation: skipped, no AMX on this machine");
+            return;
+        }
+        let (o, i, l) = (128, 256, 500);
+        let (w, xd) = (data(o * i, 4), data(i * l, 6));
+        for terms in [Terms::One, Terms::Three] {
+            let x = View::dense(&xd, i, l);
+            let run = |kernel| {
+                let mut out = vec![0.0f32; o * l];
+                Bf16Weight::new(&w, o, i, kernel, terms).left_product(&mut out, x, true);
+                out
+            };
+            let (amx, emulated) = (run(Bf16Kernel::Amx), run(Bf16Kernel::Emulated));
+            let worst = amx
+                .iter()
+                .zip(&emulated)
+                .map(|(a, e)| (a - e).abs())
+                .fold(0.0, f32::max);
+            // Terms are below 1 in magnitude: K of them sum with errors below K ulps of K.
+            let bound = (3 * i) as f32 * f32::EPSILON * i as f32;
+            assert!(worst <= bound, "{terms:?}: {worst} > {bound}");
+        }
+    }
+}
+
+#[cfg(test)]
+mod speed {
+    use super::*;
+
+    /// Not part of the suite: interleaved timings of one large product (`mlp1.left.4`'s
+    /// shape). `cargo test --release --lib amx::speed -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn product_rates() {
+        let (o, i, l) = (256, 256, 27000);
+        let w: Vec<f32> = (0..o * i).map(|v| (v % 17) as f32 * 0.01).collect();
+        let x: Vec<f32> = (0..i * l).map(|v| (v % 13) as f32 * 0.01).collect();
+        let xv = View::dense(&x, i, l);
+        let mut dst = vec![0.0f32; o * l];
+        let flop = 2.0 * (o * i * l) as f64;
+        let kinds: Vec<(&str, Option<Bf16Weight>)> = vec![
+            ("f32 gemm", None),
+            (
+                "amx one",
+                Some(Bf16Weight::new(&w, o, i, Bf16Kernel::Amx, Terms::One)),
+            ),
+            (
+                "amx three",
+                Some(Bf16Weight::new(&w, o, i, Bf16Kernel::Amx, Terms::Three)),
+            ),
+        ];
+        let t = std::time::Instant::now();
+        drop(pairs_of_right(xv, &[Part::Hi]));
+        println!(
+            "conversion alone: {:.2} ms",
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        for round in 0..3 {
+            for (name, p) in &kinds {
+                let t = std::time::Instant::now();
+                for _ in 0..5 {
+                    match p {
+                        None => matmul_into_with(&mut dst, View::dense(&w, o, i), xv, true, true),
+                        Some(p) => p.left_product(&mut dst, xv, true),
+                    }
+                }
+                let s = t.elapsed().as_secs_f64() / 5.0;
+                println!(
+                    "round {round} {name}: {:.2} ms, {:.0} GFLOP/s",
+                    s * 1e3,
+                    flop / s / 1e9
+                );
+            }
+        }
+    }
+}
