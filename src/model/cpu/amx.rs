@@ -674,96 +674,95 @@ fn as_pairs(v: &[f32]) -> &[u32] {
 /// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` converted here.
 fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
     let n = x.cols;
-    if m == 0 || n == 0 {
-        return;
-    }
     let k_blocks = k_blocks_of(x.rows) * parts.len();
     assert!(
-        a.len() == round_up(m, BLOCK) * k_blocks * TILE_K / 2 && dst.len() == m * n,
+        a.len() == round_up(m.max(1), BLOCK) * k_blocks * TILE_K / 2 && dst.len() == m * n,
         "AMX operand layout"
     );
     let (b, width) = pairs_of_right(x, parts);
     let b = as_pairs(&b);
-    let out = SharedOut {
-        ptr: dst.as_mut_ptr(),
-        len: dst.len(),
+    let left = |r0: usize| Operand {
+        pairs: a,
+        first: (r0 / TILE_ROWS) * k_blocks * TILE_PAIRS,
+        next: k_blocks * TILE_PAIRS,
+        stride: 16,
+        k_step: TILE_PAIRS,
     };
-    let task = |chunk: usize| {
-        let n0 = chunk * CHUNK;
-        let tiles = Tiles::start();
-        for c0 in (n0..(n0 + CHUNK).min(n)).step_by(BLOCK) {
-            let bo = Operand {
-                pairs: b,
-                first: c0,
-                next: 16,
-                stride: width,
-                k_step: 16 * width,
-            };
-            for r0 in (0..m).step_by(BLOCK) {
-                let ao = Operand {
-                    pairs: a,
-                    first: (r0 / TILE_ROWS) * k_blocks * TILE_PAIRS,
-                    next: k_blocks * TILE_PAIRS,
-                    stride: 16,
-                    k_step: TILE_PAIRS,
-                };
-                // SAFETY: the chunks write disjoint column ranges of `dst` (`n0 ..`),
-                // and `dst` outlives every task (the parallel loop joins before return).
-                unsafe { tiles.block(ao, bo, k_blocks, &out, m, n, r0, c0) };
-            }
-        }
+    let right = |c0: usize| Operand {
+        pairs: b,
+        first: c0,
+        next: 16,
+        stride: width,
+        k_step: 16 * width,
     };
-    let chunks = n.div_ceil(CHUNK);
-    if parallel && chunks > 1 && rayon::current_num_threads() > 1 {
-        (0..chunks).into_par_iter().for_each(task);
-    } else {
-        (0..chunks).for_each(task);
-    }
+    run_blocks(dst, (m, n), k_blocks, true, left, right, parallel);
 }
 
 /// `dst [L, O] += x B` on AMX, `x [L, K]` converted here, `B [K, O]` packed at load.
 fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
     let l = x.rows;
-    if l == 0 || o == 0 {
-        return;
-    }
     let k_blocks = k_blocks_of(x.cols) * parts.len();
     assert!(
-        b.len() == round_up(o, BLOCK) * k_blocks * TILE_K / 2 && dst.len() == l * o,
+        b.len() == round_up(o.max(1), BLOCK) * k_blocks * TILE_K / 2 && dst.len() == l * o,
         "AMX operand layout"
     );
     let (a, width) = pairs_of_left(x, parts);
     let a = as_pairs(&a);
+    let left = |r0: usize| Operand {
+        pairs: a,
+        first: r0 * width,
+        next: 16 * width,
+        stride: width,
+        k_step: 16,
+    };
+    let right = |c0: usize| Operand {
+        pairs: b,
+        first: (c0 / 16) * k_blocks * TILE_PAIRS,
+        next: k_blocks * TILE_PAIRS,
+        stride: 16,
+        k_step: TILE_PAIRS,
+    };
+    run_blocks(dst, (l, o), k_blocks, false, left, right, parallel);
+}
+
+/// Every 32 x 32 block of `dst [rows, cols] += A B`, the operands' strips of a block given
+/// by `left(r0)` and `right(c0)`; in parallel chunks of [`CHUNK`] columns (`by_columns`)
+/// or rows, each task on its own tile configuration.
+fn run_blocks<'a>(
+    dst: &mut [f32],
+    (rows, cols): (usize, usize),
+    k_blocks: usize,
+    by_columns: bool,
+    left: impl Fn(usize) -> Operand<'a> + Sync,
+    right: impl Fn(usize) -> Operand<'a> + Sync,
+    parallel: bool,
+) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
     let out = SharedOut {
         ptr: dst.as_mut_ptr(),
         len: dst.len(),
     };
+    let split = if by_columns { cols } else { rows };
     let task = |chunk: usize| {
-        let r_start = chunk * CHUNK;
         let tiles = Tiles::start();
-        for r0 in (r_start..(r_start + CHUNK).min(l)).step_by(BLOCK) {
-            let ao = Operand {
-                pairs: a,
-                first: r0 * width,
-                next: 16 * width,
-                stride: width,
-                k_step: 16,
-            };
-            for c0 in (0..o).step_by(BLOCK) {
-                let bo = Operand {
-                    pairs: b,
-                    first: (c0 / 16) * k_blocks * TILE_PAIRS,
-                    next: k_blocks * TILE_PAIRS,
-                    stride: 16,
-                    k_step: TILE_PAIRS,
+        let own = (chunk * CHUNK..((chunk + 1) * CHUNK).min(split)).step_by(BLOCK);
+        for outer in own {
+            let other = if by_columns { rows } else { cols };
+            for inner in (0..other).step_by(BLOCK) {
+                let (r0, c0) = if by_columns {
+                    (inner, outer)
+                } else {
+                    (outer, inner)
                 };
-                // SAFETY: the chunks write disjoint row ranges of `dst`, which outlives
-                // every task.
-                unsafe { tiles.block(ao, bo, k_blocks, &out, l, o, r0, c0) };
+                // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
+                // which outlives every task (the parallel loop joins before return).
+                unsafe { tiles.block(left(r0), right(c0), k_blocks, &out, rows, cols, r0, c0) };
             }
         }
     };
-    let chunks = l.div_ceil(CHUNK);
+    let chunks = split.div_ceil(CHUNK);
     if parallel && chunks > 1 && rayon::current_num_threads() > 1 {
         (0..chunks).into_par_iter().for_each(task);
     } else {
