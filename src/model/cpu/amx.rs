@@ -141,6 +141,24 @@ impl Terms {
     }
 }
 
+impl Terms {
+    /// The AMX layout of the same terms: the weight's sections, the activation's
+    /// sections, and the sweeps along `K` as `(first weight section, sections)`, each
+    /// sweep pairing weight sections from its first with the activation's from section 0.
+    /// Three terms convert `hi(x)` once: `[hi(w), hi(w)] . [hi(x), lo(x)]`, then
+    /// `[lo(w)] . [hi(x)]`.
+    fn tile_parts(self) -> (&'static [Part], &'static [Part], &'static [(usize, usize)]) {
+        match self {
+            Terms::One => (&[Part::Hi], &[Part::Hi], &[(0, 1)]),
+            Terms::Three => (
+                &[Part::Hi, Part::Hi, Part::Lo],
+                &[Part::Hi, Part::Lo],
+                &[(0, 2), (2, 1)],
+            ),
+        }
+    }
+}
+
 /// Two bf16 values as one 32-bit pair, `lo` in the low half (the VNNI order).
 #[inline(always)]
 fn pair(part: Part, lo: f32, hi: f32) -> u32 {
@@ -414,15 +432,16 @@ impl Bf16Weight {
         let (a_parts, b_parts) = terms.parts();
         let form = match kernel {
             Bf16Kernel::Amx => {
+                let (w_parts, _, _) = terms.tile_parts();
                 let mut left = Vec::new();
-                pack_a_into(&mut left, dense, a_parts);
+                pack_a_into(&mut left, dense, w_parts);
                 let mut right_t = Vec::new();
                 pack_b_into(
                     &mut right_t,
                     dense.t(),
                     0,
                     round_up(rows.max(1), BLOCK),
-                    b_parts,
+                    w_parts,
                 );
                 Form::Amx { left, right_t }
             }
@@ -454,7 +473,7 @@ impl Bf16Weight {
                 let wv = View::dense(left, self.rows, s * self.cols);
                 matmul_into_with(dst, wv, xv, true, parallel);
             }
-            Form::Amx { left, .. } => amx_left(dst, self.rows, left, x, b_parts, parallel),
+            Form::Amx { left, .. } => amx_left(dst, self.rows, left, x, self.terms, parallel),
         }
     }
 
@@ -473,7 +492,9 @@ impl Bf16Weight {
                 let wt = View::dense(right_t, self.rows, s * self.cols).t();
                 matmul_into_with(dst, xv, wt, true, parallel);
             }
-            Form::Amx { right_t, .. } => amx_right(dst, self.rows, right_t, x, a_parts, parallel),
+            Form::Amx { right_t, .. } => {
+                amx_right(dst, self.rows, right_t, x, self.terms, parallel)
+            }
         }
     }
 }
@@ -672,69 +693,74 @@ fn as_pairs(v: &[f32]) -> &[u32] {
 }
 
 /// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` converted here.
-fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
-    let n = x.cols;
-    let k_blocks = k_blocks_of(x.rows) * parts.len();
+fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, terms: Terms, parallel: bool) {
+    let (w_parts, x_parts, sweeps) = terms.tile_parts();
+    let (n, kb1) = (x.cols, k_blocks_of(x.rows));
+    let wkb = kb1 * w_parts.len();
     assert!(
-        a.len() == round_up(m.max(1), BLOCK) * k_blocks * TILE_K / 2 && dst.len() == m * n,
+        a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2 && dst.len() == m * n,
         "AMX operand layout"
     );
-    let (b, width) = pairs_of_right(x, parts);
+    let (b, width) = pairs_of_right(x, x_parts);
     let b = as_pairs(&b);
-    let left = |r0: usize| Operand {
+    let left = |r0: usize, section: usize| Operand {
         pairs: a,
-        first: (r0 / TILE_ROWS) * k_blocks * TILE_PAIRS,
-        next: k_blocks * TILE_PAIRS,
+        first: ((r0 / TILE_ROWS) * wkb + section * kb1) * TILE_PAIRS,
+        next: wkb * TILE_PAIRS,
         stride: 16,
         k_step: TILE_PAIRS,
     };
-    let right = |c0: usize| Operand {
+    let right = |c0: usize, _| Operand {
         pairs: b,
         first: c0,
         next: 16,
         stride: width,
         k_step: 16 * width,
     };
-    run_blocks(dst, (m, n), k_blocks, true, left, right, parallel);
+    run_blocks(dst, (m, n), kb1, sweeps, true, left, right, parallel);
 }
 
 /// `dst [L, O] += x B` on AMX, `x [L, K]` converted here, `B [K, O]` packed at load.
-fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, parts: &[Part], parallel: bool) {
-    let l = x.rows;
-    let k_blocks = k_blocks_of(x.cols) * parts.len();
+fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, terms: Terms, parallel: bool) {
+    let (w_parts, x_parts, sweeps) = terms.tile_parts();
+    let (l, kb1) = (x.rows, k_blocks_of(x.cols));
+    let wkb = kb1 * w_parts.len();
     assert!(
-        b.len() == round_up(o.max(1), BLOCK) * k_blocks * TILE_K / 2 && dst.len() == l * o,
+        b.len() == round_up(o.max(1), BLOCK) * wkb * TILE_K / 2 && dst.len() == l * o,
         "AMX operand layout"
     );
-    let (a, width) = pairs_of_left(x, parts);
+    let (a, width) = pairs_of_left(x, x_parts);
     let a = as_pairs(&a);
-    let left = |r0: usize| Operand {
+    let left = |r0: usize, _| Operand {
         pairs: a,
         first: r0 * width,
         next: 16 * width,
         stride: width,
         k_step: 16,
     };
-    let right = |c0: usize| Operand {
+    let right = |c0: usize, section: usize| Operand {
         pairs: b,
-        first: (c0 / 16) * k_blocks * TILE_PAIRS,
-        next: k_blocks * TILE_PAIRS,
+        first: ((c0 / 16) * wkb + section * kb1) * TILE_PAIRS,
+        next: wkb * TILE_PAIRS,
         stride: 16,
         k_step: TILE_PAIRS,
     };
-    run_blocks(dst, (l, o), k_blocks, false, left, right, parallel);
+    run_blocks(dst, (l, o), kb1, sweeps, false, left, right, parallel);
 }
 
-/// Every 32 x 32 block of `dst [rows, cols] += A B`, the operands' strips of a block given
-/// by `left(r0)` and `right(c0)`; in parallel chunks of [`CHUNK`] columns (`by_columns`)
-/// or rows, each task on its own tile configuration.
+/// Every 32 x 32 block of `dst [rows, cols] += A B`, summed over `sweeps` (`(first weight
+/// section, sections)`, of `kb1` tile blocks each): the operands' strips of a block start
+/// at `left(r0, section)` and `right(c0, section)`. In parallel chunks of [`CHUNK`]
+/// columns (`by_columns`) or rows, each task on its own tile configuration.
+#[allow(clippy::too_many_arguments)]
 fn run_blocks<'a>(
     dst: &mut [f32],
     (rows, cols): (usize, usize),
-    k_blocks: usize,
+    kb1: usize,
+    sweeps: &[(usize, usize)],
     by_columns: bool,
-    left: impl Fn(usize) -> Operand<'a> + Sync,
-    right: impl Fn(usize) -> Operand<'a> + Sync,
+    left: impl Fn(usize, usize) -> Operand<'a> + Sync,
+    right: impl Fn(usize, usize) -> Operand<'a> + Sync,
     parallel: bool,
 ) {
     if rows == 0 || cols == 0 {
@@ -756,9 +782,12 @@ fn run_blocks<'a>(
                 } else {
                     (outer, inner)
                 };
-                // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
-                // which outlives every task (the parallel loop joins before return).
-                unsafe { tiles.block(left(r0), right(c0), k_blocks, &out, rows, cols, r0, c0) };
+                for &(section, sections) in sweeps {
+                    let (a, b) = (left(r0, section), right(c0, section));
+                    // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
+                    // which outlives every task (the parallel loop joins before return).
+                    unsafe { tiles.block(a, b, sections * kb1, &out, rows, cols, r0, c0) };
+                }
             }
         }
     };
