@@ -9,13 +9,21 @@
 //! round. The weights are rounded and laid out once, at load ([`Bf16Weight`]); the
 //! activations are rounded as they are packed, inside each product.
 //!
-//! Tile layouts (all zero-padded, each tile 16 rows of 64 bytes, 1 KiB, contiguous):
-//! - left operand `A [M, K]`: tile `(mb, kb)` holds rows `16 mb ..`, columns `32 kb ..`,
-//!   row-major, tiles ordered `mb`-major; `M` padded to a multiple of 32 and `K` of 32.
-//! - right operand `B [K, N]` in the pair-interleaved (VNNI) layout `tdpbf16ps` reads:
+//! Layouts (all zero-padded; a tile is 16 rows of 64 bytes, read at any row stride):
+//! - weights, packed at load as whole tiles, 1 KiB each, contiguous: as a left operand
+//!   `W [O, I]`, tile `(mb, kb)` holds rows `16 mb ..`, columns `32 kb ..`, row-major; as a
+//!   right operand `W^T [I, O]`, in the pair-interleaved (VNNI) layout `tdpbf16ps` reads:
 //!   tile `(nb, kb)` row `p` holds, for the 16 columns `16 nb ..`, the pairs
-//!   `(B[32 kb + 2p, n], B[32 kb + 2p + 1, n])`, tiles ordered `nb`-major; `N` padded to a
-//!   multiple of 32.
+//!   `(W^T[32 kb + 2p, n], W^T[32 kb + 2p + 1, n])`. Tiles are ordered `mb`- (`nb`-)
+//!   major, `O` padded to a multiple of 32.
+//! - activations, converted inside each product in one streaming pass: as a right operand,
+//!   row `p` holds the pairs of rows `2p, 2p + 1` across all columns (the VNNI layout, a
+//!   tile is 16 of its rows at the matrix's stride); as a left operand, the pairs of
+//!   consecutive columns, row by row. Converting tile by tile instead read the f32
+//!   activation in 512-byte pieces of far-apart rows and was bound by cache misses.
+//!
+//! Three terms (`Terms::Three`) split each operand into `hi + lo`; each operand then has
+//! sections along `K`, and a product is one or two sweeps of the micro-kernel over them.
 
 use rayon::prelude::*;
 
