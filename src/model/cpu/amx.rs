@@ -555,7 +555,7 @@ fn part_row(dst: &mut [f32], x: View<f32>, r: usize, c0: usize, part: Part) {
 
 /// Columns (or rows) of the output each parallel task computes: a multiple of the
 /// 32-wide block.
-const CHUNK: usize = 128;
+const CHUNK: usize = 512;
 
 /// One operand of the micro-kernel: where its first tile starts and how to step.
 #[derive(Clone, Copy)]
@@ -782,20 +782,24 @@ fn run_blocks<'a>(
     let task = |chunk: usize| {
         let tiles = Tiles::start();
         let own = (chunk * CHUNK..((chunk + 1) * CHUNK).min(split)).step_by(BLOCK);
-        for outer in own {
-            let other = if by_columns { rows } else { cols };
-            for inner in (0..other).step_by(BLOCK) {
-                let (r0, c0) = if by_columns {
-                    (inner, outer)
-                } else {
-                    (outer, inner)
-                };
-                for &(section, sections) in sweeps {
-                    let (a, b) = (left(r0, section), right(c0, section));
-                    // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
-                    // which outlives every task (the parallel loop joins before return).
-                    unsafe { tiles.block(a, b, sections * kb1, &out, rows, cols, r0, c0) };
-                }
+        let other = (0..if by_columns { rows } else { cols }).step_by(BLOCK);
+        // Blocks in the order of `dst`'s rows, so that consecutive blocks read and write
+        // adjacent memory (down a column chunk, each block's rows lie a row stride from
+        // the last block's, and the tile loads waited on cache misses).
+        let blocks: Vec<(usize, usize)> = if by_columns {
+            other
+                .flat_map(|r0| own.clone().map(move |c0| (r0, c0)))
+                .collect()
+        } else {
+            own.flat_map(|r0| other.clone().map(move |c0| (r0, c0)))
+                .collect()
+        };
+        for (r0, c0) in blocks {
+            for &(section, sections) in sweeps {
+                let (a, b) = (left(r0, section), right(c0, section));
+                // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
+                // which outlives every task (the parallel loop joins before return).
+                unsafe { tiles.block(a, b, sections * kb1, &out, rows, cols, r0, c0) };
             }
         }
     };
