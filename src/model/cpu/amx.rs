@@ -1156,14 +1156,19 @@ mod tests {
         (64, 512, 17),
     ];
 
-    #[test]
-    fn emulation_is_the_bf16_product() {
+    /// Every shape, both term counts, `x` dense and transposed.
+    fn check_all(kernel: Bf16Kernel) {
         for (o, i, l) in SHAPES {
             for terms in [Terms::One, Terms::Three] {
-                check(Bf16Kernel::Emulated, terms, o, i, l, false);
-                check(Bf16Kernel::Emulated, terms, o, i, l, true);
+                check(kernel, terms, o, i, l, false);
+                check(kernel, terms, o, i, l, true);
             }
         }
+    }
+
+    #[test]
+    fn emulation_is_the_bf16_product() {
+        check_all(Bf16Kernel::Emulated);
     }
 
     /// Runs only where AMX is available, and says so when it skips.
@@ -1173,12 +1178,7 @@ mod tests {
             eprintln!("amx_is_the_bf16_product: skipped, no AMX on this machine");
             return;
         }
-        for (o, i, l) in SHAPES {
-            for terms in [Terms::One, Terms::Three] {
-                check(Bf16Kernel::Amx, terms, o, i, l, false);
-                check(Bf16Kernel::Amx, terms, o, i, l, true);
-            }
-        }
+        check_all(Bf16Kernel::Amx);
     }
 
     /// Where AMX runs, it and the emulation agree to the f32 summation-order bound.
