@@ -933,3 +933,22 @@ fn no_network_finds_the_motorcycle_pose_and_writes_npz() {
     assert_eq!(read_npz(&out, "network_essential").len(), 9);
     assert_eq!(read_npz(&out, "network_inlier_mask").len(), 2000);
 }
+
+#[test]
+fn bf16_precision_combinations_are_usage_errors() {
+    let input = motorcycle("pairs.npy");
+    for (extra, needle) in [
+        (
+            &["--precision", "bf16", "--dtype", "f64"][..],
+            "--precision bf16 and bf16x3 compute in f32: not with --dtype f64",
+        ),
+        (
+            &["--precision", "bf16x3", "--backend", "candle"],
+            "--precision bf16 and bf16x3 run on the fused engine only: not with --backend candle",
+        ),
+    ] {
+        let mut args = vec![input.as_str()];
+        args.extend_from_slice(extra);
+        fails(&args, 2, needle);
+    }
+}

@@ -298,6 +298,11 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
         BackendArg::Fused => "fused",
         BackendArg::Candle => "candle",
     };
+    if backend == "candle" && !matches!(model.precision, PrecisionArg::F32) {
+        usage!(
+            "--precision bf16 and bf16x3 run on the fused engine only: not with --backend candle"
+        )
+    }
     let backend = match Backend::parse(backend, &model.device) {
         Ok(b) => b,
         Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
