@@ -1,7 +1,8 @@
 """OpenCV `findEssentialMat` + `recoverPose` baselines on the data `gct-infer eval` reads.
 
     .venv/bin/python convert/opencv_baselines.py testdata/stereo_pairs \
-        [more DATA ...] [--orders 10] [--limit K] [--json out.json] [--markdown]
+        [more DATA ...] [--orders 10] [--limit K] [--json out.json] [--markdown] \
+        [--methods RANSAC,USAC_MAGSAC,USAC_ACCURATE] [--settings default,0.9999/10k]
 
 DATA is a directory of `.npz` pairs (`xs`, `R`, `t`, `labels` or `ys`) or an
 OANet-format HDF5 file (groups `xs`, `ys`, `Rs`, `ts`), as for `gct-infer eval`.
@@ -13,7 +14,8 @@ USAC_MAGSAC and USAC_ACCURATE, each at OpenCV's defaults (confidence 0.999, 1000
 iterations) and at confidence 0.9999 with 10 000 iterations. OpenCV's random seed is
 fixed, so each configuration runs on `--orders` shuffled input orders (the shuffle is
 seeded by its index; OpenCV's RNG is reset before each order), and every metric is
-reported as the mean and standard deviation over orders.
+reported as the mean and standard deviation over orders. `--methods` and `--settings`
+pick a subset of the configurations (all six by default).
 
 Metrics and JSON keys are those of `gct-infer eval --json` (convert/eval_metrics.py:
 the authors' mAP and P/R/F from convert/evaluate.py, SuperGlue's AUC, medians in
@@ -40,6 +42,7 @@ METHODS = {
     "USAC_ACCURATE": cv2.USAC_ACCURATE,
 }
 SETTINGS = {"": (0.999, 1000), "@0.9999/10k": (0.9999, 10000)}
+SETTING_NAMES = {"default": "", "0.9999/10k": "@0.9999/10k"}
 THRESHOLD = 1e-3
 
 
@@ -153,12 +156,22 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--markdown", action="store_true")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--settings", default=",".join(SETTING_NAMES))
     args = parser.parse_args(argv)
+    try:
+        methods = {m: METHODS[m] for m in args.methods.split(",")}
+        settings = {
+            SETTING_NAMES[s]: SETTINGS[SETTING_NAMES[s]]
+            for s in args.settings.split(",")
+        }
+    except KeyError as e:
+        raise SystemExit(f"opencv_baselines: unknown method or setting {e}")
     cv2.setNumThreads(args.threads)
     pairs = [p for d in args.data for p in read_pairs(d, args.limit)]
     if not pairs:
         raise SystemExit("opencv_baselines: no pairs")
-    result = baselines(pairs, args.orders)
+    result = baselines(pairs, args.orders, methods, settings)
     text = json.dumps(result, indent=2)
     if args.json:
         args.json.write_text(text + "\n")

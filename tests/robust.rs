@@ -7,8 +7,8 @@
 use std::path::PathBuf;
 
 use gctnet::geometry::robust::{
-    five_point, iterations_needed, local_optimisation, Model, OrderedSampler, Sampler, Scorer,
-    UniformSampler, SAMPLE_SIZE,
+    five_point, iterations_needed, iterations_needed_sprt, local_optimisation, Model,
+    OrderedSampler, Sampler, Scorer, Sprt, UniformSampler, SAMPLE_SIZE,
 };
 mod common;
 
@@ -275,6 +275,58 @@ fn termination_bound_closed_form() {
     assert_eq!(iterations_needed(0.999, 100, 100, 10_000), 0);
     assert_eq!(iterations_needed(0.999, 0, 100, 10_000), 10_000);
     assert_eq!(iterations_needed(0.999, 20, 100, 10_000), 10_000);
+    // With good models rejected 1 time in 10: log(0.01) / log(1 - 0.5^5 * 0.9) = 161.3
+    assert_eq!(iterations_needed_sprt(0.99, 50, 100, 10_000, 10.0), 161);
+    assert_eq!(
+        iterations_needed_sprt(0.99, 50, 100, 10_000, f64::INFINITY),
+        145
+    );
+}
+
+#[test]
+fn sprt_rejects_wrong_models_early_and_keeps_the_true_one() {
+    // Against closed-form truth: the true E of a case with half outliers passes the test
+    // and gets the exact score; an E of a rotated pose is rejected after far fewer
+    // correspondences than N (the rejection is recorded, and the estimate of delta is
+    // the rejected model's consistent share).
+    let cases = robust_cases();
+    let c = cases
+        .iter()
+        .find(|c| (c.outlier_share - 0.5).abs() < 1e-9)
+        .expect("a case with half outliers");
+    let truth = c.gt.t.cross_matrix() * c.gt.r;
+    let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, 0);
+    let exact = scorer.score_below(&truth, None).expect("true model scores");
+    let mut passed = 0;
+    let mut sprt = Sprt::default();
+    sprt.record_sample(3);
+    sprt.set_epsilon(exact.inliers as f64 / c.corr.len() as f64);
+    assert!(sprt.threshold().is_finite() && sprt.threshold() > 1.0);
+    for seed in 0..20 {
+        let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, seed);
+        if let Some(m) = scorer.verify(&truth, None, &mut sprt.clone()) {
+            assert!((m.score - exact.score).abs() <= 1e-12 * exact.score.max(1e-300));
+            assert_eq!(m.inliers, exact.inliers);
+            passed += 1;
+        }
+    }
+    assert!(passed >= 19, "the true model passed {passed} of 20 orders");
+    let off = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.1).into_inner();
+    let wrong = c.gt.t.cross_matrix() * off * c.gt.r;
+    assert!(scorer.score_below(&wrong, None).is_some());
+    let before = sprt.threshold();
+    assert!(scorer.verify(&wrong, None, &mut sprt).is_none());
+    assert!(
+        sprt.rejected_points() < c.corr.len() / 4,
+        "rejected after {} of {} correspondences",
+        sprt.rejected_points(),
+        c.corr.len()
+    );
+    assert_ne!(
+        sprt.threshold(),
+        before,
+        "the rejection updates delta and A"
+    );
 }
 
 /// `n` distinct correspondences on one line in each image.
@@ -343,6 +395,14 @@ fn short_and_degenerate_input_is_an_error() {
         },
         RobustOptions {
             max_iterations: 0,
+            ..opts
+        },
+        RobustOptions {
+            selection_factor: 0.5,
+            ..opts
+        },
+        RobustOptions {
+            selection_factor: f64::NAN,
             ..opts
         },
     ] {

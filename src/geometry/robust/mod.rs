@@ -6,10 +6,11 @@
 //! |---|---|
 //! | sampler | [`UniformSampler`], or [`OrderedSampler`] (PROSAC, Chum & Matas 2005) when per-match scores are given |
 //! | minimal solver | Nistér's five-point solver from kornia-3d ([`five_point`]) |
-//! | scorer | MSAC on the squared Sampson error, over all N correspondences ([`Scorer`]) |
+//! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
+//! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
 //! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
 //! | local optimisation | Levenberg-Marquardt on the Sampson cost of the inliers ([`local_optimisation`]) |
-//! | termination | RANSAC's confidence bound ([`iterations_needed`]) |
+//! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models ([`iterations_needed_sprt`]) |
 //!
 //! The semantics follow OpenCV's `findEssentialMat` + `recoverPose` with identity
 //! intrinsics: camera-normalised coordinates, a correspondence is an inlier when its
@@ -30,6 +31,7 @@ mod local_optimisation;
 mod sampler;
 mod scorer;
 mod solver;
+mod sprt;
 mod termination;
 
 pub use degeneracy::check_input;
@@ -37,7 +39,8 @@ pub use local_optimisation::local_optimisation;
 pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
 pub use scorer::{Model, Scorer};
 pub use solver::five_point;
-pub use termination::iterations_needed;
+pub use sprt::{Sprt, Step};
+pub use termination::{iterations_needed, iterations_needed_sprt};
 
 use nalgebra::Matrix3;
 
@@ -57,6 +60,12 @@ pub struct RobustOptions {
     pub seed: u64,
     /// Refine each new best model on its inliers (Levenberg-Marquardt on the Sampson cost).
     pub local_optimisation: bool,
+    /// The search keeps the model of lowest MSAC score truncated at this many
+    /// thresholds (at least 1): a looser truncation than the inlier test's, so that
+    /// true inliers a little beyond the threshold still favour the model they fit
+    /// (the idea of MAGSAC's marginalisation over the noise scale). The inlier mask,
+    /// the stopping rule and [`RobustEstimate::score`] use `threshold` itself.
+    pub selection_factor: f64,
 }
 
 impl Default for RobustOptions {
@@ -67,6 +76,7 @@ impl Default for RobustOptions {
             max_iterations: 10_000,
             seed: 0,
             local_optimisation: true,
+            selection_factor: 2.0,
         }
     }
 }
@@ -98,6 +108,9 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
     if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
         return bad("confidence", opts.confidence);
     }
+    if !(opts.selection_factor >= 1.0 && opts.selection_factor.is_finite()) {
+        return bad("selection_factor", opts.selection_factor);
+    }
     if opts.max_iterations == 0 {
         return bad("max_iterations", 0.0);
     }
@@ -126,7 +139,8 @@ pub fn robust_essential(
         Some(s) => Box::new(OrderedSampler::new(s, opts.max_iterations, opts.seed)),
         None => Box::new(UniformSampler::new(corr.len(), opts.seed)),
     };
-    let scorer = Scorer::new(corr, opts.threshold);
+    let scorer = Scorer::shuffled(corr, opts.threshold, opts.selection_factor, opts.seed);
+    let mut sprt = Sprt::default();
     let mut best: Option<Model> = None;
     let (mut needed, mut iterations) = (opts.max_iterations, 0);
     let mut sample = [0usize; SAMPLE_SIZE];
@@ -135,18 +149,22 @@ pub fn robust_essential(
         iterations += 1;
         sampler.draw(&mut sample);
         five_point(corr, &sample, &mut candidates);
+        sprt.record_sample(candidates.len());
         for e in candidates.drain(..) {
-            let Some(mut model) = scorer.score_below(&e, best.as_ref().map(|b| b.score)) else {
+            let bound = best.as_ref().map(|b| b.score);
+            let Some(mut model) = scorer.verify(&e, bound, &mut sprt) else {
                 continue;
             };
             if opts.local_optimisation {
                 model = local_optimisation(&scorer, model, 2);
             }
-            needed = needed.min(iterations_needed(
+            sprt.set_epsilon(model.inliers as f64 / corr.len() as f64);
+            needed = needed.min(iterations_needed_sprt(
                 opts.confidence,
                 model.inliers,
                 corr.len(),
                 opts.max_iterations,
+                sprt.threshold(),
             ));
             best = Some(model);
         }
@@ -164,6 +182,6 @@ pub fn robust_essential(
         inlier_mask,
         pose,
         iterations,
-        score: best.score,
+        score: Scorer::new(corr, opts.threshold).msac(&best.essential),
     })
 }

@@ -2,35 +2,79 @@
 //! correspondence.
 
 use nalgebra::Matrix3;
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
 
 use super::super::epipolar::sampson_error;
 use super::super::Correspondence;
+use super::sprt::{Sprt, Step};
 
 /// A candidate essential matrix with its score.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Model {
     /// Unit Frobenius norm.
     pub essential: Matrix3<f64>,
-    /// `sum_i min(d_i, threshold^2)`, lower is better.
+    /// `sum_i min(d_i, t^2)`, lower is better, `t` the scorer's truncation.
     pub score: f64,
     /// How many correspondences have `d_i <= threshold^2`.
     pub inliers: usize,
 }
 
 /// Scores candidates on all correspondences with one threshold.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Scorer<'a> {
     corr: &'a [Correspondence],
+    /// The correspondences in the order they are scored in: shuffled for [`Sprt`],
+    /// whose test assumes the points come in random order.
+    order: Vec<Correspondence>,
     threshold_sq: f64,
+    /// The square of the score's truncation ([`RobustOptions::selection_factor`]
+    /// thresholds).
+    ///
+    /// [`RobustOptions::selection_factor`]: super::RobustOptions::selection_factor
+    score_sq: f64,
 }
 
 impl<'a> Scorer<'a> {
-    /// `threshold` on the Sampson error; compared squared, as OpenCV does.
+    /// `threshold` on the Sampson error; compared squared, as OpenCV does. Scores in
+    /// input order.
     pub fn new(corr: &'a [Correspondence], threshold: f64) -> Self {
         Self {
             corr,
+            order: corr.to_vec(),
             threshold_sq: threshold * threshold,
+            score_sq: threshold * threshold,
         }
+    }
+
+    /// As [`Scorer::new`], with the score truncated at `selection_factor` thresholds
+    /// instead of one, scoring in an order shuffled by `seed` (for [`Scorer::verify`]).
+    pub fn shuffled(
+        corr: &'a [Correspondence],
+        threshold: f64,
+        selection_factor: f64,
+        seed: u64,
+    ) -> Self {
+        let mut order = corr.to_vec();
+        // A stream apart from the sampler's, which is seeded by `seed` itself.
+        order.shuffle(&mut StdRng::seed_from_u64(seed ^ 0x5eed_0f5c_07e5));
+        let truncation = threshold * selection_factor;
+        Self {
+            corr,
+            order,
+            threshold_sq: threshold * threshold,
+            score_sq: truncation * truncation,
+        }
+    }
+
+    /// The MSAC score of `e` at the inlier threshold, `sum_i min(d_i, threshold^2)`.
+    pub fn msac(&self, e: &Matrix3<f64>) -> f64 {
+        let essential = e / e.norm();
+        self.corr
+            .iter()
+            .map(|p| sampson_error(p, &essential).min(self.threshold_sq))
+            .sum()
     }
 
     /// The correspondences scored.
@@ -48,15 +92,44 @@ impl<'a> Scorer<'a> {
         let essential = e / norm;
         let bound = bound.unwrap_or(f64::INFINITY);
         let (mut score, mut inliers) = (0.0, 0);
-        for p in self.corr {
+        for p in &self.order {
             let d = sampson_error(p, &essential);
-            if d <= self.threshold_sq {
-                score += d;
-                inliers += 1;
-            } else {
-                score += self.threshold_sq;
-            }
+            inliers += (d <= self.threshold_sq) as usize;
+            score += d.min(self.score_sq);
             if score >= bound {
+                return None;
+            }
+        }
+        Some(Model {
+            essential,
+            score,
+            inliers,
+        })
+    }
+
+    /// As [`Scorer::score_below`], and rejected early where `sprt` finds `e` most likely
+    /// bad (a rejection is recorded in `sprt`). A model that passes is scored exactly.
+    pub fn verify(&self, e: &Matrix3<f64>, bound: Option<f64>, sprt: &mut Sprt) -> Option<Model> {
+        if sprt.threshold().is_infinite() {
+            return self.score_below(e, bound);
+        }
+        let norm = e.norm();
+        if !(norm > 0.0 && norm.is_finite()) {
+            return None;
+        }
+        let essential = e / norm;
+        let bound = bound.unwrap_or(f64::INFINITY);
+        let (mut score, mut inliers, mut ratio) = (0.0, 0, 1.0);
+        for (k, p) in self.order.iter().enumerate() {
+            let d = sampson_error(p, &essential);
+            let consistent = d <= self.threshold_sq;
+            inliers += consistent as usize;
+            score += d.min(self.score_sq);
+            if score >= bound {
+                return None;
+            }
+            if sprt.step(&mut ratio, consistent) == Step::Reject {
+                sprt.record_rejection(k + 1, inliers);
                 return None;
             }
         }

@@ -12,9 +12,23 @@ pub fn iterations_needed(
     n: usize,
     max_iterations: usize,
 ) -> usize {
+    iterations_needed_sprt(confidence, inliers, n, max_iterations, f64::INFINITY)
+}
+
+/// [`iterations_needed`] when verification rejects a good model with probability up to
+/// `1 / sprt_threshold` (the SPRT's `A`): an all-inlier sample then counts only when it
+/// also passes, `w^5 (1 - 1 / A)`.
+pub fn iterations_needed_sprt(
+    confidence: f64,
+    inliers: usize,
+    n: usize,
+    max_iterations: usize,
+    sprt_threshold: f64,
+) -> usize {
     let w = inliers as f64 / n.max(1) as f64;
+    let pass = 1.0 - 1.0 / sprt_threshold;
     let num = (1.0 - confidence).max(f64::MIN_POSITIVE).ln();
-    let denom = 1.0 - w.powi(SAMPLE_SIZE as i32);
+    let denom = 1.0 - w.powi(SAMPLE_SIZE as i32) * pass;
     if denom < f64::MIN_POSITIVE {
         return 0;
     }
