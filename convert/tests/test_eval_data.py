@@ -9,6 +9,7 @@ import pathlib
 import cv2
 import h5py
 import numpy as np
+import pytest
 
 import eval_metrics
 import make_eval_data
@@ -125,3 +126,23 @@ def test_opencv_baselines_recover_an_exact_pose(tmp_path):
     assert m["precision"] == 1.0 and m["recall"] > 0.99
     assert m["median_err_q"] < 0.01 and m["median_err_t"] < 0.01
     assert m["std"]["map5"] == 0.0
+
+
+def test_opencv_baselines_cli_picks_methods_and_settings(tmp_path, capsys):
+    rng = np.random.default_rng(4)
+    pts = rng.uniform([-2, -2, 4], [2, 2, 10], (200, 3))
+    t = np.array([-1.0, 0.0, 0.0])
+    p2 = pts + t
+    xs = np.concatenate([pts[:, :2] / pts[:, 2:], p2[:, :2] / p2[:, 2:]], 1)
+    np.savez(tmp_path / "p.npz", xs=xs, R=np.eye(3), t=t, labels=np.ones(200, bool))
+    assert (
+        opencv_baselines.main(
+            [str(tmp_path), "--orders", "1", "--methods", "USAC_MAGSAC"]
+            + ["--settings", "default"]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert list(out["methods"]) == ["opencv-usac_magsac"]
+    with pytest.raises(SystemExit, match="unknown method or setting"):
+        opencv_baselines.main([str(tmp_path), "--methods", "LMEDS"])

@@ -9,8 +9,8 @@
 //! good share of the true inliers lie just outside it, and a fit to the rest is biased
 //! towards the current model. So every correspondence within [`WIDEN`] thresholds takes
 //! part, weighted by Tukey's biweight of its error at that scale (a MAGSAC-like
-//! marginalisation over the noise scale, in one kernel); the inlier mask and the score
-//! stay those of the user's threshold.
+//! marginalisation over the noise scale, in one kernel); the inlier mask stays that of
+//! the user's threshold, and a refit is kept by the scorer's own score.
 
 use kornia_3d::pose::{refine_pose_lm, LmPoseConfig};
 use kornia_3d::ransac::RobustKernelKind;
