@@ -76,7 +76,7 @@ impl Default for RobustOptions {
             max_iterations: 10_000,
             seed: 0,
             local_optimisation: true,
-            selection_factor: 2.0,
+            selection_factor: 1.0,
         }
     }
 }
