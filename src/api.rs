@@ -124,7 +124,7 @@ pub fn device(spec: &str) -> Result<Device> {
 /// Which correspondences the relative pose is recovered from, and how.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum PoseFrom {
-    /// The authors' evaluation protocol (spec, "Pose"): the network's E decomposed on
+    /// The authors' evaluation protocol (docs/architecture.md, "Pose, as the authors' evaluation computes it"): the network's E decomposed on
     /// about the 10 % with the smallest epipolar distance, if at least 5.
     #[default]
     Evaluation,

@@ -1,4 +1,4 @@
-//! The DS block, one pruning module (spec, "DS block"; keys `ds_0`, `ds_1`): embed the
+//! The DS block, one pruning module (docs/architecture.md, "DS block"; keys `ds_0`, `ds_1`): embed the
 //! correspondences, ResNet blocks, GCET, ResNet blocks, a first score `w0`, GCGT guided by
 //! the top `sample_rate` points by `w0`, a second score `w1`, and keep the top `keep_rate`
 //! by `w1`.

@@ -1,4 +1,4 @@
-//! GCET, the Graph Context Enhance Transformer (spec, "kNN graph" and "GCET"; paper
+//! GCET, the Graph Context Enhance Transformer (docs/architecture.md, "kNN graph" and "GCET"; paper
 //! section "Graph Context Enhance Transformer"). Key prefix `ds_*.gc`.
 //!
 //! From a kNN graph over the point features it builds two graph contexts, a "structure"
@@ -10,7 +10,7 @@
 //! directly (`conv.0`, and `mlp1`'s `left.0` and `right.0`) is linear in them, so with its
 //! weight split as `W = [Wa | Wb]` over the two halves,
 //! `W [f_i; f_i - f_j] = (Wa + Wb) f_i - Wb f_j`: both products are taken once per point
-//! and combined per edge by a gather (spec, GCET; the identity is exact up to rounding).
+//! and combined per edge by a gather (docs/architecture.md, "GCET"; the identity is exact up to rounding).
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
@@ -69,7 +69,7 @@ pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
 
 /// A kNN graph: the point features `[B, C, N]` and the neighbour lists `u32 [B, N, k]`.
 /// Its edge features `concat(f_i, f_i - f_{idx[i, j]})` at column `i * k + j` of
-/// `[B, 2C, N * k]` are what the spec's convolutions read; the fused engine never builds
+/// `[B, 2C, N * k]` are what the convolutions of docs/architecture.md read; the fused engine never builds
 /// them (see the module doc).
 #[derive(Debug, Clone)]
 pub struct Graph {
@@ -354,7 +354,7 @@ impl Gcet {
         );
         trace.record_mat("fa", &fa)?;
         trace.record_mat("fm", &fm)?;
-        // Cross wiring (spec): fa is spread with mx's assignment, fm with an's.
+        // Cross wiring (docs/architecture.md): fa is spread with mx's assignment, fm with an's.
         let (up_m, up_a) = rayon::join(
             || self.conv_group3.run_recover(&fa, mx),
             || self.conv_group4.run_recover(&fm, an),

@@ -1,4 +1,4 @@
-//! GCGT, the Graph Context Guidance Transformer (spec, "Transformer layer" and "GCGT";
+//! GCGT, the Graph Context Guidance Transformer (docs/architecture.md, "Transformer layer" and "GCGT";
 //! paper section "Graph Context Guidance Transformer"). Key prefix `ds_*.gsg`.
 //!
 //! The clusters of all points attend, through one transformer layer, to the clusters of

@@ -1,4 +1,4 @@
-//! GCT-Net, the top level (spec, "GCT-Net (top level)"): two DS blocks, each halving the
+//! GCT-Net, the top level (docs/architecture.md, "GCT-Net (top level)"): two DS blocks, each halving the
 //! correspondences, a 2-channel head on the survivors, the weighted eight-point step, and
 //! the full-size verification (symmetric epipolar distance of every input correspondence
 //! to the estimated E).
@@ -23,7 +23,7 @@ use crate::geometry::{self, Correspondence};
 pub const PIXEL_LIKE_MAGNITUDE: f64 = 100.0;
 
 /// The distinct points each image needs: the eight-point step determines E from 8
-/// correspondences in general position (spec, "Weighted eight-point").
+/// correspondences in general position (docs/architecture.md, "Weighted eight-point").
 pub const MIN_DISTINCT_POINTS: usize = 8;
 
 /// Why one pair's rows (`x1, y1, x2, y2`, flat) determine no essential matrix, if they do

@@ -1,4 +1,4 @@
-//! The blocks that GCET and GCGT both use, each defined once (spec, "Blocks"): the ResNet
+//! The blocks that GCET and GCGT both use, each defined once (docs/architecture.md, "Blocks"): the ResNet
 //! block, attentional feature fusion (AFF), the Interaction attention between clustered
 //! contexts, and the `conv_group` that drives differentiable pooling (cluster) and
 //! unpooling (recover).
@@ -357,7 +357,7 @@ impl Interaction {
         let q = relu(self.attq.run(n1.view()));
         let k = relu(self.attk.run(n2.view()));
         let v = relu(self.attv.run(n3.view()));
-        // s[m, m'] = q[:, m] . k[:, m'], unscaled (spec).
+        // s[m, m'] = q[:, m] . k[:, m'], unscaled (docs/architecture.md).
         let mut a = matmul(q.view().t(), k.view());
         cpu::softmax_rows(&mut a);
         let o = matmul(v.view(), a.view().t());

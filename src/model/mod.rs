@@ -1,9 +1,9 @@
-//! GCT-Net, block by block as `ARCHITECTURE.md` describes it (Guo et al., "Graph Context
+//! GCT-Net, block by block as `docs/architecture.md` describes it (Guo et al., "Graph Context
 //! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), in two
 //! backends with one set of names:
 //!
 //! - [`candle`]: the forward graph in candle ops, on any candle device (CPU, CUDA, Metal);
-//!   the spec-shaped page to read first.
+//!   the architecture-shaped page to read first.
 //! - this module's blocks: the fused CPU engine, per-pair row-major matrices through the
 //!   kernels of `cpu` (grouped by operation), with candle as the loader and the container
 //!   of inputs and outputs; the fastest on a CPU and the default.
@@ -103,7 +103,7 @@ impl Config {
             })
         };
         // GCET's two (1,3) convolutions, the first with stride 3, reduce exactly 9
-        // neighbour columns to one (spec, GCET).
+        // neighbour columns to one (docs/architecture.md, "GCET").
         if self.k != 9 {
             return fail(
                 "k",

@@ -1,4 +1,4 @@
-//! Primitive layers (spec, "Primitive layers"), shared by every block: 1x1 convolution as a
+//! Primitive layers (docs/architecture.md, "Primitive layers"), shared by every block: 1x1 convolution as a
 //! matrix product, batch norm in eval mode, instance norm over the point axis, layer norm,
 //! linear layers, and the discrete selections (top-k, point gathers).
 //!

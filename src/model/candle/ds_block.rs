@@ -1,4 +1,4 @@
-//! The DS block, one pruning module (spec, "DS block"; keys `ds_0`, `ds_1`).
+//! The DS block, one pruning module (docs/architecture.md, "DS block"; keys `ds_0`, `ds_1`).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;

@@ -1,8 +1,8 @@
-//! GCET, the Graph Context Enhance Transformer (spec, "kNN graph" and "GCET"; paper
+//! GCET, the Graph Context Enhance Transformer (docs/architecture.md, "kNN graph" and "GCET"; paper
 //! section "Graph Context Enhance Transformer"). Key prefix `ds_*.gc`.
 //!
 //! The kNN graph's edge features `[f_i; f_i - f_j]` are built explicitly, `[B, 2C, N k]`
-//! with column `i k + j`, and read by the spec's convolutions as written.
+//! with column `i k + j`, and read by the convolutions of docs/architecture.md as written.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -192,7 +192,7 @@ impl Gcet {
         let fm = self.aff2.forward(&m_self, &m_cross)?;
         trace.record("fa", &fa);
         trace.record("fm", &fm);
-        // Cross wiring (spec): fa is spread with mx's assignment, fm with an's.
+        // Cross wiring (docs/architecture.md): fa is spread with mx's assignment, fm with an's.
         let up_m = self.conv_group3.recover(&fa, mx)?;
         let up_a = self.conv_group4.recover(&fm, an)?;
         trace.record("up_m", &up_m);

@@ -1,4 +1,4 @@
-//! GCGT, the Graph Context Guidance Transformer (spec, "Transformer layer" and "GCGT";
+//! GCGT, the Graph Context Guidance Transformer (docs/architecture.md, "Transformer layer" and "GCGT";
 //! paper section "Graph Context Guidance Transformer"). Key prefix `ds_*.gsg`.
 
 use candle_core::{Module, Result, Tensor};
@@ -144,7 +144,7 @@ impl Gcgt {
         trace.record("cv", &cv);
         let s = self.side(&cq)?;
         trace.record("side", &s);
-        // [B, M, C]: a transpose, not a reshape (spec).
+        // [B, M, C]: a transpose, not a reshape (docs/architecture.md).
         let rows = |t: &Tensor| t.transpose(1, 2)?.contiguous();
         let t = self.transformer.forward(&rows(&cq)?, &rows(&cv)?)?;
         trace.record("transformer", &t);

@@ -1,4 +1,4 @@
-//! GCT-Net, the top level (spec, "GCT-Net (top level)"): two DS blocks, each halving the
+//! GCT-Net, the top level (docs/architecture.md, "GCT-Net (top level)"): two DS blocks, each halving the
 //! correspondences, a 2-channel head on the survivors; then, on the host in f64, the
 //! weighted eight-point step and the full-size verification.
 

@@ -1,4 +1,4 @@
-//! The blocks that GCET and GCGT both use, each defined once (spec, "Blocks"): the ResNet
+//! The blocks that GCET and GCGT both use, each defined once (docs/architecture.md, "Blocks"): the ResNet
 //! block, attentional feature fusion (AFF), the Interaction attention between clustered
 //! contexts, and the `conv_group` of differentiable pooling (cluster) and unpooling
 //! (recover). Features are `[B, C, L]`.
@@ -154,7 +154,7 @@ impl Interaction {
         let q = self.attq.forward(n1)?.relu()?;
         let k = self.attk.forward(n2)?.relu()?;
         let v = self.attv.forward(n3)?.relu()?;
-        // s[m, m'] = q[:, m] . k[:, m'], unscaled (spec).
+        // s[m, m'] = q[:, m] . k[:, m'], unscaled (docs/architecture.md).
         let s = q.transpose(1, 2)?.matmul(&k)?;
         let a = softmax_last_dim(&s)?;
         let o = v.matmul(&a.transpose(1, 2)?)?;

@@ -1,4 +1,4 @@
-//! Primitive layers of the candle backend (spec, "Primitive layers"): 1x1 convolution as a
+//! Primitive layers of the candle backend (docs/architecture.md, "Primitive layers"): 1x1 convolution as a
 //! batched matrix product, batch norm in eval mode, instance and layer norm in two passes,
 //! linear layers, and the discrete selections (top-k, gathers).
 //!
@@ -133,7 +133,7 @@ fn normalize_last(x: &Tensor, eps: f64) -> Result<Tensor> {
 }
 
 /// InstanceNorm2d without affine parameters over the last axis of `[B, C, L]`; instance
-/// statistics are used at inference too (spec, "Primitive layers").
+/// statistics are used at inference too (docs/architecture.md, "Primitive layers").
 pub fn instance_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
     normalize_last(x, eps)
 }
