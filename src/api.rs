@@ -36,7 +36,7 @@ pub enum Precision {
     /// f32 accumulation, everything else in f32 (fused engine only). It runs on AMX tiles
     /// where the CPU has them and as a portable emulation with the same values (up to
     /// f32 summation order) elsewhere; [`Pruner::bf16_kernel`] says which. Its measured
-    /// agreement with f32 is in bench/README.md ("bf16 matrix products").
+    /// agreement with f32 is in docs/performance.md ("bf16 matrix products").
     Bf16,
     /// [`Precision::Bf16`] with each operand split into two bf16 parts, `hi + lo`, and
     /// three bf16 products per f32 one (`hi hi + hi lo + lo hi`): 16 significant bits per
@@ -54,7 +54,7 @@ impl Precision {
 }
 
 /// Which implementation runs the network. Both compute the same function and pass the same
-/// parity tests (README.md, "Backends").
+/// parity tests (docs/backends.md).
 #[derive(Debug, Clone, Default)]
 pub enum Backend {
     /// The fused CPU engine: hand-written kernels over per-pair matrices, the fastest on a
@@ -161,7 +161,9 @@ impl Default for Options {
     }
 }
 
-/// The outcome for one pair of images.
+/// The outcome for one pair of images. `gct-infer` writes these fields under the same
+/// names (`pose` as `pose.R`, `pose.t`, `pose.points_in_front`, `pose.mask`; `robust` as
+/// `robust.*`): the table in docs/cli.md, "Output fields".
 #[derive(Debug, Clone)]
 pub struct Pruned {
     /// Per correspondence: inlier. The network's decision ([`Pruned::network_inlier_mask`])

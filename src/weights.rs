@@ -81,7 +81,7 @@ impl Weights {
         Self::from_buffer(path.to_path_buf(), Buffer::Owned(bytes))
     }
 
-    /// The default weights compiled into this crate (README.md, "Bundled weights").
+    /// The default weights compiled into this crate (docs/data.md, "The bundled weights").
     #[cfg(feature = "bundled-weights")]
     pub fn bundled() -> Result<Self, WeightsError> {
         static BUNDLED: &[u8] = include_bytes!("../testdata/models/gctnet-default.safetensors");

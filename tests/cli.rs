@@ -952,3 +952,46 @@ fn bf16_precision_combinations_are_usage_errors() {
         fails(&args, 2, needle);
     }
 }
+
+/// Every pose mode writes exactly the fields docs/cli.md lists for it, in JSON and in NPZ,
+/// and `--help` prints that table.
+#[test]
+fn outputs_are_the_documented_fields() {
+    let s = Scratch::new();
+    let pairs = common::testdata().join("motorcycle/pairs.npy");
+    let pairs = pairs.to_str().unwrap();
+    let w = fixture_weights();
+    let modes: [(&str, &[&str], &[&str]); 3] = [
+        (
+            "evaluation",
+            &["--weights", &w, "--pose", "evaluation"],
+            &["always", "network"],
+        ),
+        (
+            "robust",
+            &["--weights", &w],
+            &["always", "network", "robust", "robust + network"],
+        ),
+        (
+            "no-network",
+            &["--no-network"],
+            &["always", "robust", "no network"],
+        ),
+    ];
+    for (mode, args, present) in modes {
+        let (json, npz) = common::expected_fields("output-fields", present, &[]);
+        let npz_file = s.path(&format!("{mode}.npz"));
+        let v = json_of(&[&[pairs, "--output", npz_file.to_str().unwrap()][..], args].concat());
+        let r = &v["results"][0];
+        assert!(r["pose"].is_object(), "{mode}: the test needs a pose");
+        assert_eq!(common::json_field_names(r), json, "{mode}: JSON fields");
+        assert_eq!(common::npz_names(&npz_file), npz, "{mode}: NPZ fields");
+    }
+    let o = bin().arg("--help").output().expect("runs");
+    let help = String::from_utf8_lossy(&o.stdout);
+    for f in common::documented_fields("output-fields") {
+        for name in f.json.iter().chain(&f.npz) {
+            assert!(help.contains(name.as_str()), "--help lacks {name}");
+        }
+    }
+}

@@ -378,23 +378,25 @@ fn other_sizes_depths_and_channels_run() {
     ] {
         assert!(!r[field].is_null(), "{field} missing");
     }
+    // Every field docs/cli.md lists for `match`, and no other (the robust pose with the
+    // network, as `match` always runs).
+    let present = ["always", "network", "robust", "robust + network"];
+    let stages = ["decode", "detect", "match", "network", "pose", "draw"];
+    let (mut want_json, _) = common::expected_fields("output-fields", &present, &[]);
+    let (match_json, _) = common::expected_fields("match-fields", &["always"], &stages);
+    want_json.extend(match_json);
+    assert_eq!(common::json_field_names(r), want_json, "match JSON fields");
     let drawn = image::open(&png).unwrap();
     assert_eq!(drawn.width(), 200 + 180);
     assert!(drawn.height() > 160);
 
     let o = run_match(&left16, &crop, &["--output", npz.to_str().unwrap(), "-q"]);
     assert!(o.status.success(), "stderr: {}", stderr(&o));
+    let (_, mut want_npz) = common::expected_fields("output-fields", &present, &[]);
+    let (_, match_npz) = common::expected_fields("match-fields", &["always"], &stages[..5]);
+    want_npz.extend(match_npz);
+    assert_eq!(common::npz_names(&npz), want_npz, "match NPZ fields");
     let mut archive = npyz::npz::NpzArchive::open(&npz).unwrap();
-    let names: Vec<String> = archive.array_names().map(String::from).collect();
-    for field in [
-        "inlier_mask",
-        "essential",
-        "matches",
-        "keypoints1",
-        "correspondences_px",
-    ] {
-        assert!(names.iter().any(|x| x == field), "{field} not in {names:?}");
-    }
     let shape = archive
         .by_name("matches")
         .unwrap()

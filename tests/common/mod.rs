@@ -1,6 +1,7 @@
 //! Shared helpers of the parity tests: the golden fixtures written by
 //! `convert/make_golden.py` (see `testdata/golden/manifest.json`), tensors made from them,
-//! and the error measures the issues define.
+//! the error measures of the parity method (docs/parity.md), and the documented output
+//! fields (docs/cli.md).
 #![allow(dead_code)]
 
 use std::path::PathBuf;
@@ -140,7 +141,7 @@ pub fn index_values(t: &Tensor) -> Vec<i64> {
         .expect("indices")
 }
 
-/// The issues' relative error, `max|a - b| / max|b|`.
+/// The parity method's relative error, `max|a - b| / max|b|`.
 pub fn rel_err(a: &[f64], b: &[f64]) -> f64 {
     assert_eq!(a.len(), b.len(), "compared arrays differ in length");
     let num = a
@@ -309,4 +310,103 @@ pub fn npz_read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
         .unwrap_or_else(|| panic!("cases.npz has no array {name}"))
         .into_vec::<T>()
         .unwrap_or_else(|e| panic!("cases.npz {name}: {e}"))
+}
+
+/// One row of an output-field table of docs/cli.md: its JSON names (dotted for nested
+/// objects), its NPZ names (empty: JSON only) and when it is present.
+pub struct DocField {
+    pub json: Vec<String>,
+    pub npz: Vec<String>,
+    pub present: String,
+}
+
+/// The rows of docs/cli.md's table between `<!-- NAME:begin -->` and `<!-- NAME:end -->`.
+pub fn documented_fields(name: &str) -> Vec<DocField> {
+    let page =
+        std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/cli.md"))
+            .expect("docs/cli.md");
+    let (_, rest) = page
+        .split_once(&format!("<!-- {name}:begin -->"))
+        .unwrap_or_else(|| panic!("docs/cli.md has no table {name}"));
+    let (table, _) = rest
+        .split_once(&format!("<!-- {name}:end -->"))
+        .expect("table end");
+    let quoted = |cell: &str| -> Vec<String> {
+        cell.split('`')
+            .skip(1)
+            .step_by(2)
+            .map(String::from)
+            .collect()
+    };
+    let rows: Vec<DocField> = table
+        .lines()
+        .filter(|l| l.starts_with('|'))
+        .skip(2)
+        .map(|l| {
+            let cells: Vec<&str> = l.trim_matches('|').split('|').map(str::trim).collect();
+            assert_eq!(cells.len(), 5, "docs/cli.md {name}: {l}");
+            DocField {
+                json: quoted(cells[0]),
+                npz: quoted(cells[1]),
+                present: cells[3].to_string(),
+            }
+        })
+        .collect();
+    assert!(!rows.is_empty(), "docs/cli.md {name} is empty");
+    rows
+}
+
+/// The keys of one JSON result, nested objects' keys as `outer.inner`.
+pub fn json_field_names(v: &serde_json::Value) -> std::collections::BTreeSet<String> {
+    let mut names = std::collections::BTreeSet::new();
+    for (k, x) in v.as_object().expect("a JSON object") {
+        match x.as_object() {
+            Some(inner) => names.extend(inner.keys().map(|i| format!("{k}.{i}"))),
+            None => {
+                names.insert(k.clone());
+            }
+        }
+    }
+    names
+}
+
+/// The array names of an NPZ file.
+pub fn npz_names(path: &std::path::Path) -> std::collections::BTreeSet<String> {
+    npyz::npz::NpzArchive::open(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .array_names()
+        .map(String::from)
+        .collect()
+}
+
+/// The documented names of `table`'s rows present under `present` (JSON, NPZ), with each
+/// `STAGE` placeholder replaced by the given stages.
+pub fn expected_fields(
+    table: &str,
+    present: &[&str],
+    stages: &[&str],
+) -> (
+    std::collections::BTreeSet<String>,
+    std::collections::BTreeSet<String>,
+) {
+    let expand = |names: &[String]| -> Vec<String> {
+        names
+            .iter()
+            .flat_map(|n| match n.strip_suffix("STAGE") {
+                Some(prefix) => stages.iter().map(|s| format!("{prefix}{s}")).collect(),
+                None => vec![n.clone()],
+            })
+            .collect()
+    };
+    let rows = documented_fields(table);
+    let chosen = rows
+        .iter()
+        .filter(|r| present.contains(&r.present.as_str()));
+    let mut json = std::collections::BTreeSet::new();
+    let mut npz = std::collections::BTreeSet::new();
+    for r in chosen {
+        json.extend(expand(&r.json));
+        npz.extend(expand(&r.npz));
+    }
+    (json, npz)
 }

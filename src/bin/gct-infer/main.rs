@@ -3,6 +3,7 @@
 
 mod bench;
 mod eval;
+mod fields;
 #[cfg(feature = "images")]
 mod matching;
 mod output;
@@ -26,6 +27,9 @@ const EXAMPLE: &str = "Examples:
   gct-infer matches/ --weights model.safetensors --output results.npz
   gct-infer bench --n 2000 --batch 1 --runs 10";
 
+const OUTPUT_TITLE: &str =
+    "Output fields (--json, --output x.json | x.npz; docs/cli.md, \"Output fields\"):";
+
 /// A mistake in the flags that clap cannot see (exit code 2, like clap's own).
 #[derive(Debug)]
 struct Usage(String);
@@ -48,7 +52,13 @@ macro_rules! usage {
 /// correspondence an inlier decision, its epipolar distance and the network's scores; per
 /// pair the essential matrix and the relative pose.
 #[derive(Parser, Debug)]
-#[command(name = "gct-infer", version, after_help = EXAMPLE, args_conflicts_with_subcommands = true)]
+#[command(
+    name = "gct-infer",
+    version,
+    after_help = EXAMPLE,
+    after_long_help = format!("{EXAMPLE}\n\n{}", fields::help(fields::OUTPUT, OUTPUT_TITLE)),
+    args_conflicts_with_subcommands = true
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
@@ -63,6 +73,11 @@ enum Command {
     /// Two images in: SIFT keypoints, nearest-neighbour matches, pruning, the pose, and
     /// optionally a drawing of the accepted and rejected matches.
     #[cfg(feature = "images")]
+    #[command(after_long_help = format!(
+        "{}\n{}",
+        fields::help(fields::OUTPUT, OUTPUT_TITLE),
+        fields::help(fields::MATCH, "And the fields of the images, keypoints and matches:")
+    ))]
     Match(matching::MatchArgs),
     /// Evaluate pose and inlier metrics on data sets with ground truth (OANet HDF5, .npz pairs).
     Eval(eval::EvalArgs),
@@ -72,7 +87,7 @@ enum Command {
 #[derive(Args, Debug, Clone)]
 struct ModelArgs {
     /// Converted weights (safetensors from convert/convert.py). Default: the bundled
-    /// weights compiled into this binary (see README.md).
+    /// weights compiled into this binary (docs/data.md).
     #[arg(long, value_name = "FILE")]
     weights: Option<PathBuf>,
     /// Precision of the forward pass; f64 reproduces a float64 PyTorch run to ~1e-9.
@@ -81,7 +96,7 @@ struct ModelArgs {
     /// Precision of the matrix products (f32 dtype, fused engine): bf16 rounds their
     /// operands to bf16 and accumulates in f32, on AMX where the CPU has it; bf16x3 splits
     /// each operand into two bf16 parts (three products). Their measured accuracy is in
-    /// bench/README.md.
+    /// docs/performance.md.
     #[arg(long, value_enum, default_value_t = PrecisionArg::F32)]
     precision: PrecisionArg,
     /// Worker threads (matrix products and element-wise kernels). Default: all cores; more
@@ -89,7 +104,7 @@ struct ModelArgs {
     #[arg(long, value_name = "N")]
     threads: Option<usize>,
     /// Which implementation runs the network: the fused CPU engine, or the graph in
-    /// candle ops on --device (README.md, "Backends").
+    /// candle ops on --device (docs/backends.md).
     #[arg(long, value_enum, default_value_t = BackendArg::Fused)]
     backend: BackendArg,
     /// The candle backend's device: cpu, cuda, cuda:N or metal (CUDA and Metal need a
@@ -197,7 +212,7 @@ struct InferArgs {
     /// Skip the network: robust estimation alone on the raw correspondences.
     #[arg(long)]
     no_network: bool,
-    /// Write every result to a .json or .npz file (field names in README.md).
+    /// Write every result to a .json or .npz file (fields: below with --help).
     #[arg(long, short, value_name = "FILE")]
     output: Option<PathBuf>,
     /// Print machine-readable JSON on stdout instead of the summary.

@@ -74,7 +74,7 @@ pub struct MatchArgs {
     #[arg(long, value_name = "FILE")]
     draw: Option<PathBuf>,
     /// Write every result, the keypoints and the matches in pixels to a .json or .npz
-    /// file (field names in README.md).
+    /// file (fields: below with --help).
     #[arg(long, short, value_name = "FILE")]
     output: Option<PathBuf>,
     /// Print machine-readable JSON on stdout instead of the summary.

@@ -1,5 +1,5 @@
-//! What `gct-infer` prints and writes. Field names are documented in README.md
-//! ("Output fields"); JSON and NPZ carry the same fields.
+//! What `gct-infer` prints and writes. The fields are those of docs/cli.md's table
+//! ("Output fields", also printed by `--help`); a test holds both writers to it.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
