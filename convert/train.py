@@ -19,7 +19,11 @@ Checkpoints (authors' format): OUT/checkpoint.pth (latest) and OUT/model_best.pt
 (best held-out synthetic mAP@5, ties broken by mAP@20 then F), each a dict
 {"epoch", "state_dict", "best_acc", "optimizer"} plus "config", "generator",
 "best_key" and "args" for resuming; all of it loads with weights_only=True.
-OUT/log.jsonl holds one JSON object per logged iteration / validation.
+OUT/log.jsonl holds one JSON object per logged iteration / validation. With
+--keep-snapshots every validated iteration's weights are also kept, as
+OUT/snapshots/it{iteration:06d}.pth ({"epoch", "state_dict", "config"}, what
+convert/convert.py reads), so that a checkpoint can be selected afterwards by
+`gct-infer eval` on the evaluation sets rather than by the small validation alone.
 """
 
 from __future__ import annotations
@@ -169,6 +173,21 @@ def save_checkpoint(
     tmp.replace(path)
 
 
+def save_snapshot(path: pathlib.Path, model, iteration):
+    """The weights of one iteration, without the optimizer (a third of a checkpoint)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(
+        {
+            "epoch": int(iteration),
+            "state_dict": model.state_dict(),
+            "config": model.config.to_dict(),
+        },
+        tmp,
+    )
+    tmp.replace(path)
+
+
 PART_BYTES = 15 * 2**20  # parts under 16 MiB each
 
 
@@ -288,6 +307,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-pairs", type=int, default=64)
     p.add_argument("--val-n", type=int, default=2000)
     p.add_argument("--no-motorcycle", action="store_true")
+    p.add_argument(
+        "--keep-snapshots",
+        action="store_true",
+        help="keep every validated iteration's weights in OUT/snapshots/",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument(
@@ -415,6 +439,8 @@ def _validate_and_save(
         save_checkpoint(
             args.out / "model_best.pth", model, optimizer, it, generator, best, args
         )
+    if args.keep_snapshots:
+        save_snapshot(args.out / "snapshots" / f"it{it:06d}.pth", model, it)
     rec = {
         "it": it,
         "time": round(time.time() - t0, 1),

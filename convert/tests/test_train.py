@@ -8,6 +8,7 @@ import pathlib
 import pytest
 import torch
 
+import convert
 import evaluate
 import reference
 import synthetic
@@ -113,6 +114,25 @@ def test_checkpoint_format_and_resume_is_exact(tmp_path):
     assert {"mAP@5", "mAP@20", "precision", "recall", "f1"} <= set(
         vals[-1]["val"]["synthetic"]
     )
+
+
+def test_snapshots_keep_every_validated_iteration_and_convert(tmp_path):
+    out = tmp_path / "run"
+    run(out, 4, extra=["--keep-snapshots"])
+    snaps = sorted((out / "snapshots").glob("*.pth"))
+    assert [p.name for p in snaps] == ["it000002.pth", "it000004.pth"]
+    last = torch.load(snaps[-1], weights_only=True)
+    ck = torch.load(out / "checkpoint.pth", weights_only=True)
+    assert last["epoch"] == 4 and set(last) == {"epoch", "state_dict", "config"}
+    for k, v in ck["state_dict"].items():
+        assert torch.equal(last["state_dict"][k], v), k
+    first = torch.load(snaps[0], weights_only=True)
+    assert not torch.equal(
+        first["state_dict"]["linear.weight"], last["state_dict"]["linear.weight"]
+    )
+    # The converter reads a snapshot as it reads the authors' checkpoints.
+    assert convert.main([str(snaps[0]), "-o", str(tmp_path / "s.safetensors")]) == 0
+    assert (tmp_path / "s.safetensors").stat().st_size > 0
 
 
 def test_essential_loss_switches_on_by_iteration_or_by_time(tmp_path):
