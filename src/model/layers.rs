@@ -10,7 +10,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::cpu::{self, matmul, Buf, Mat, Real, Scratch, View};
+use super::cpu::{self, matmul, Buf, Mat, Real, Scratch};
 use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, ConvBn, EdgeConv};
 use super::Trace;
 
@@ -147,9 +147,9 @@ impl ResNetBlock<Edges> {
         let o = p.rows;
         let (s2, t2) = (self.bn2.scale::<T>(), self.bn2.shift::<T>());
         let eps = T::from_f64(IN_EPS);
-        // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges.
-        let mut h = Scratch::<T>::new(o * nk);
-        h.par_chunks_mut(nk).enumerate().for_each(|(oc, row)| {
+        // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges, each
+        // row produced where left.4 reads it (in bf16, straight into its operand).
+        let in1_row = |oc: usize, row: &mut [T]| {
             let (pr, qr) = (p.row(oc), q.row(oc));
             cpu::simd(
                 #[inline(always)]
@@ -166,11 +166,10 @@ impl ResNetBlock<Edges> {
                     }
                 },
             )
-        });
-        trace.mark("in1");
+        };
         let mut z = Scratch::<T>::new(o * nk);
-        self.conv4.run_into(View::dense(&h, o, nk), &mut z);
-        drop(h);
+        self.conv4.run_rows_into(nk, in1_row, &mut z);
+        // One step: in1 is computed inside left.4 (the profile's `mlp1.left4` holds both).
         trace.mark("left4");
         let (r, s) = self.input.right0.products(f);
         trace.mark("right0");

@@ -170,14 +170,22 @@ impl Conv1x1 {
         )
     }
 
-    /// [`Conv1x1::run`] into `dst`, a dense `[out, L]` slice.
-    pub(crate) fn run_into<T: Real>(&self, x: View<T>, dst: &mut [T]) {
-        cpu::affine_into(
+    /// [`Conv1x1::run`] into `dst` (a dense `[out, L]` slice) of the `x [in, L]` whose row `r` `row(r, buf)` writes into
+    /// `buf` (`L` long, every element): with bf16 products the rows go straight into the
+    /// product's bf16 operand, `x` never stored (`cpu::affine_rows_into`).
+    pub(crate) fn run_rows_into<T: Real>(
+        &self,
+        cols: usize,
+        row: impl Fn(usize, &mut [T]) + Sync,
+        dst: &mut [T],
+    ) {
+        cpu::affine_rows_into(
             dst,
             T::slice(&self.weight),
             self.bf16.as_ref(),
             T::slice(&self.bias),
-            x,
+            cols,
+            row,
         )
     }
 

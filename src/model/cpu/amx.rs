@@ -29,6 +29,7 @@ use rayon::prelude::*;
 
 use super::mat::View;
 use super::matmul::matmul_into_with;
+use super::param::Real;
 use super::scratch::Scratch;
 use super::simd::simd;
 
@@ -481,7 +482,54 @@ impl Bf16Weight {
                 let wv = View::dense(left, self.rows, s * self.cols);
                 matmul_into_with(dst, wv, xv, true, parallel);
             }
-            Form::Amx { left, .. } => amx_left(dst, self.rows, left, x, self.terms, parallel),
+            Form::Amx { left, .. } => {
+                let (b, width) = pairs_of_right(x, self.terms.tile_parts().1);
+                let dims = (x.rows, x.cols);
+                amx_left(
+                    dst,
+                    self.rows,
+                    left,
+                    dims,
+                    as_pairs(&b),
+                    width,
+                    self.terms,
+                    parallel,
+                )
+            }
+        }
+    }
+
+    /// [`Bf16Weight::left_product`] of the `x [cols, n]` whose row `r` `row(r, buf)`
+    /// writes into `buf` (`n` long, every element; each row once, in parallel). On AMX
+    /// the rows go from a small per-task buffer straight into the operand's bf16 pairs,
+    /// and `x` is never stored in f32; the result has the same bits as `left_product` of
+    /// the stored `x`. `T` must be f32 (the `T` of the caller's generic code).
+    pub fn left_product_of_rows<T: Real>(
+        &self,
+        dst: &mut [f32],
+        n: usize,
+        row: impl Fn(usize, &mut [T]) + Sync,
+        parallel: bool,
+    ) {
+        assert!(
+            dst.len() == self.rows * n && T::as_f32(&[T::zero()]).is_some(),
+            "bf16 product operands do not fit"
+        );
+        let k = self.cols;
+        match &self.form {
+            Form::Emulated { .. } => {
+                let mut x = Scratch::<T>::new(k * n);
+                x.par_chunks_mut(n.max(1))
+                    .enumerate()
+                    .for_each(|(r, buf)| row(r, buf));
+                let x = T::as_f32(&x).expect("f32 checked above");
+                self.left_product(dst, View::dense(x, k, n), parallel);
+            }
+            Form::Amx { left, .. } => {
+                let (b, width) = pairs_of_produced_rows(k, n, self.terms.tile_parts().1, row);
+                let b = as_pairs(&b);
+                amx_left(dst, self.rows, left, (k, n), b, width, self.terms, parallel)
+            }
         }
     }
 
@@ -596,6 +644,12 @@ fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
         .for_each(|(row, dst)| {
             let (part, kp) = (parts[row / (kb1 * 16)], row % (kb1 * 16));
             let (r0, r1) = (2 * kp, 2 * kp + 1);
+            if x.cs == 1 && r0 < k {
+                let s0 = &x.data[r0 * x.rs as usize..][..n];
+                let s1 = (r1 < k).then(|| &x.data[r1 * x.rs as usize..][..n]);
+                pair_row(dst, s0, s1, part, vector);
+                return;
+            }
             let get = |r: usize, c: usize| {
                 if r < k && c < n {
                     x.data[r * x.rs as usize + c * x.cs as usize]
@@ -603,41 +657,104 @@ fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
                     0.0
                 }
             };
-            let mut c0 = 0;
-            if x.cs == 1 && r1 < k {
-                let (s0, s1) = (
-                    &x.data[r0 * x.rs as usize..][..n],
-                    &x.data[r1 * x.rs as usize..][..n],
-                );
-                #[cfg(target_arch = "x86_64")]
-                if vector {
-                    let mut lanes = [0u32; 16];
-                    while c0 + 16 <= n {
-                        // SAFETY: `vector` is true only with AVX-512F and BW.
-                        unsafe {
-                            vector::pairs_of_rows(
-                                &mut lanes,
-                                s0[c0..c0 + 16].try_into().expect("16 lanes"),
-                                s1[c0..c0 + 16].try_into().expect("16 lanes"),
-                                part,
-                            )
-                        };
-                        for (d, &v) in dst[c0..c0 + 16].iter_mut().zip(&lanes) {
-                            *d = f32::from_bits(v);
-                        }
-                        c0 += 16;
-                    }
-                }
-            }
             simd(
                 #[inline(always)]
                 || {
-                    for (c, d) in dst.iter_mut().enumerate().skip(c0) {
+                    for (c, d) in dst.iter_mut().enumerate() {
                         *d = f32::from_bits(pair(part, get(r0, c), get(r1, c)));
                     }
                 },
             );
         });
+    (out, width)
+}
+
+/// One row of the right operand's layout: `dst[c] = pair(part, s0[c], s1[c])` for the
+/// `s0.len()` columns (`s1` zero when `None`, the last row of an odd `K`), zero after
+/// them. `vector` (AVX-512F and BW present) takes 16 columns at a time, with the same bits.
+fn pair_row(dst: &mut [f32], s0: &[f32], s1: Option<&[f32]>, part: Part, vector: bool) {
+    let n = s0.len();
+    let mut c0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(s1)) = (vector, s1) {
+        let mut lanes = [0u32; 16];
+        while c0 + 16 <= n {
+            // SAFETY: `vector` is true only with AVX-512F and BW.
+            unsafe {
+                vector::pairs_of_rows(
+                    &mut lanes,
+                    s0[c0..c0 + 16].try_into().expect("16 lanes"),
+                    s1[c0..c0 + 16].try_into().expect("16 lanes"),
+                    part,
+                )
+            };
+            for (d, &v) in dst[c0..c0 + 16].iter_mut().zip(&lanes) {
+                *d = f32::from_bits(v);
+            }
+            c0 += 16;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = vector;
+    simd(
+        #[inline(always)]
+        || {
+            let (head, tail) = dst.split_at_mut(n);
+            for (c, d) in head.iter_mut().enumerate().skip(c0) {
+                *d = f32::from_bits(pair(part, s0[c], s1.map_or(0.0, |s| s[c])));
+            }
+            tail.fill(0.0);
+        },
+    );
+}
+
+/// [`pairs_of_right`] of the `x [K, N]` whose row `r` `row(r, buf)` writes into `buf`
+/// (`N` long; called once per row, in parallel): each pair of rows is produced into a
+/// small per-task buffer and converted from there, so `x` itself is never stored. The
+/// same bits as [`pairs_of_right`] of the stored `x`.
+fn pairs_of_produced_rows<T: Real>(
+    k: usize,
+    n: usize,
+    parts: &[Part],
+    row: impl Fn(usize, &mut [T]) + Sync,
+) -> (Scratch<f32>, usize) {
+    let kb1 = k_blocks_of(k);
+    let width = round_up(n.max(1), BLOCK);
+    let section = kb1 * 16 * width;
+    let mut out = Scratch::<f32>::new(parts.len() * section);
+    let vector = has_avx512bw();
+    let convert = |kp: usize, dst: &mut [&mut [f32]]| {
+        let (r0, r1) = (2 * kp, 2 * kp + 1);
+        if r0 >= k {
+            dst.iter_mut().for_each(|d| d.fill(0.0));
+            return;
+        }
+        let mut buf = Scratch::<T>::new(2 * n);
+        let (b0, b1) = buf.split_at_mut(n);
+        row(r0, b0);
+        if r1 < k {
+            row(r1, b1);
+        }
+        let (s0, s1) = (
+            T::as_f32(b0).expect("bf16 products take f32"),
+            T::as_f32(b1).expect("bf16 products take f32"),
+        );
+        for (d, &part) in dst.iter_mut().zip(parts) {
+            pair_row(d, s0, (r1 < k).then_some(s1), part, vector);
+        }
+    };
+    match out.chunks_mut(section).collect::<Vec<_>>().as_mut_slice() {
+        [one] => one
+            .par_chunks_mut(width)
+            .enumerate()
+            .for_each(|(kp, d)| convert(kp, &mut [d])),
+        [hi, lo] => hi
+            .par_chunks_mut(width)
+            .zip(lo.par_chunks_mut(width))
+            .enumerate()
+            .for_each(|(kp, (h, l))| convert(kp, &mut [h, l])),
+        _ => unreachable!("an activation has one or two sections"),
+    }
     (out, width)
 }
 
@@ -700,17 +817,29 @@ fn as_pairs(v: &[f32]) -> &[u32] {
     unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u32>(), v.len()) }
 }
 
-/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` converted here.
-fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, terms: Terms, parallel: bool) {
+/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` given as its
+/// right-operand pairs `b` (row stride `width`, [`pairs_of_right`]).
+#[allow(clippy::too_many_arguments)]
+fn amx_left(
+    dst: &mut [f32],
+    m: usize,
+    a: &[u32],
+    (k, n): (usize, usize),
+    b: &[u32],
+    width: usize,
+    terms: Terms,
+    parallel: bool,
+) {
     let (w_parts, x_parts, sweeps) = terms.tile_parts();
-    let (n, kb1) = (x.cols, k_blocks_of(x.rows));
+    let kb1 = k_blocks_of(k);
     let wkb = kb1 * w_parts.len();
     assert!(
-        a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2 && dst.len() == m * n,
+        a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2
+            && dst.len() == m * n
+            && width >= round_up(n.max(1), BLOCK)
+            && b.len() == kb1 * x_parts.len() * 16 * width,
         "AMX operand layout"
     );
-    let (b, width) = pairs_of_right(x, x_parts);
-    let b = as_pairs(&b);
     let left = |r0: usize, section: usize| Operand {
         pairs: a,
         first: ((r0 / TILE_ROWS) * wkb + section * kb1) * TILE_PAIRS,
@@ -1163,6 +1292,47 @@ mod tests {
                 check(kernel, terms, o, i, l, false);
                 check(kernel, terms, o, i, l, true);
             }
+        }
+    }
+
+    /// `left_product_of_rows` against `left_product` of the stored activation: the same
+    /// bits, for either kernel and term count, odd and even `K`, `N` not a multiple of 16.
+    fn check_rows(kernel: Bf16Kernel) {
+        for (o, i, l) in [(128, 128, 300), (33, 41, 77), (2, 256, 1000), (256, 6, 17)] {
+            let w = data(o * i, 1);
+            // A row producer with work of its own (the activation of a ResNet block).
+            let produce = |r: usize, row: &mut [f32]| {
+                for (c, v) in row.iter_mut().enumerate() {
+                    let x = ((r * 7919 + c * 104729) % 20011) as f32 / 7000.0 - 1.3;
+                    *v = (x * 1.7 - 0.2).max(0.0);
+                }
+            };
+            let mut x = vec![0.0f32; i * l];
+            x.chunks_mut(l)
+                .enumerate()
+                .for_each(|(r, row)| produce(r, row));
+            for terms in [Terms::One, Terms::Three] {
+                let weight = Bf16Weight::new(&w, o, i, kernel, terms);
+                let bias = data(o * l, 9);
+                let (mut stored, mut produced) = (bias.clone(), bias.clone());
+                weight.left_product(&mut stored, View::dense(&x, i, l), true);
+                weight.left_product_of_rows(&mut produced, l, produce, true);
+                let same = stored
+                    .iter()
+                    .zip(&produced)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{kernel:?} {terms:?} {o}x{i}x{l}: not the same bits");
+            }
+        }
+    }
+
+    #[test]
+    fn produced_rows_are_the_stored_product() {
+        check_rows(Bf16Kernel::Emulated);
+        if amx_available() {
+            check_rows(Bf16Kernel::Amx);
+        } else {
+            eprintln!("produced_rows_are_the_stored_product: AMX skipped, not on this machine");
         }
     }
 

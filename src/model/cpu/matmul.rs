@@ -6,6 +6,7 @@ use rayon::prelude::*;
 use super::amx::Bf16Weight;
 use super::mat::{f32_view, filled, rows_mut, Mat, View};
 use super::param::Real;
+use super::scratch::Scratch;
 
 /// `dst (+)= a b`, `dst` a dense row-major `[a.rows, b.cols]` slice.
 pub fn matmul_into<T: Real>(dst: &mut [T], a: View<T>, b: View<T>, accumulate: bool) {
@@ -110,6 +111,36 @@ pub fn affine_into<T: Real>(
         .zip(bias.par_iter())
         .for_each(|(r, &b)| r.fill(b));
     weight_product(dst, w, bf16, x);
+}
+
+/// [`affine_into`] of the `x [I, L]` (`I = w.len() / O`) whose row `r` `row(r, buf)`
+/// writes into `buf` (`L` long, every element; each row once, in parallel). With a bf16
+/// weight (and `T` f32) the rows go straight into the product's bf16 operand and `x` is
+/// never stored; otherwise `x` is stored and [`affine_into`] runs on it. Either way the
+/// result has the same bits as [`affine_into`] of the stored `x`.
+pub fn affine_rows_into<T: Real>(
+    dst: &mut [T],
+    w: &[T],
+    bf16: Option<&Bf16Weight>,
+    bias: &[T],
+    cols: usize,
+    row: impl Fn(usize, &mut [T]) + Sync,
+) {
+    let inputs = w.len() / bias.len().max(1);
+    if let Some(p) = bf16 {
+        if let Some(d) = T::as_f32_mut(dst) {
+            rows_mut(d, cols)
+                .zip(bias.par_iter())
+                .for_each(|(r, &b)| r.fill(b.to_f64() as f32));
+            p.left_product_of_rows(d, cols, row, true);
+            return;
+        }
+    }
+    let mut x = Scratch::<T>::new(inputs * cols);
+    rows_mut(&mut x, cols)
+        .enumerate()
+        .for_each(|(r, buf)| row(r, buf));
+    affine_into(dst, w, bf16, bias, View::dense(&x, inputs, cols));
 }
 
 /// `y = (w x)^T + b` for `w [O, I]`, `x [I, L]`: `[L, O]`, the bias added to every row.

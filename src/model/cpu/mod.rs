@@ -25,7 +25,7 @@ pub use amx::{
 };
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
-pub use matmul::{affine, affine_into, affine_t, matmul, matmul_into_with};
+pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
 pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
 pub use param::{values, Buf, Real};
 pub use scratch::Scratch;
