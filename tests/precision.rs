@@ -1,5 +1,6 @@
-//! Accuracy of bf16 matrix products (`Precision::Bf16`): operands of every convolution and
-//! linear layer rounded to bf16, f32 accumulation, everything else f32.
+//! Accuracy of bf16 matrix products (`Precision::Bf16`): operands of the convolutions and
+//! linear layers rounded to bf16, f32 accumulation, everything else f32 (with one term,
+//! each DS block's embedding and first ResNet stack too).
 //!
 //! Against the float64 reference (the golden `f64/b1_n2000` set, random-weight fixture):
 //! the first stage's logits, the first block's kept set, E and the inlier decisions, next
@@ -136,16 +137,17 @@ fn check_against_reference(kernel: Bf16Kernel, terms: Terms, limits: Agreement) 
     );
 }
 
-/// One bf16 product per f32 product. Measured (emulation / AMX): `w0` up to 10.1 / 9.8
-/// off, 0.86 / 0.84 on average; 34 % / 30 % of the kept set differ; E off by 0.94 /
-/// 0.91; 2.7 % / 2.9 % of inlier decisions differ. The kept set and E are no better than
-/// OpenVINO's bf16 mode: these limits guard the measured level, they do not make the
-/// single-term mode accurate.
+/// One bf16 product per f32 product, each DS block's embedding and first ResNet stack in
+/// f32. Measured (emulation / AMX): `w0` up to 0.63 / 0.65 off, 0.078 / 0.076 on average;
+/// 4.1 % / 4.1 % of the kept set differ; E off by 0.52 / 0.53; 3.35 % / 3.2 % of inlier
+/// decisions differ. (With those layers in bf16 too: `w0` 0.84 off on average, 30 % of
+/// the kept set, E 0.91.) E is still further off than OpenVINO's bf16 mode: these limits
+/// guard the measured level, they do not make the single-term mode accurate.
 const ONE_TERM: Agreement = Agreement {
-    w0_max: 15.0,
-    w0_mean: 1.2,
-    keep_diff: 0.40,
-    essential: 1.2,
+    w0_max: 1.0,
+    w0_mean: 0.12,
+    keep_diff: 0.06,
+    essential: 0.8,
     inlier_flip: 0.04,
 };
 
@@ -186,8 +188,8 @@ fn bf16_amx_against_the_float64_reference() {
 /// Through the whole network those differences move discrete choices (kNN neighbours,
 /// kept sets) as the f32-vs-bf16 differences do, so the two kernels agree here as closely
 /// as either agrees with the reference. Measured, three terms: `w0` 0.026 apart on
-/// average, 1.3 % of the kept set and 3.85 % of inlier decisions differ; one term: 0.38,
-/// 17.6 %, 1.8 %.
+/// average, 1.3 % of the kept set and 3.85 % of inlier decisions differ; one term: 0.025,
+/// 1.6 %, 3.05 % (the inlier limit is the one-term mode's limit against the reference).
 #[test]
 fn amx_agrees_with_the_emulation() {
     if !amx_available() {
@@ -197,7 +199,7 @@ fn amx_agrees_with_the_emulation() {
     let (x, _) = reference();
     for (terms, w0_mean, keep_diff, inlier_flip) in [
         (Terms::Three, 0.04, 0.02, 0.045),
-        (Terms::One, 0.6, 0.25, 0.03),
+        (Terms::One, 0.05, 0.03, 0.04),
     ] {
         let emulated = run(&fixture_net(Some((Bf16Kernel::Emulated, terms))), &x);
         let amx = run(&fixture_net(Some((Bf16Kernel::Amx, terms))), &x);
@@ -211,12 +213,12 @@ fn amx_agrees_with_the_emulation() {
 }
 
 /// Inlier decisions and pose of bf16 against f32 on the bundled real pairs, on the kernel
-/// this machine has. Measured (AMX / emulation): 3.7 % / 3.3 % of decisions differ;
-/// poses 2.1 / 4.0 degrees apart at the median, 12 of 14 pairs 1 degree or more apart,
-/// up to 31.8 degrees (chessboard_07) — a regression guard on an inaccurate mode.
+/// this machine has. Measured (AMX / emulation): 1.48 % / 1.37 % of decisions differ;
+/// poses 0.57 / 0.53 degrees apart at the median, 6 / 4 of 14 pairs 1 degree or more
+/// apart, up to 5.0 degrees (chessboard_12) — a regression guard on an inaccurate mode.
 #[test]
 fn bf16_on_real_pairs_against_f32() {
-    real_pairs(Precision::Bf16, 0.05, 6.0, 14);
+    real_pairs(Precision::Bf16, 0.025, 1.5, 9);
 }
 
 /// The same for three terms. Measured (AMX / emulation): 0.55 % / 0.071 % of decisions

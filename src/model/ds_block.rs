@@ -6,7 +6,7 @@
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cpu::{self, Mat, Real};
+use super::cpu::{self, Mat, Real, Terms};
 use super::gcet::{knn_pair, Gcet};
 use super::gcgt::Gcgt;
 use super::layers::ResNetStack;
@@ -59,9 +59,23 @@ impl DsBlock {
     /// `in_channels` is 4 for `ds_0` and 6 for `ds_1` (`Config::input_channels`).
     pub fn new(vb: VarBuilder, cfg: &Config, in_channels: usize) -> Result<Self> {
         let c = cfg.channels;
+        // With one-term bf16 products, the embedding and the first ResNet stack (the layers
+        // from the coordinates to the first kNN graph) stay f32: their bf16 rounding moved
+        // the first block's kept set by 30 %, and they cost a few percent of the pass
+        // (measured: docs/performance.md, "bf16 matrix products").
+        let input_layers = match cpu::bf16_weights_kernel() {
+            Some((_, Terms::One)) => None,
+            other => other,
+        };
+        let (conv, res_module1) = cpu::with_bf16_weights(input_layers, || -> Result<_> {
+            Ok((
+                ConvBn::new(vb.pp("conv").pp(0), vb.pp("conv").pp(1), in_channels, c)?,
+                ResNetStack::new(vb.pp("res_module1"), c, cfg.res_blocks)?,
+            ))
+        })?;
         Ok(Self {
-            conv: ConvBn::new(vb.pp("conv").pp(0), vb.pp("conv").pp(1), in_channels, c)?,
-            res_module1: ResNetStack::new(vb.pp("res_module1"), c, cfg.res_blocks)?,
+            conv,
+            res_module1,
             gc: Gcet::new(vb.pp("gc"), cfg)?,
             res_module2: ResNetStack::new(vb.pp("res_module2"), c, cfg.res_blocks)?,
             gsg: Gcgt::new(vb.pp("gsg"), cfg)?,

@@ -122,9 +122,10 @@ impl GctNet {
         })
     }
 
-    /// [`GctNet::new`] with the matrix products of every convolution and linear layer in
+    /// [`GctNet::new`] with the matrix products of the convolutions and linear layers in
     /// bf16 (operands split into `terms` bf16 products, f32 accumulation) on `kernel`;
-    /// everything else (norms, softmax, kNN distances, the eight-point step) stays f32.
+    /// everything else (norms, softmax, kNN distances, the eight-point step) stays f32,
+    /// and with one term so do each DS block's embedding and first ResNet stack.
     /// The builder must be F32. Measured accuracy: bench/README.md, "bf16 matrix
     /// products".
     pub fn with_bf16_products(
