@@ -924,12 +924,19 @@ fn run_blocks<'a>(
                 .collect()
         };
         for (r0, c0) in blocks {
-            for &(section, sections) in sweeps {
-                let (a, b) = (left(r0, section), right(c0, section));
-                // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
-                // which outlives every task (the parallel loop joins before return).
-                unsafe { tiles.block(a, b, sections * kb1, &out, rows, cols, r0, c0) };
-            }
+            let sweep = |&(section, sections): &(usize, usize)| Sweep {
+                a: left(r0, section),
+                b: right(c0, section),
+                k_blocks: sections * kb1,
+            };
+            let (first, second) = match sweeps {
+                [one] => (sweep(one), None),
+                [one, two] => (sweep(one), Some(sweep(two))),
+                _ => unreachable!("one or two sweeps"),
+            };
+            // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`, which
+            // outlives every task (the parallel loop joins before return).
+            unsafe { tiles.block(first, second, &out, rows, cols, r0, c0) };
         }
     };
     let chunks = split.div_ceil(CHUNK);
@@ -938,6 +945,14 @@ fn run_blocks<'a>(
     } else {
         (0..chunks).for_each(task);
     }
+}
+
+/// One sweep of the micro-kernel along `K`: the block's strips of both operands and the
+/// tile blocks to take.
+struct Sweep<'a> {
+    a: Operand<'a>,
+    b: Operand<'a>,
+    k_blocks: usize,
 }
 
 /// The output matrix of a product, shared by tasks that write disjoint parts of it.
@@ -994,9 +1009,11 @@ impl Tiles {
         }
     }
 
-    /// `out[r0 .. r0 + 32, c0 .. c0 + 32] += A B` (clipped to `rows x cols`), for `a` the
-    /// block's two 16-row strips of the left operand and `b` its two 16-column strips of
-    /// the right one, `k_blocks` tiles each.
+    /// `out[r0 .. r0 + 32, c0 .. c0 + 32] += A B` (clipped to `rows x cols`), summed over
+    /// `first` and, when given, `second`, in one pass: the output tiles are loaded once,
+    /// accumulate both sweeps, and are stored once. In each sweep `a` is the block's two
+    /// 16-row strips of the left operand and `b` its two 16-column strips of the right
+    /// one, `k_blocks` tiles each; the second sweep has the first's strides and steps.
     ///
     /// # Safety
     /// `out` must point to a live dense `rows x cols` f32 matrix (`len == rows * cols`)
@@ -1004,19 +1021,27 @@ impl Tiles {
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         &self,
-        a: Operand,
-        b: Operand,
-        k_blocks: usize,
+        first: Sweep,
+        second: Option<Sweep>,
         out: &SharedOut,
         rows: usize,
         cols: usize,
         r0: usize,
         c0: usize,
     ) {
+        let (a, b) = (first.a, first.b);
+        let fits = |s: &Sweep| {
+            s.k_blocks > 0
+                && s.a.end(s.k_blocks) <= s.a.pairs.len()
+                && s.b.end(s.k_blocks) <= s.b.pairs.len()
+                && std::ptr::eq(s.a.pairs, a.pairs)
+                && std::ptr::eq(s.b.pairs, b.pairs)
+                && (s.a.stride, s.a.k_step, s.a.next) == (a.stride, a.k_step, a.next)
+                && (s.b.stride, s.b.k_step, s.b.next) == (b.stride, b.k_step, b.next)
+        };
         assert!(
-            k_blocks > 0
-                && a.end(k_blocks) <= a.pairs.len()
-                && b.end(k_blocks) <= b.pairs.len()
+            fits(&first)
+                && second.as_ref().is_none_or(fits)
                 && a.stride >= 16
                 && b.stride >= 16
                 && out.len == rows * cols
@@ -1038,17 +1063,34 @@ impl Tiles {
             }
             (tmp.as_mut_ptr(), BLOCK * 4)
         };
-        let base_a = a.pairs.as_ptr();
-        let base_b = b.pairs.as_ptr();
+        let (base_a, base_b) = (a.pairs.as_ptr(), b.pairs.as_ptr());
+        // The second sweep's start pointers and tile count (0: none), and both operands'
+        // steps along `K` in bytes, read by the kernel from memory.
+        let mut plan = [0usize; 7];
+        if let Some(s) = &second {
+            // SAFETY: offsets inside the operands' slices (the `end` checks above).
+            plan[..5].copy_from_slice(&unsafe {
+                [
+                    base_a.add(s.a.first) as usize,
+                    base_a.add(s.a.first + s.a.next) as usize,
+                    base_b.add(s.b.first) as usize,
+                    base_b.add(s.b.first + s.b.next) as usize,
+                    s.k_blocks,
+                ]
+            });
+        }
+        plan[5] = a.k_step * 4;
+        plan[6] = b.k_step * 4;
         #[cfg(target_arch = "x86_64")]
         // SAFETY: tiles are configured (`Tiles::start`) as 16 rows x 64 bytes (16 pairs).
         // Each tile load reads 16 rows of 16 pairs at its operand's stride, from
-        // `first (+ next) + kb k_step` for kb < k_blocks: inside the operand's slice by
-        // the `end` check above. The C tiles are read and written at `c` with row stride
-        // `ldc`: 32 rows of 128 bytes, inside the matrix for a full block (`r0 + 32 <=
-        // rows`, `c0 + 32 <= cols`) and inside `tmp` otherwise. No other memory is
-        // touched, the stack is not used, and only the named registers change (and the
-        // flags).
+        // `first (+ next) + kb k_step` for kb < k_blocks of each sweep: inside the
+        // operand's slice by the `end` checks above (the second sweep's pointers, count
+        // and both steps come from `plan`, a live local read only). The C tiles are read
+        // and written at `c` with row stride `ldc`: 32 rows of 128 bytes, inside the
+        // matrix for a full block (`r0 + 32 <= rows`, `c0 + 32 <= cols`) and inside `tmp`
+        // otherwise. No other memory is touched, the stack is not used, and only the
+        // named registers change (and the flags).
         unsafe {
             std::arch::asm!(
                 "tileloadd tmm0, [{c} + {ldc}*1]",
@@ -1060,6 +1102,7 @@ impl Tiles {
                 "tileloadd tmm2, [{t} + {ldc}*1]",
                 "add {t}, 64",
                 "tileloadd tmm3, [{t} + {ldc}*1]",
+                "xor {t}, {t}",
                 "2:",
                 "tileloadd tmm4, [{a0} + {sa}*1]",
                 "tileloadd tmm5, [{a1} + {sa}*1]",
@@ -1069,12 +1112,25 @@ impl Tiles {
                 "tdpbf16ps tmm1, tmm4, tmm7",
                 "tdpbf16ps tmm2, tmm5, tmm6",
                 "tdpbf16ps tmm3, tmm5, tmm7",
-                "add {a0}, {ka}",
-                "add {a1}, {ka}",
-                "add {b0}, {kb_}",
-                "add {b1}, {kb_}",
+                "add {a0}, [{plan} + 40]",
+                "add {a1}, [{plan} + 40]",
+                "add {b0}, [{plan} + 48]",
+                "add {b1}, [{plan} + 48]",
                 "dec {kb}",
                 "jnz 2b",
+                // The second sweep, once: `t` marks it started.
+                "test {t}, {t}",
+                "jnz 3f",
+                "mov {t}, 1",
+                "mov {kb}, [{plan} + 32]",
+                "test {kb}, {kb}",
+                "jz 3f",
+                "mov {a0}, [{plan}]",
+                "mov {a1}, [{plan} + 8]",
+                "mov {b0}, [{plan} + 16]",
+                "mov {b1}, [{plan} + 24]",
+                "jmp 2b",
+                "3:",
                 "tilestored [{c} + {ldc}*1], tmm0",
                 "lea {t}, [{c} + 64]",
                 "tilestored [{t} + {ldc}*1], tmm1",
@@ -1087,15 +1143,14 @@ impl Tiles {
                 c = in(reg) c,
                 ldc = in(reg) ldc,
                 t = out(reg) _,
+                plan = in(reg) plan.as_ptr(),
                 a0 = inout(reg) base_a.add(a.first) => _,
                 a1 = inout(reg) base_a.add(a.first + a.next) => _,
                 b0 = inout(reg) base_b.add(b.first) => _,
                 b1 = inout(reg) base_b.add(b.first + b.next) => _,
                 sa = in(reg) a.stride * 4,
                 sb = in(reg) b.stride * 4,
-                ka = in(reg) a.k_step * 4,
-                kb_ = in(reg) b.k_step * 4,
-                kb = inout(reg) k_blocks => _,
+                kb = inout(reg) first.k_blocks => _,
                 options(nostack),
             );
         }
