@@ -29,6 +29,7 @@ use rayon::prelude::*;
 
 use super::mat::View;
 use super::matmul::matmul_into_with;
+use super::param::Real;
 use super::scratch::Scratch;
 use super::simd::simd;
 
@@ -481,7 +482,54 @@ impl Bf16Weight {
                 let wv = View::dense(left, self.rows, s * self.cols);
                 matmul_into_with(dst, wv, xv, true, parallel);
             }
-            Form::Amx { left, .. } => amx_left(dst, self.rows, left, x, self.terms, parallel),
+            Form::Amx { left, .. } => {
+                let (b, width) = pairs_of_right(x, self.terms.tile_parts().1);
+                let dims = (x.rows, x.cols);
+                amx_left(
+                    dst,
+                    self.rows,
+                    left,
+                    dims,
+                    as_pairs(&b),
+                    width,
+                    self.terms,
+                    parallel,
+                )
+            }
+        }
+    }
+
+    /// [`Bf16Weight::left_product`] of the `x [cols, n]` whose row `r` `row(r, buf)`
+    /// writes into `buf` (`n` long, every element; each row once, in parallel). On AMX
+    /// the rows go from a small per-task buffer straight into the operand's bf16 pairs,
+    /// and `x` is never stored in f32; the result has the same bits as `left_product` of
+    /// the stored `x`. `T` must be f32 (the `T` of the caller's generic code).
+    pub fn left_product_of_rows<T: Real>(
+        &self,
+        dst: &mut [f32],
+        n: usize,
+        row: impl Fn(usize, &mut [T]) + Sync,
+        parallel: bool,
+    ) {
+        assert!(
+            dst.len() == self.rows * n && T::as_f32(&[T::zero()]).is_some(),
+            "bf16 product operands do not fit"
+        );
+        let k = self.cols;
+        match &self.form {
+            Form::Emulated { .. } => {
+                let mut x = Scratch::<T>::new(k * n);
+                x.par_chunks_mut(n.max(1))
+                    .enumerate()
+                    .for_each(|(r, buf)| row(r, buf));
+                let x = T::as_f32(&x).expect("f32 checked above");
+                self.left_product(dst, View::dense(x, k, n), parallel);
+            }
+            Form::Amx { left, .. } => {
+                let (b, width) = pairs_of_produced_rows(k, n, self.terms.tile_parts().1, row);
+                let b = as_pairs(&b);
+                amx_left(dst, self.rows, left, (k, n), b, width, self.terms, parallel)
+            }
         }
     }
 
@@ -596,6 +644,12 @@ fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
         .for_each(|(row, dst)| {
             let (part, kp) = (parts[row / (kb1 * 16)], row % (kb1 * 16));
             let (r0, r1) = (2 * kp, 2 * kp + 1);
+            if x.cs == 1 && r0 < k {
+                let s0 = &x.data[r0 * x.rs as usize..][..n];
+                let s1 = (r1 < k).then(|| &x.data[r1 * x.rs as usize..][..n]);
+                pair_row(dst, s0, s1, part, vector);
+                return;
+            }
             let get = |r: usize, c: usize| {
                 if r < k && c < n {
                     x.data[r * x.rs as usize + c * x.cs as usize]
@@ -603,41 +657,104 @@ fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
                     0.0
                 }
             };
-            let mut c0 = 0;
-            if x.cs == 1 && r1 < k {
-                let (s0, s1) = (
-                    &x.data[r0 * x.rs as usize..][..n],
-                    &x.data[r1 * x.rs as usize..][..n],
-                );
-                #[cfg(target_arch = "x86_64")]
-                if vector {
-                    let mut lanes = [0u32; 16];
-                    while c0 + 16 <= n {
-                        // SAFETY: `vector` is true only with AVX-512F and BW.
-                        unsafe {
-                            vector::pairs_of_rows(
-                                &mut lanes,
-                                s0[c0..c0 + 16].try_into().expect("16 lanes"),
-                                s1[c0..c0 + 16].try_into().expect("16 lanes"),
-                                part,
-                            )
-                        };
-                        for (d, &v) in dst[c0..c0 + 16].iter_mut().zip(&lanes) {
-                            *d = f32::from_bits(v);
-                        }
-                        c0 += 16;
-                    }
-                }
-            }
             simd(
                 #[inline(always)]
                 || {
-                    for (c, d) in dst.iter_mut().enumerate().skip(c0) {
+                    for (c, d) in dst.iter_mut().enumerate() {
                         *d = f32::from_bits(pair(part, get(r0, c), get(r1, c)));
                     }
                 },
             );
         });
+    (out, width)
+}
+
+/// One row of the right operand's layout: `dst[c] = pair(part, s0[c], s1[c])` for the
+/// `s0.len()` columns (`s1` zero when `None`, the last row of an odd `K`), zero after
+/// them. `vector` (AVX-512F and BW present) takes 16 columns at a time, with the same bits.
+fn pair_row(dst: &mut [f32], s0: &[f32], s1: Option<&[f32]>, part: Part, vector: bool) {
+    let n = s0.len();
+    let mut c0 = 0;
+    #[cfg(target_arch = "x86_64")]
+    if let (true, Some(s1)) = (vector, s1) {
+        let mut lanes = [0u32; 16];
+        while c0 + 16 <= n {
+            // SAFETY: `vector` is true only with AVX-512F and BW.
+            unsafe {
+                vector::pairs_of_rows(
+                    &mut lanes,
+                    s0[c0..c0 + 16].try_into().expect("16 lanes"),
+                    s1[c0..c0 + 16].try_into().expect("16 lanes"),
+                    part,
+                )
+            };
+            for (d, &v) in dst[c0..c0 + 16].iter_mut().zip(&lanes) {
+                *d = f32::from_bits(v);
+            }
+            c0 += 16;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = vector;
+    simd(
+        #[inline(always)]
+        || {
+            let (head, tail) = dst.split_at_mut(n);
+            for (c, d) in head.iter_mut().enumerate().skip(c0) {
+                *d = f32::from_bits(pair(part, s0[c], s1.map_or(0.0, |s| s[c])));
+            }
+            tail.fill(0.0);
+        },
+    );
+}
+
+/// [`pairs_of_right`] of the `x [K, N]` whose row `r` `row(r, buf)` writes into `buf`
+/// (`N` long; called once per row, in parallel): each pair of rows is produced into a
+/// small per-task buffer and converted from there, so `x` itself is never stored. The
+/// same bits as [`pairs_of_right`] of the stored `x`.
+fn pairs_of_produced_rows<T: Real>(
+    k: usize,
+    n: usize,
+    parts: &[Part],
+    row: impl Fn(usize, &mut [T]) + Sync,
+) -> (Scratch<f32>, usize) {
+    let kb1 = k_blocks_of(k);
+    let width = round_up(n.max(1), BLOCK);
+    let section = kb1 * 16 * width;
+    let mut out = Scratch::<f32>::new(parts.len() * section);
+    let vector = has_avx512bw();
+    let convert = |kp: usize, dst: &mut [&mut [f32]]| {
+        let (r0, r1) = (2 * kp, 2 * kp + 1);
+        if r0 >= k {
+            dst.iter_mut().for_each(|d| d.fill(0.0));
+            return;
+        }
+        let mut buf = Scratch::<T>::new(2 * n);
+        let (b0, b1) = buf.split_at_mut(n);
+        row(r0, b0);
+        if r1 < k {
+            row(r1, b1);
+        }
+        let (s0, s1) = (
+            T::as_f32(b0).expect("bf16 products take f32"),
+            T::as_f32(b1).expect("bf16 products take f32"),
+        );
+        for (d, &part) in dst.iter_mut().zip(parts) {
+            pair_row(d, s0, (r1 < k).then_some(s1), part, vector);
+        }
+    };
+    match out.chunks_mut(section).collect::<Vec<_>>().as_mut_slice() {
+        [one] => one
+            .par_chunks_mut(width)
+            .enumerate()
+            .for_each(|(kp, d)| convert(kp, &mut [d])),
+        [hi, lo] => hi
+            .par_chunks_mut(width)
+            .zip(lo.par_chunks_mut(width))
+            .enumerate()
+            .for_each(|(kp, (h, l))| convert(kp, &mut [h, l])),
+        _ => unreachable!("an activation has one or two sections"),
+    }
     (out, width)
 }
 
@@ -700,17 +817,29 @@ fn as_pairs(v: &[f32]) -> &[u32] {
     unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u32>(), v.len()) }
 }
 
-/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` converted here.
-fn amx_left(dst: &mut [f32], m: usize, a: &[u32], x: View<f32>, terms: Terms, parallel: bool) {
+/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` given as its
+/// right-operand pairs `b` (row stride `width`, [`pairs_of_right`]).
+#[allow(clippy::too_many_arguments)]
+fn amx_left(
+    dst: &mut [f32],
+    m: usize,
+    a: &[u32],
+    (k, n): (usize, usize),
+    b: &[u32],
+    width: usize,
+    terms: Terms,
+    parallel: bool,
+) {
     let (w_parts, x_parts, sweeps) = terms.tile_parts();
-    let (n, kb1) = (x.cols, k_blocks_of(x.rows));
+    let kb1 = k_blocks_of(k);
     let wkb = kb1 * w_parts.len();
     assert!(
-        a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2 && dst.len() == m * n,
+        a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2
+            && dst.len() == m * n
+            && width >= round_up(n.max(1), BLOCK)
+            && b.len() == kb1 * x_parts.len() * 16 * width,
         "AMX operand layout"
     );
-    let (b, width) = pairs_of_right(x, x_parts);
-    let b = as_pairs(&b);
     let left = |r0: usize, section: usize| Operand {
         pairs: a,
         first: ((r0 / TILE_ROWS) * wkb + section * kb1) * TILE_PAIRS,
@@ -795,12 +924,19 @@ fn run_blocks<'a>(
                 .collect()
         };
         for (r0, c0) in blocks {
-            for &(section, sections) in sweeps {
-                let (a, b) = (left(r0, section), right(c0, section));
-                // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`,
-                // which outlives every task (the parallel loop joins before return).
-                unsafe { tiles.block(a, b, sections * kb1, &out, rows, cols, r0, c0) };
-            }
+            let sweep = |&(section, sections): &(usize, usize)| Sweep {
+                a: left(r0, section),
+                b: right(c0, section),
+                k_blocks: sections * kb1,
+            };
+            let (first, second) = match sweeps {
+                [one] => (sweep(one), None),
+                [one, two] => (sweep(one), Some(sweep(two))),
+                _ => unreachable!("one or two sweeps"),
+            };
+            // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`, which
+            // outlives every task (the parallel loop joins before return).
+            unsafe { tiles.block(first, second, &out, rows, cols, r0, c0) };
         }
     };
     let chunks = split.div_ceil(CHUNK);
@@ -809,6 +945,14 @@ fn run_blocks<'a>(
     } else {
         (0..chunks).for_each(task);
     }
+}
+
+/// One sweep of the micro-kernel along `K`: the block's strips of both operands and the
+/// tile blocks to take.
+struct Sweep<'a> {
+    a: Operand<'a>,
+    b: Operand<'a>,
+    k_blocks: usize,
 }
 
 /// The output matrix of a product, shared by tasks that write disjoint parts of it.
@@ -865,9 +1009,11 @@ impl Tiles {
         }
     }
 
-    /// `out[r0 .. r0 + 32, c0 .. c0 + 32] += A B` (clipped to `rows x cols`), for `a` the
-    /// block's two 16-row strips of the left operand and `b` its two 16-column strips of
-    /// the right one, `k_blocks` tiles each.
+    /// `out[r0 .. r0 + 32, c0 .. c0 + 32] += A B` (clipped to `rows x cols`), summed over
+    /// `first` and, when given, `second`, in one pass: the output tiles are loaded once,
+    /// accumulate both sweeps, and are stored once. In each sweep `a` is the block's two
+    /// 16-row strips of the left operand and `b` its two 16-column strips of the right
+    /// one, `k_blocks` tiles each; the second sweep has the first's strides and steps.
     ///
     /// # Safety
     /// `out` must point to a live dense `rows x cols` f32 matrix (`len == rows * cols`)
@@ -875,19 +1021,27 @@ impl Tiles {
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         &self,
-        a: Operand,
-        b: Operand,
-        k_blocks: usize,
+        first: Sweep,
+        second: Option<Sweep>,
         out: &SharedOut,
         rows: usize,
         cols: usize,
         r0: usize,
         c0: usize,
     ) {
+        let (a, b) = (first.a, first.b);
+        let fits = |s: &Sweep| {
+            s.k_blocks > 0
+                && s.a.end(s.k_blocks) <= s.a.pairs.len()
+                && s.b.end(s.k_blocks) <= s.b.pairs.len()
+                && std::ptr::eq(s.a.pairs, a.pairs)
+                && std::ptr::eq(s.b.pairs, b.pairs)
+                && (s.a.stride, s.a.k_step, s.a.next) == (a.stride, a.k_step, a.next)
+                && (s.b.stride, s.b.k_step, s.b.next) == (b.stride, b.k_step, b.next)
+        };
         assert!(
-            k_blocks > 0
-                && a.end(k_blocks) <= a.pairs.len()
-                && b.end(k_blocks) <= b.pairs.len()
+            fits(&first)
+                && second.as_ref().is_none_or(fits)
                 && a.stride >= 16
                 && b.stride >= 16
                 && out.len == rows * cols
@@ -909,17 +1063,34 @@ impl Tiles {
             }
             (tmp.as_mut_ptr(), BLOCK * 4)
         };
-        let base_a = a.pairs.as_ptr();
-        let base_b = b.pairs.as_ptr();
+        let (base_a, base_b) = (a.pairs.as_ptr(), b.pairs.as_ptr());
+        // The second sweep's start pointers and tile count (0: none), and both operands'
+        // steps along `K` in bytes, read by the kernel from memory.
+        let mut plan = [0usize; 7];
+        if let Some(s) = &second {
+            // SAFETY: offsets inside the operands' slices (the `end` checks above).
+            plan[..5].copy_from_slice(&unsafe {
+                [
+                    base_a.add(s.a.first) as usize,
+                    base_a.add(s.a.first + s.a.next) as usize,
+                    base_b.add(s.b.first) as usize,
+                    base_b.add(s.b.first + s.b.next) as usize,
+                    s.k_blocks,
+                ]
+            });
+        }
+        plan[5] = a.k_step * 4;
+        plan[6] = b.k_step * 4;
         #[cfg(target_arch = "x86_64")]
         // SAFETY: tiles are configured (`Tiles::start`) as 16 rows x 64 bytes (16 pairs).
         // Each tile load reads 16 rows of 16 pairs at its operand's stride, from
-        // `first (+ next) + kb k_step` for kb < k_blocks: inside the operand's slice by
-        // the `end` check above. The C tiles are read and written at `c` with row stride
-        // `ldc`: 32 rows of 128 bytes, inside the matrix for a full block (`r0 + 32 <=
-        // rows`, `c0 + 32 <= cols`) and inside `tmp` otherwise. No other memory is
-        // touched, the stack is not used, and only the named registers change (and the
-        // flags).
+        // `first (+ next) + kb k_step` for kb < k_blocks of each sweep: inside the
+        // operand's slice by the `end` checks above (the second sweep's pointers, count
+        // and both steps come from `plan`, a live local read only). The C tiles are read
+        // and written at `c` with row stride `ldc`: 32 rows of 128 bytes, inside the
+        // matrix for a full block (`r0 + 32 <= rows`, `c0 + 32 <= cols`) and inside `tmp`
+        // otherwise. No other memory is touched, the stack is not used, and only the
+        // named registers change (and the flags).
         unsafe {
             std::arch::asm!(
                 "tileloadd tmm0, [{c} + {ldc}*1]",
@@ -931,6 +1102,7 @@ impl Tiles {
                 "tileloadd tmm2, [{t} + {ldc}*1]",
                 "add {t}, 64",
                 "tileloadd tmm3, [{t} + {ldc}*1]",
+                "xor {t}, {t}",
                 "2:",
                 "tileloadd tmm4, [{a0} + {sa}*1]",
                 "tileloadd tmm5, [{a1} + {sa}*1]",
@@ -940,12 +1112,25 @@ impl Tiles {
                 "tdpbf16ps tmm1, tmm4, tmm7",
                 "tdpbf16ps tmm2, tmm5, tmm6",
                 "tdpbf16ps tmm3, tmm5, tmm7",
-                "add {a0}, {ka}",
-                "add {a1}, {ka}",
-                "add {b0}, {kb_}",
-                "add {b1}, {kb_}",
+                "add {a0}, [{plan} + 40]",
+                "add {a1}, [{plan} + 40]",
+                "add {b0}, [{plan} + 48]",
+                "add {b1}, [{plan} + 48]",
                 "dec {kb}",
                 "jnz 2b",
+                // The second sweep, once: `t` marks it started.
+                "test {t}, {t}",
+                "jnz 3f",
+                "mov {t}, 1",
+                "mov {kb}, [{plan} + 32]",
+                "test {kb}, {kb}",
+                "jz 3f",
+                "mov {a0}, [{plan}]",
+                "mov {a1}, [{plan} + 8]",
+                "mov {b0}, [{plan} + 16]",
+                "mov {b1}, [{plan} + 24]",
+                "jmp 2b",
+                "3:",
                 "tilestored [{c} + {ldc}*1], tmm0",
                 "lea {t}, [{c} + 64]",
                 "tilestored [{t} + {ldc}*1], tmm1",
@@ -958,15 +1143,14 @@ impl Tiles {
                 c = in(reg) c,
                 ldc = in(reg) ldc,
                 t = out(reg) _,
+                plan = in(reg) plan.as_ptr(),
                 a0 = inout(reg) base_a.add(a.first) => _,
                 a1 = inout(reg) base_a.add(a.first + a.next) => _,
                 b0 = inout(reg) base_b.add(b.first) => _,
                 b1 = inout(reg) base_b.add(b.first + b.next) => _,
                 sa = in(reg) a.stride * 4,
                 sb = in(reg) b.stride * 4,
-                ka = in(reg) a.k_step * 4,
-                kb_ = in(reg) b.k_step * 4,
-                kb = inout(reg) k_blocks => _,
+                kb = inout(reg) first.k_blocks => _,
                 options(nostack),
             );
         }
@@ -1163,6 +1347,47 @@ mod tests {
                 check(kernel, terms, o, i, l, false);
                 check(kernel, terms, o, i, l, true);
             }
+        }
+    }
+
+    /// `left_product_of_rows` against `left_product` of the stored activation: the same
+    /// bits, for either kernel and term count, odd and even `K`, `N` not a multiple of 16.
+    fn check_rows(kernel: Bf16Kernel) {
+        for (o, i, l) in [(128, 128, 300), (33, 41, 77), (2, 256, 1000), (256, 6, 17)] {
+            let w = data(o * i, 1);
+            // A row producer with work of its own (the activation of a ResNet block).
+            let produce = |r: usize, row: &mut [f32]| {
+                for (c, v) in row.iter_mut().enumerate() {
+                    let x = ((r * 7919 + c * 104729) % 20011) as f32 / 7000.0 - 1.3;
+                    *v = (x * 1.7 - 0.2).max(0.0);
+                }
+            };
+            let mut x = vec![0.0f32; i * l];
+            x.chunks_mut(l)
+                .enumerate()
+                .for_each(|(r, row)| produce(r, row));
+            for terms in [Terms::One, Terms::Three] {
+                let weight = Bf16Weight::new(&w, o, i, kernel, terms);
+                let bias = data(o * l, 9);
+                let (mut stored, mut produced) = (bias.clone(), bias.clone());
+                weight.left_product(&mut stored, View::dense(&x, i, l), true);
+                weight.left_product_of_rows(&mut produced, l, produce, true);
+                let same = stored
+                    .iter()
+                    .zip(&produced)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{kernel:?} {terms:?} {o}x{i}x{l}: not the same bits");
+            }
+        }
+    }
+
+    #[test]
+    fn produced_rows_are_the_stored_product() {
+        check_rows(Bf16Kernel::Emulated);
+        if amx_available() {
+            check_rows(Bf16Kernel::Amx);
+        } else {
+            eprintln!("produced_rows_are_the_stored_product: AMX skipped, not on this machine");
         }
     }
 
