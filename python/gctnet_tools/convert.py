@@ -1,0 +1,375 @@
+"""Convert a GCT-Net PyTorch checkpoint to safetensors for the gctnet Rust engine.
+
+    python convert/convert.py model_best.pth -o gctnet.safetensors [--dtype f32|f16|bf16]
+
+Accepts the authors' training checkpoint (a dict with ``epoch``, ``state_dict``,
+``best_acc``, ``optimizer``), a bare state dict, and keys prefixed ``module.``
+(DataParallel). The file is read with ``torch.load(weights_only=True)``: a
+checkpoint can never run code while it is read.
+
+Every tensor is checked against the architecture (docs/architecture.md, key list
+testdata/gctnet-state-dict.txt) before anything is written; any
+missing, unexpected or mis-shaped tensor is reported by name and the exit code
+is non-zero, with no output file left behind. ``num_batches_tracked`` is dropped;
+every other tensor keeps its checkpoint name, the name the Rust modules ask for
+(there is no mapping table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+from safetensors.torch import save as safetensors_bytes
+
+from gctnet_tools.reference import GCTNetConfig, expected_state_dict_shapes
+
+FORMAT = "gctnet"
+FORMAT_VERSION = "1"
+DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
+DROPPED_SUFFIX = "num_batches_tracked"
+DATA_PARALLEL_PREFIX = "module."
+# Keys whose shapes determine the configuration (docs/architecture.md, "Blocks").
+CHANNELS_KEY = "ds_0.conv.0.weight"  # [C, 4, 1, 1]
+GCET_CLUSTERS_KEY = "ds_0.gc.conv_group1.3.weight"  # [M, C, 1, 1]
+GCGT_CLUSTERS_KEY = "ds_0.gsg.conv_group1.3.weight"  # [M, C, 1, 1]
+RES_BLOCK_KEY = "ds_0.res_module1.{}.left.0.weight"
+MAX_LISTED = 20
+
+
+class ConversionError(Exception):
+    """A checkpoint that cannot be converted; the message names what is wrong."""
+
+
+@dataclass
+class Summary:
+    output: Path
+    tensors: int
+    parameters: int
+    bytes: int
+    dtype: str
+    config: GCTNetConfig
+
+    def line(self) -> str:
+        return (
+            f"wrote {self.output}: {self.tensors} tensors, {self.parameters} parameters, "
+            f"{self.bytes} bytes ({self.dtype})"
+        )
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _numpy_scalar_globals() -> list:
+    """Globals needed to unpickle numpy scalars (a ``best_acc`` saved as np.float64).
+
+    These only rebuild a number from its bytes and dtype; no other global is allowed.
+    """
+    import numpy as np
+
+    found = [np.dtype]
+    for mod in ("numpy._core.multiarray", "numpy.core.multiarray"):
+        try:
+            found.append(getattr(__import__(mod, fromlist=["scalar"]), "scalar"))
+        except (ImportError, AttributeError):
+            pass
+    dtypes = getattr(np, "dtypes", None)
+    if dtypes is not None:
+        found.extend(
+            getattr(dtypes, n)
+            for n in dir(dtypes)
+            if n.endswith("DType") and n[0].isupper()
+        )
+    return found
+
+
+def deterministic_safetensors(tensors: dict, metadata: dict) -> bytes:
+    """safetensors bytes whose header has a fixed order, so equal inputs give equal files.
+
+    The library writes ``__metadata__`` from a hash map (its key order varies from
+    run to run); the header is re-serialised here with sorted metadata and tensors
+    in data order. The data section is the library's, byte for byte.
+    """
+    raw = safetensors_bytes(tensors, metadata=metadata)
+    n = int.from_bytes(raw[:8], "little")
+    header = json.loads(raw[8 : 8 + n])
+    meta = header.pop("__metadata__", {})
+    ordered = {"__metadata__": dict(sorted(meta.items()))}
+    for name in sorted(header, key=lambda k: (header[k]["data_offsets"][0], k)):
+        ordered[name] = header[name]
+    text = json.dumps(ordered, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format pads the header to 8-byte alignment
+    return len(text).to_bytes(8, "little") + text + raw[8 + n :]
+
+
+def load_checkpoint(path: Path) -> object:
+    """torch.load with weights_only=True, allowing numpy scalars in the metadata."""
+    if not path.is_file():
+        raise ConversionError(f"{path}: no such file")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as first:  # torch raises UnpicklingError or RuntimeError
+        if "numpy" not in str(first):
+            raise ConversionError(
+                f"{path}: cannot be read as a PyTorch checkpoint: {first}"
+            )
+    try:
+        with torch.serialization.safe_globals(_numpy_scalar_globals()):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as second:
+        raise ConversionError(
+            f"{path}: cannot be read as a PyTorch checkpoint: {second}"
+        )
+
+
+def _plain_number(value: object) -> Optional[str]:
+    """A checkpoint's epoch / best_acc (int, float, numpy or 1-element tensor) as text."""
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1:
+            return None
+        value = value.item()
+    elif hasattr(value, "item") and hasattr(value, "dtype"):
+        value = value.item()  # numpy scalar
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return str(int(value))
+    if isinstance(value, float):
+        return repr(float(value))
+    return None
+
+
+def split_checkpoint(obj: object, path: Path) -> tuple[dict, dict]:
+    """(state dict, extra metadata) from an authors' checkpoint or a bare state dict."""
+    if not isinstance(obj, dict):
+        raise ConversionError(
+            f"{path}: expected a checkpoint dict or a state dict, got {type(obj).__name__}"
+        )
+    meta = {}
+    if "state_dict" in obj:
+        state = obj["state_dict"]
+        if not isinstance(state, dict):
+            raise ConversionError(
+                f"{path}: 'state_dict' is a {type(state).__name__}, not a dict of tensors"
+            )
+        for key in ("epoch", "best_acc"):
+            if key in obj:
+                number = _plain_number(obj[key])
+                if number is None:
+                    raise ConversionError(
+                        f"{path}: '{key}' is not a number: {obj[key]!r}"
+                    )
+                meta[key] = number
+    else:
+        state = obj
+    not_tensors = [k for k, v in state.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors:
+        listed = ", ".join(map(str, not_tensors[:MAX_LISTED]))
+        raise ConversionError(
+            f"{path}: not a state dict: {len(not_tensors)} entries are not tensors ({listed})"
+        )
+    return state, meta
+
+
+def strip_data_parallel(state: dict) -> dict:
+    """Remove the ``module.`` prefix that torch.nn.DataParallel adds to every key."""
+    prefixed = [k for k in state if k.startswith(DATA_PARALLEL_PREFIX)]
+    if not prefixed:
+        return dict(state)
+    if len(prefixed) != len(state):
+        plain = [k for k in state if not k.startswith(DATA_PARALLEL_PREFIX)]
+        raise ConversionError(
+            f"some keys carry the DataParallel prefix '{DATA_PARALLEL_PREFIX}' and some do not "
+            f"(e.g. {prefixed[0]} and {plain[0]})"
+        )
+    return {k[len(DATA_PARALLEL_PREFIX) :]: v for k, v in state.items()}
+
+
+def infer_config(state: dict) -> GCTNetConfig:
+    """Channels, cluster counts and ResNet depth from tensor shapes; the rest from defaults.
+
+    k, keep rate and sample rate cannot be read from shapes: the architecture fixes them
+    (k = 9 is implied by GCET's two (1,3) convolutions).
+    """
+    for key in (CHANNELS_KEY, GCET_CLUSTERS_KEY, GCGT_CLUSTERS_KEY):
+        if key not in state:
+            raise ConversionError(
+                f"missing key {key} (needed to read the architecture)"
+            )
+    blocks = 0
+    while RES_BLOCK_KEY.format(blocks) in state:
+        blocks += 1
+    config = GCTNetConfig(
+        channels=int(state[CHANNELS_KEY].shape[0]),
+        gcet_clusters=int(state[GCET_CLUSTERS_KEY].shape[0]),
+        gcgt_clusters=int(state[GCGT_CLUSTERS_KEY].shape[0]),
+        res_blocks=blocks,
+    )
+    try:
+        config.validate()
+    except ValueError as e:
+        raise ConversionError(
+            f"architecture read from the tensor shapes is invalid: {e}"
+        )
+    if blocks == 0:
+        raise ConversionError(f"missing key {RES_BLOCK_KEY.format(0)}")
+    return config
+
+
+def validate(state: dict, config: GCTNetConfig) -> None:
+    """Every expected key present with its shape and a float dtype; nothing else."""
+    expected = {
+        k: shape
+        for k, (shape, _) in expected_state_dict_shapes(config).items()
+        if not k.endswith(DROPPED_SUFFIX)
+    }
+    given = {k: v for k, v in state.items() if not k.endswith(DROPPED_SUFFIX)}
+    problems = []
+    for key in sorted(set(expected) - set(given)):
+        problems.append(f"missing key {key} (expected shape {expected[key]})")
+    for key in sorted(set(given) - set(expected)):
+        problems.append(f"unexpected key {key} (shape {tuple(given[key].shape)})")
+    for key in sorted(set(expected) & set(given)):
+        shape = tuple(given[key].shape)
+        if shape != expected[key]:
+            problems.append(f"wrong shape for {key}: {shape}, expected {expected[key]}")
+        elif not given[key].is_floating_point():
+            problems.append(
+                f"wrong dtype for {key}: {given[key].dtype}, expected floating point"
+            )
+    if problems:
+        more = len(problems) - MAX_LISTED
+        lines = problems[:MAX_LISTED] + ([f"... and {more} more"] if more > 0 else [])
+        raise ConversionError(
+            f"checkpoint does not match GCT-Net (channels {config.channels}, clusters "
+            f"{config.gcet_clusters}/{config.gcgt_clusters}): {len(problems)} problem(s):\n  "
+            + "\n  ".join(lines)
+        )
+
+
+def convert(src: Path, dst: Path, dtype: str = "f32") -> Summary:
+    """Validate ``src`` and write ``dst`` (atomically: a temp file renamed into place)."""
+    src, dst = Path(src), Path(dst)
+    if dtype not in DTYPES:
+        raise ConversionError(
+            f"unknown dtype {dtype!r}; choose one of {sorted(DTYPES)}"
+        )
+    state, extra = split_checkpoint(load_checkpoint(src), src)
+    state = strip_data_parallel(state)
+    config = infer_config(state)
+    validate(state, config)
+
+    target = DTYPES[dtype]
+    tensors = {}
+    for key, value in state.items():
+        if key.endswith(DROPPED_SUFFIX):
+            continue
+        cast = value.detach().to(target).contiguous()
+        if not torch.isfinite(cast).all():
+            where = (
+                "is not finite"
+                if not torch.isfinite(value).all()
+                else f"overflows {dtype}"
+            )
+            raise ConversionError(f"tensor {key} {where}")
+        tensors[key] = cast
+
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": json.dumps(config.to_dict(), sort_keys=True),
+        "dtype": dtype,
+        "source_sha256": sha256_of(src),
+        "source_file": src.name,
+        **extra,
+    }
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{dst.name}.", suffix=".tmp", dir=dst.parent)
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(deterministic_safetensors(tensors, metadata))
+        # mkstemp creates the file 0600; give it the mode a plain open() would.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, dst)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return Summary(
+        output=dst,
+        tensors=len(tensors),
+        parameters=sum(math.prod(t.shape) for t in tensors.values()),
+        bytes=dst.stat().st_size,
+        dtype=dtype,
+        config=config,
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="convert.py",
+        description=(
+            "Convert a GCT-Net PyTorch checkpoint to a .safetensors file for the gctnet\n"
+            "Rust engine. Accepted inputs: the authors' training checkpoint (model_best.pth,\n"
+            "a dict with epoch/state_dict/best_acc/optimizer), a bare state dict, or a\n"
+            "DataParallel state dict whose keys start with 'module.'.\n\n"
+            "Every tensor is checked against the GCT-Net architecture first (channels and\n"
+            "cluster counts are read from the tensor shapes); on any missing, unexpected or\n"
+            "mis-shaped tensor the problem is printed, nothing is written and the exit code\n"
+            "is 1."
+        ),
+        epilog=(
+            "example:\n"
+            "  python convert/convert.py model_best.pth -o gctnet.safetensors\n"
+            "  python convert/convert.py model_best.pth -o gctnet-f16.safetensors --dtype f16\n\n"
+            "The checkpoint is loaded with torch.load(weights_only=True): it cannot run code.\n"
+            "num_batches_tracked is dropped; every other tensor keeps its checkpoint name.\n"
+            "The output's metadata records the architecture, the dtype, the source file's\n"
+            "sha256 and, when present, its epoch and best_acc."
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("checkpoint", type=Path, help="input .pth / .pt / .tar checkpoint")
+    p.add_argument(
+        "-o", "--output", type=Path, required=True, help="output .safetensors file"
+    )
+    p.add_argument(
+        "--dtype",
+        choices=sorted(DTYPES),
+        default="f32",
+        help="storage precision of the output tensors (default: f32, lossless for "
+        "float32 checkpoints; f16/bf16 halve the file)",
+    )
+    return p
+
+
+def main(argv: Optional[list] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        summary = convert(args.checkpoint, args.output, args.dtype)
+    except ConversionError as e:
+        print(f"convert.py: error: {e}", file=sys.stderr)
+        return 1
+    print(summary.line())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
