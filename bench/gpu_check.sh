@@ -5,14 +5,15 @@
 #   bench/gpu_check.sh [OUT_DIR]        (default OUT_DIR: bench/results/gpu)
 #
 # Needs: the CUDA toolkit (nvcc on PATH, for candle's kernels), a Rust toolchain, and a
-# Python with torch (CUDA build), numpy and safetensors for the PyTorch side.
+# Python with torch (CUDA build), numpy and safetensors for the PyTorch side, and the
+# gctnet_tools package installed from python/ (`pip install --no-build-isolation -e python`).
 #
 # Offline machines: vendor the crates on a machine with internet first,
 #   cargo vendor --versioned-dirs vendor > .cargo/config.toml
 # and copy the repository with vendor/ and .cargo/config.toml; cargo then builds from
 # vendor/ without the network (`--offline` below). The Python packages come from
-# `pip download -r convert/requirements.txt -d wheels` and
-# `pip install --no-index --find-links wheels -r convert/requirements.txt`.
+# `pip download -r python/requirements.txt -d wheels` and
+# `pip install --no-index --find-links wheels -r python/requirements.txt`.
 #
 # Environment: GCTNET_GPU_RUNS (timed runs, default 10), GCTNET_GPU_WARMUP (default 3),
 # PYTHON (default python3), CARGO_FLAGS (e.g. --offline).
@@ -71,8 +72,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path("bench").resolve()))
-from torch_forward import load  # noqa: E402
+from gctnet_tools.bench.torch_forward import load
 
 weights, path, warmup, runs = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 x = torch.from_numpy(np.load(path)).cuda()

@@ -1,7 +1,8 @@
-"""Train GCT-Net (convert/reference.py) on synthetic pairs (convert/synthetic.py).
+"""Train GCT-Net (gctnet_tools.reference) on synthetic pairs (gctnet_tools.synthetic).
 
-    .venv/bin/python convert/train.py --out scratch/train --iterations 500000 \
-        [--device cuda --bf16 --tf32] [--batch-size 32] [--n 2000] [--time-budget 600] [--resume]
+    .venv/bin/python -m gctnet_tools.training --out scratch/train --iterations 500000 \
+        [--device cuda --bf16 --tf32] [--batch-size 32] [--n 2000] [--time-budget 600] \
+        [--resume]
 
 Objective (paper, "Loss function"; the CLNet-family training code it follows):
 * L = sum over the 4 logits [ds_0.w0, ds_0.w1, ds_1.w0, ds_1.w1] of a balanced

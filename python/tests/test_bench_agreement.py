@@ -1,5 +1,6 @@
-"""The benchmark's agreement metrics (bench/agreement.py) and the parts of the OpenVINO
-export that must not change a value (bench/export_openvino.py), without OpenVINO."""
+"""The benchmark's agreement metrics (gctnet_tools.bench.agreement) and the parts of the
+OpenVINO export that must not change a value (gctnet_tools.bench.export_openvino),
+without OpenVINO."""
 
 import math
 from unittest import mock

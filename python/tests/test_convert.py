@@ -242,7 +242,7 @@ def test_config_is_inferred_from_shapes(tmp_path, capsys):
 
 
 def test_command_line_help_and_exit_codes(tmp_path, state):
-    script = REPO / "python" / "gctnet_tools" / "convert.py"
+    script = REPO / "convert" / "convert.py"  # the documented command
     res = subprocess.run(
         [sys.executable, script, "--help"], capture_output=True, text=True
     )

@@ -11,9 +11,8 @@ import h5py
 import numpy as np
 import pytest
 
-from gctnet_tools.evaluation import metrics
+from gctnet_tools.evaluation import metrics, opencv_baselines
 from gctnet_tools.fixtures import eval_data
-from gctnet_tools.evaluation import opencv_baselines
 
 TESTDATA = pathlib.Path(__file__).resolve().parents[2] / "testdata"
 

@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 import torch
-from gctnet_tools import REPO
 from safetensors import safe_open
 from safetensors.torch import load_file
 
+from gctnet_tools import REPO
 from gctnet_tools.fixtures import golden as make_golden
 from gctnet_tools.reference import GCTNet, GCTNetConfig
 

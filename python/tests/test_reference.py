@@ -1,4 +1,4 @@
-"""Tests of convert/reference.py against independent truth: the committed key list,
+"""Tests of gctnet_tools.reference against independent truth: the committed key list,
 brute-force numpy computations, torch's own multi-head attention, and the
 geometry of a noise-free synthetic scene."""
 
@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from gctnet_tools import REPO
 
-from gctnet_tools import reference
+from gctnet_tools import REPO, reference
 from gctnet_tools.reference import GCTNet, GCTNetConfig
 
 KEY_LIST = REPO / "testdata" / "gctnet-state-dict.txt"

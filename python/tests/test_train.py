@@ -8,10 +8,8 @@ import pathlib
 import pytest
 import torch
 
+from gctnet_tools import reference, synthetic, training
 from gctnet_tools.evaluation import evaluate
-from gctnet_tools import reference
-from gctnet_tools import synthetic
-from gctnet_tools import training
 
 TOY = {"channels": 16, "gcet_clusters": 8, "gcgt_clusters": 16, "res_blocks": 1}
 

@@ -1,6 +1,6 @@
 """What the timing programs share without importing an engine: their flags and input,
 peak memory, and writing one pair's outputs under gct-infer's field names for
-bench/agreement.py."""
+agreement."""
 
 from __future__ import annotations
 

@@ -1,7 +1,8 @@
-"""Exports the PyTorch reference (convert/reference.py, on converted weights) to an
-OpenVINO IR for one fixed input shape [B, 1, N, 4], for bench/openvino_forward.py.
+"""Exports the PyTorch reference (gctnet_tools.reference, on converted weights) to an
+OpenVINO IR for one fixed input shape [B, 1, N, 4], for openvino_forward.
 
-    python bench/export_openvino.py --weights W.safetensors --batch 1 --n 2000 --out m.xml
+    python -m gctnet_tools.bench.export_openvino --weights W.safetensors \
+        --batch 1 --n 2000 --out m.xml
 
 The IR is the network from the input to the weighted eight-point system A [B, 9, 9]; its
 outputs are ds_0's logits w0 and w1 [B, N], ds_0's kept indices [B, N/2] and A. Two parts
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 # reference.py's EPISYM_EPS, copied so that the timing process need not import torch
-# (convert/tests/test_bench_agreement.py checks that they are equal).
+# (python/tests/test_bench_agreement.py checks that they are equal).
 EPISYM_EPS = 1e-15
 
 

@@ -1,9 +1,9 @@
-"""Times the PyTorch reference exported to OpenVINO (bench/export_openvino.py) on CPU, the
-way bench/torch_forward.py times PyTorch: warm-up runs, then timed runs of the same
-input, in one process, a pinned thread count. Prints one JSON object.
+"""Times the PyTorch reference exported to OpenVINO (export_openvino) on CPU, the way
+torch_forward times PyTorch: warm-up runs, then timed runs of the same input, in one
+process, a pinned thread count. Prints one JSON object.
 
-    python bench/openvino_forward.py --weights W.safetensors --input pairs.npy --threads 2 \
-        --precision bf16
+    python -m gctnet_tools.bench.openvino_forward --weights W.safetensors \
+        --input pairs.npy --threads 2 --precision bf16
 
 `--precision` is OpenVINO's INFERENCE_PRECISION_HINT on CPU: f32, or bf16 (AMX or
 AVX-512 BF16 where the CPU has them). One timed run is the IR (input to the eight-point

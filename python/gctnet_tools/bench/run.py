@@ -1,8 +1,8 @@
 """Side-by-side CPU benchmark of the Rust engine (`gct-infer bench`), the PyTorch
-reference (`convert/reference.py`, via bench/torch_forward.py) and the reference exported
-to OpenVINO in f32 and bf16 (bench/openvino_forward.py), on the same converted weights,
-the same inputs and the same thread count; and how far each engine's outputs are from a
-float64 run of the reference (bench/agreement.py).
+reference (`gctnet_tools.reference`, via torch_forward) and the reference exported to
+OpenVINO in f32 and bf16 (openvino_forward), on the same converted weights, the same
+inputs and the same thread count; and how far each engine's outputs are from a float64
+run of the reference (agreement).
 
 For every (N, B) the engines run in fresh processes, alternating (gct-infer, PyTorch,
 OpenVINO f32, OpenVINO bf16, gct-infer, ...), each process doing warm-up runs and then

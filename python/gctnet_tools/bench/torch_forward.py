@@ -1,11 +1,12 @@
-"""Times the PyTorch reference (convert/reference.py) on converted weights, the way
+"""Times the PyTorch reference (gctnet_tools.reference) on converted weights, the way
 `gct-infer bench` times the Rust engine: warm-up runs, then timed runs of the same input,
 in one process, eval mode, no autograd, a pinned thread count. Prints one JSON object.
 
-    python bench/torch_forward.py --weights W.safetensors --input pairs.npy --threads 2
+    python -m gctnet_tools.bench.torch_forward --weights W.safetensors \
+        --input pairs.npy --threads 2
 
-`--dtype f64` runs the reference in float64 (the truth of bench/agreement.py); `--dump`
-writes the last run's outputs for it.
+`--dtype f64` runs the reference in float64 (the truth of agreement); `--dump` writes the
+last run's outputs for it.
 """
 
 from __future__ import annotations

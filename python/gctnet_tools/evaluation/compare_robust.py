@@ -1,7 +1,8 @@
 """Robust pose of gct-infer side by side with OpenCV's on the same correspondences.
 
-    .venv/bin/python convert/compare_robust.py [--bin target/release/gct-infer] \
-        [--runs 10] [--sets motorcycle robust_cases synthetic] [--json out.json]
+    .venv/bin/python -m gctnet_tools.evaluation.compare_robust \
+        [--bin target/release/gct-infer] [--runs 10]
+        [--sets motorcycle robust_cases synthetic] [--json out.json]
 
 Methods, each over --runs repetitions (gct-infer: --seed 0..runs-1; OpenCV, whose seed
 is fixed: the correspondences in runs shuffled orders, the mask mapped back):

@@ -1,14 +1,14 @@
 """Evaluate GCT-Net against OpenCV RANSAC and USAC_MAGSAC, one command.
 
-    .venv/bin/python convert/evaluate.py --model trained=scratch/train/model_best.pth \
-        --model random=random:0 [--pairs 64] [--n 2000] [--json out.json]
+    .venv/bin/python -m gctnet_tools.evaluation.evaluate \
+        --model trained=scratch/train/model_best.pth --model random=random:0 [--pairs 64] [--n 2000] [--json out.json]
 
 Datasets: the fixed held-out synthetic set (synthetic.validation_set, seed
 synthetic.VALIDATION_SEED) and the bundled real pair testdata/motorcycle/.
 A model is `name=PATH` with PATH an authors'-format checkpoint (.pth/.pt, the
 `state_dict` inside is used), a converted `.safetensors`, or `random:SEED` for a
 freshly initialised network. Models run through the PyTorch reference
-(convert/reference.py) in float32 on the CPU unless --device says otherwise.
+(gctnet_tools.reference) in float32 on the CPU unless --device says otherwise.
 
 Metrics (docs/architecture.md, "Pose, as the authors' evaluation computes it"):
 * mAP@X: mean over thresholds 5, 10, ..., X deg of the share of pairs with

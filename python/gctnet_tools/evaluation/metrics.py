@@ -1,10 +1,10 @@
 """The summary metrics of `gct-infer eval`, in Python, on per-pair errors and masks.
 
 The authors' mAP (`evaluate.map_scores`) and per-pair precision / recall / F1
-(`evaluate.prf`) come from convert/evaluate.py unchanged; this module adds the exact
-AUC that SuperGlue-style papers report, the medians, and the summary with the keys of
-`gct-infer eval --json`, so the OpenCV baselines (convert/opencv_baselines.py) and the
-Rust metrics (tests/eval.rs) are measured with one set of formulas.
+(`evaluate.prf`) come from gctnet_tools.evaluation.evaluate unchanged; this module adds
+the exact AUC that SuperGlue-style papers report, the medians, and the summary with the
+keys of `gct-infer eval --json`, so the OpenCV baselines (opencv_baselines) and the Rust
+metrics (tests/eval.rs) are measured with one set of formulas.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """OpenCV `findEssentialMat` + `recoverPose` baselines on the data `gct-infer eval` reads.
 
-    .venv/bin/python convert/opencv_baselines.py testdata/stereo_pairs \
+    .venv/bin/python -m gctnet_tools.evaluation.opencv_baselines testdata/stereo_pairs \
         [more DATA ...] [--orders 10] [--limit K] [--json out.json] [--markdown] \
         [--methods RANSAC,USAC_MAGSAC,USAC_ACCURATE] [--settings default,0.9999/10k]
 
@@ -9,17 +9,16 @@ OANet-format HDF5 file (groups `xs`, `ys`, `Rs`, `ts`), as for `gct-infer eval`.
 
 Per pair: `cv2.findEssentialMat` on the camera-normalised points with identity K and
 threshold 1e-3 (the authors' RANSAC baseline), then `recoverPose` on its inlier mask
-(identity K, distance threshold 50, as convert/evaluate.py has it). Methods RANSAC,
-USAC_MAGSAC and USAC_ACCURATE, each at OpenCV's defaults (confidence 0.999, 1000
+(identity K, distance threshold 50, as gctnet_tools.evaluation.evaluate has it).
+Methods RANSAC, USAC_MAGSAC and USAC_ACCURATE, each at OpenCV's defaults (confidence 0.999, 1000
 iterations) and at confidence 0.9999 with 10 000 iterations. OpenCV's random seed is
 fixed, so each configuration runs on `--orders` shuffled input orders (the shuffle is
 seeded by its index; OpenCV's RNG is reset before each order), and every metric is
 reported as the mean and standard deviation over orders. `--methods` and `--settings`
 pick a subset of the configurations (all six by default).
 
-Metrics and JSON keys are those of `gct-infer eval --json` (convert/metrics.py:
-the authors' mAP and P/R/F from convert/evaluate.py, SuperGlue's AUC, medians in
-degrees); `ms_per_pair` is the wall time of findEssentialMat + recoverPose.
+Metrics and JSON keys are those of `gct-infer eval --json` (metrics: the authors' mAP
+and P/R/F from evaluate, SuperGlue's AUC, medians in degrees); `ms_per_pair` is the wall time of findEssentialMat + recoverPose.
 """
 
 from __future__ import annotations
