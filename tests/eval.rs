@@ -1,6 +1,7 @@
 //! Evaluation: the summary metrics equal the authors' formulas as Python computes them
 //! (python/gctnet_tools/evaluation/metrics.py on the formulas of
-//! python/gctnet_tools/evaluation/evaluate.py, numbers made by convert/make_eval_data.py), the OANet-format HDF5 reader returns what h5py wrote
+//! python/gctnet_tools/evaluation/evaluate.py, numbers made by
+//! convert/make_eval_data.py), the OANet-format HDF5 reader returns what h5py wrote
 //! (default and `libver='latest'` layouts), the `.npz` directory reader, and
 //! `gct-infer eval`: its JSON keys, per-pair output, and a clear error naming file,
 //! group and pair for every kind of malformed input (or a count with `--skip-bad`).
