@@ -5,7 +5,7 @@
 //! | part | here |
 //! |---|---|
 //! | sampler | [`UniformSampler`], or [`OrderedSampler`] (PROSAC, Chum & Matas 2005) when per-match scores are given |
-//! | minimal solver | Nistér's five-point solver from kornia-3d ([`five_point`]) |
+//! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; [`five_point`] on a sample of indices) |
 //! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
 //! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
@@ -27,6 +27,7 @@
 //! ```
 
 mod degeneracy;
+mod five_point;
 mod local_optimisation;
 mod sampler;
 mod scorer;
@@ -35,6 +36,7 @@ mod sprt;
 mod termination;
 
 pub use degeneracy::check_input;
+pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
 pub use local_optimisation::local_optimisation;
 pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
 pub use scorer::{Model, Scorer};

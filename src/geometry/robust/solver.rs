@@ -1,11 +1,12 @@
-//! The minimal solver: Nistér's five-point algorithm (TPAMI 2004) as kornia-3d implements
-//! it, behind nalgebra types. kornia's algebra types wrap glam matrices; both store
-//! 3x3 matrices column-major, which is what the conversions below rely on.
+//! The minimal solver behind the search ([`five_point_essentials`], Nistér's algorithm),
+//! and the conversions to kornia-3d's glam-based algebra types that local optimisation
+//! needs: both store 3x3 matrices column-major, which the conversions rely on.
 
-use kornia_algebra::{Mat3F64, Vec2F64};
+use kornia_algebra::Mat3F64;
 use nalgebra::Matrix3;
 
 use super::super::Correspondence;
+use super::five_point::five_point_essentials;
 use super::SAMPLE_SIZE;
 
 pub(crate) fn to_kornia(m: &Matrix3<f64>) -> Mat3F64 {
@@ -18,20 +19,14 @@ pub(crate) fn from_kornia(m: Mat3F64) -> Matrix3<f64> {
     Matrix3::from_column_slice(&cols)
 }
 
-/// The essential matrices (up to ten) consistent with the five correspondences
-/// `corr[sample[i]]`, appended to `out`. A degenerate sample (repeated or coplanar
-/// rays, no real root) appends none.
+/// The essential matrices (up to ten, unit Frobenius norm) consistent with the five
+/// correspondences `corr[sample[i]]`, appended to `out`. A degenerate sample (repeated
+/// or coplanar rays, no real root) appends none.
 pub fn five_point(
     corr: &[Correspondence],
     sample: &[usize; SAMPLE_SIZE],
     out: &mut Vec<Matrix3<f64>>,
 ) {
-    let x1 = sample.map(|i| Vec2F64::new(corr[i][0], corr[i][1]));
-    let x2 = sample.map(|i| Vec2F64::new(corr[i][2], corr[i][3]));
-    out.extend(
-        kornia_3d::pose::essential_5pt(&x1, &x2)
-            .into_iter()
-            .filter(|e| e.is_finite())
-            .map(from_kornia),
-    );
+    let points = sample.map(|i| corr[i]);
+    out.extend_from_slice(five_point_essentials(&points).as_slice());
 }
