@@ -7,8 +7,9 @@
 use std::path::PathBuf;
 
 use gctnet::geometry::robust::{
-    five_point, iterations_needed, iterations_needed_sprt, local_optimisation, Model,
-    OrderedSampler, Sampler, Scorer, Sprt, UniformSampler, SAMPLE_SIZE,
+    five_point, five_point_essentials, iterations_needed, iterations_needed_sprt,
+    local_optimisation, Model, OrderedSampler, Sampler, Scorer, Sprt, UniformSampler,
+    MAX_SOLUTIONS, SAMPLE_SIZE,
 };
 mod common;
 
@@ -453,4 +454,109 @@ fn local_optimisation_improves_minimal_models() {
         before.len()
     );
     assert!(a < 0.5 * b, "local optimisation did not improve the pose");
+}
+
+/// Five noise-free correspondences of a random scene (points 2-10 units in front of the
+/// first camera, a rotation up to ~30 degrees about a random axis, a unit baseline) and
+/// the true E, unit norm.
+fn random_minimal_sample(rng: &mut rand::rngs::StdRng) -> ([Correspondence; 5], Matrix3<f64>) {
+    use rand::RngExt;
+    let mut unit = || rng.random_range(-1.0..1.0);
+    let r = nalgebra::Rotation3::new(Vector3::new(unit(), unit(), unit()) * 0.5).into_inner();
+    let t = Vector3::new(unit(), unit(), unit()).normalize();
+    let pts = std::array::from_fn(|_| {
+        let x = Vector3::new(unit(), unit(), 1.0) * (6.0 + 4.0 * unit());
+        let y = r * x + t;
+        [x[0] / x[2], x[1] / x[2], y[0] / y[2], y[1] / y[2]]
+    });
+    let e = t.cross_matrix() * r;
+    (pts, e / e.norm())
+}
+
+/// The largest violation of the epipolar constraints on the sample and of the
+/// essential-matrix constraints `2 E E^T E - tr(E E^T) E = 0`, `det E = 0` (unit-norm E).
+fn essential_residual(e: &Matrix3<f64>, pts: &[Correspondence; 5]) -> f64 {
+    let epipolar = pts
+        .iter()
+        .map(|p| {
+            (Vector3::new(p[2], p[3], 1.0).transpose() * e * Vector3::new(p[0], p[1], 1.0))[0].abs()
+        })
+        .fold(0.0, f64::max);
+    let eet = e * e.transpose();
+    let trace = (2.0 * eet * e - eet.trace() * e).amax();
+    epipolar.max(trace).max(e.determinant().abs())
+}
+
+#[test]
+fn five_point_random_scenes_true_e_and_constraints() {
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let (mut found, mut worst, mut total) = (0, 0.0_f64, 0);
+    let samples = 500;
+    for _ in 0..samples {
+        let (pts, truth) = random_minimal_sample(&mut rng);
+        let sols = five_point_essentials(&pts);
+        let sols = sols.as_slice();
+        assert!(sols.len() <= MAX_SOLUTIONS);
+        found += sols.iter().any(|e| dist_up_to_sign(e, &truth) < 1e-9) as usize;
+        for e in sols {
+            assert!((e.norm() - 1.0).abs() < 1e-12);
+            worst = worst.max(essential_residual(e, &pts));
+        }
+        total += sols.len();
+    }
+    println!("five-point: true E to 1e-9 in {found} / {samples} samples, {total} solutions, worst residual {worst:.1e}");
+    assert!(
+        found >= samples - 2,
+        "true E found in only {found} of {samples} samples"
+    );
+    assert!(
+        worst < 1e-9,
+        "a returned E violates the constraints by {worst:e}"
+    );
+}
+
+#[test]
+fn five_point_agrees_with_kornia() {
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let samples = 500;
+    let (mut same, mut theirs_exact, mut theirs_missing) = (0, 0, 0);
+    for _ in 0..samples {
+        let (pts, _) = random_minimal_sample(&mut rng);
+        let ours = five_point_essentials(&pts);
+        let ours = ours.as_slice();
+        let x1 = pts.map(|p| kornia_algebra::Vec2F64::new(p[0], p[1]));
+        let x2 = pts.map(|p| kornia_algebra::Vec2F64::new(p[2], p[3]));
+        let theirs: Vec<Matrix3<f64>> = kornia_3d::pose::essential_5pt(&x1, &x2)
+            .into_iter()
+            .map(|m| {
+                let cols: [f64; 9] = m.into();
+                let m = Matrix3::from_column_slice(&cols);
+                m / m.norm()
+            })
+            .collect();
+        let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {
+            a.iter()
+                .all(|x| b.iter().any(|y| dist_up_to_sign(x, y) < 1e-6))
+        };
+        same += (covered(ours, &theirs) && covered(&theirs, ours)) as usize;
+        // Every solution of kornia's that is exact to 1e-10 is one of ours.
+        for t in theirs
+            .iter()
+            .filter(|t| essential_residual(t, &pts) < 1e-10)
+        {
+            theirs_exact += 1;
+            theirs_missing += !ours.iter().any(|e| dist_up_to_sign(e, t) < 1e-6) as usize;
+        }
+    }
+    println!("five-point: same solution set as kornia-3d on {same} / {samples} samples; {theirs_missing} of kornia's {theirs_exact} exact solutions missing from ours");
+    assert!(
+        theirs_missing * 100 <= theirs_exact,
+        "{theirs_missing} of {theirs_exact} missing"
+    );
+    assert!(
+        same * 100 >= 95 * samples,
+        "same set on only {same} of {samples}"
+    );
 }

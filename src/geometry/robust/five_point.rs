@@ -506,29 +506,37 @@ fn residuals(cubics: &[Cubic; 10], xyz: [f64; 3]) -> ([f64; 10], [[f64; 3]; 10])
     (r, jac)
 }
 
-/// One Gauss-Newton step on the ten cubic constraints themselves, kept where it lowers
-/// their residual: the tenth-degree polynomial's coefficients carry the rounding of the
-/// elimination, the constraints do not.
-fn polish(cubics: &[Cubic; 10], xyz: [f64; 3]) -> [f64; 3] {
-    let (r, jac) = residuals(cubics, xyz);
-    let mut jtj = Matrix3::zeros();
-    let mut jtr = nalgebra::Vector3::zeros();
-    for (ri, ji) in r.iter().zip(&jac) {
-        let j = nalgebra::Vector3::from(*ji);
-        jtj += j * j.transpose();
-        jtr += j * *ri;
-    }
-    let Some(delta) = jtj.lu().solve(&jtr) else {
-        return xyz;
-    };
-    let next = [xyz[0] - delta[0], xyz[1] - delta[1], xyz[2] - delta[2]];
+/// Gauss-Newton steps on the ten cubic constraints themselves, each kept only where it
+/// lowers their residual (at most [`POLISH_STEPS`]): the tenth-degree polynomial's
+/// coefficients carry the rounding of the elimination, the constraints do not.
+fn polish(cubics: &[Cubic; 10], mut xyz: [f64; 3]) -> [f64; 3] {
     let norm = |r: &[f64; 10]| r.iter().map(|a| a * a).sum::<f64>();
-    if norm(&residuals(cubics, next).0) < norm(&r) {
-        next
-    } else {
-        xyz
+    let (mut r, mut jac) = residuals(cubics, xyz);
+    for _ in 0..POLISH_STEPS {
+        let mut jtj = Matrix3::zeros();
+        let mut jtr = nalgebra::Vector3::zeros();
+        for (ri, ji) in r.iter().zip(&jac) {
+            let j = nalgebra::Vector3::from(*ji);
+            jtj += j * j.transpose();
+            jtr += j * *ri;
+        }
+        let Some(delta) = jtj.lu().solve(&jtr) else {
+            break;
+        };
+        let next = [xyz[0] - delta[0], xyz[1] - delta[1], xyz[2] - delta[2]];
+        let (r_next, jac_next) = residuals(cubics, next);
+        if norm(&r_next).partial_cmp(&norm(&r)) != Some(std::cmp::Ordering::Less) {
+            break;
+        }
+        (xyz, r, jac) = (next, r_next, jac_next);
     }
+    xyz
 }
+
+/// Gauss-Newton steps of [`polish`]: one takes a root from the polynomial's precision
+/// (about 1e-8 at worst) to the constraints' (1e-15); the rest is for the rare root
+/// further off.
+const POLISH_STEPS: usize = 3;
 
 /// The essential matrices consistent with five correspondences (camera-normalised,
 /// `x2^T E x1 = 0`), each of unit Frobenius norm, sign arbitrary. A degenerate sample
