@@ -77,7 +77,7 @@ fn main() {
     let kornia = start.elapsed().as_secs_f64() / n as f64;
 
     let dist = |a: &Matrix3<f64>, b: &Matrix3<f64>| (a - b).amax().min((a + b).amax());
-    let (mut true_found, mut same_set) = (0, 0);
+    let (mut true_found, mut kornia_true_found, mut same_set) = (0, 0, 0);
     for ((p, truth), (x1, x2)) in samples.iter().zip(&kornia_in) {
         let ours = five_point_essentials(p);
         let ours = ours.as_slice();
@@ -89,9 +89,8 @@ fn main() {
                 m / m.norm()
             })
             .collect();
-        if ours.iter().any(|e| dist(e, truth) < 1e-9) {
-            true_found += 1;
-        }
+        true_found += ours.iter().any(|e| dist(e, truth) < 1e-9) as usize;
+        kornia_true_found += theirs.iter().any(|e| dist(e, truth) < 1e-9) as usize;
         let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {
             a.iter().all(|x| b.iter().any(|y| dist(x, y) < 1e-6))
         };
@@ -99,47 +98,6 @@ fn main() {
             same_set += 1;
         }
     }
-    // debug histogram
-    let mut hist_o = [0usize; 8];
-    let mut hist_k = [0usize; 8];
-    for ((p, truth), (x1, x2)) in samples.iter().zip(&kornia_in) {
-        let o = five_point_essentials(p);
-        let bo = o
-            .as_slice()
-            .iter()
-            .map(|e| dist(e, truth))
-            .fold(f64::INFINITY, f64::min);
-        let bk = kornia_3d::pose::essential_5pt(x1, x2)
-            .into_iter()
-            .map(|m| {
-                let c: [f64; 9] = m.into();
-                let m = Matrix3::from_column_slice(&c);
-                dist(&(m / m.norm()), truth)
-            })
-            .fold(f64::INFINITY, f64::min);
-        let bin = |d: f64| {
-            if d < 1e-12 {
-                0
-            } else if d < 1e-10 {
-                1
-            } else if d < 1e-9 {
-                2
-            } else if d < 1e-8 {
-                3
-            } else if d < 1e-6 {
-                4
-            } else if d < 1e-3 {
-                5
-            } else if d.is_finite() {
-                6
-            } else {
-                7
-            }
-        };
-        hist_o[bin(bo)] += 1;
-        hist_k[bin(bk)] += 1;
-    }
-    println!("bins <1e-12,<1e-10,<1e-9,<1e-8,<1e-6,<1e-3,finite,none\nours {hist_o:?}\nkornia {hist_k:?}");
     println!("{n} samples");
     println!(
         "ours:   {:.2} us/call, {:.2} solutions/call",
@@ -151,5 +109,6 @@ fn main() {
         kornia * 1e6,
         kornia_count as f64 / n as f64
     );
-    println!("true E among ours to 1e-9: {true_found} / {n}; same solution set as kornia (1e-6): {same_set} / {n}");
+    println!("true E among the solutions to 1e-9: ours {true_found} / {n}, kornia {kornia_true_found} / {n}");
+    println!("same solution set (1e-6): {same_set} / {n}");
 }

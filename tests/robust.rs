@@ -7,9 +7,9 @@
 use std::path::PathBuf;
 
 use gctnet::geometry::robust::{
-    five_point, five_point_essentials, iterations_needed, iterations_needed_sprt,
-    local_optimisation, Model, OrderedSampler, Sampler, Scorer, Sprt, UniformSampler,
-    MAX_SOLUTIONS, SAMPLE_SIZE,
+    five_point, five_point_essentials, in_front, iterations_needed, iterations_needed_sprt,
+    local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler, Scorer, Sprt,
+    UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
 };
 mod common;
 
@@ -457,17 +457,20 @@ fn local_optimisation_improves_minimal_models() {
 }
 
 /// Five noise-free correspondences of a random scene (points 2-10 units in front of the
-/// first camera, a rotation up to ~30 degrees about a random axis, a unit baseline) and
+/// first camera and in front of the second, a rotation up to ~30 degrees about a random axis, a unit baseline) and
 /// the true E, unit norm.
 fn random_minimal_sample(rng: &mut rand::rngs::StdRng) -> ([Correspondence; 5], Matrix3<f64>) {
     use rand::RngExt;
     let mut unit = || rng.random_range(-1.0..1.0);
     let r = nalgebra::Rotation3::new(Vector3::new(unit(), unit(), unit()) * 0.5).into_inner();
     let t = Vector3::new(unit(), unit(), unit()).normalize();
-    let pts = std::array::from_fn(|_| {
+    let pts = std::array::from_fn(|_| loop {
         let x = Vector3::new(unit(), unit(), 1.0) * (6.0 + 4.0 * unit());
         let y = r * x + t;
-        [x[0] / x[2], x[1] / x[2], y[0] / y[2], y[1] / y[2]]
+        // In front of both cameras.
+        if y[2] > 0.5 {
+            break [x[0] / x[2], x[1] / x[2], y[0] / y[2], y[1] / y[2]];
+        }
     });
     let e = t.cross_matrix() * r;
     (pts, e / e.norm())
@@ -559,4 +562,33 @@ fn five_point_agrees_with_kornia() {
         same * 100 >= 95 * samples,
         "same set on only {same} of {samples}"
     );
+}
+
+#[test]
+fn cheirality_checks_accept_the_true_pose_only() {
+    use rand::SeedableRng;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for _ in 0..200 {
+        let (pts, truth) = random_minimal_sample(&mut rng);
+        assert!(oriented_epipolar(&truth, &pts));
+        // Of the four decompositions of the true E, only the true pose (which the
+        // sample's generator used) puts all five points in front.
+        let poses = decompose_essential(&truth).unwrap();
+        let all_in_front: Vec<bool> = poses
+            .iter()
+            .map(|p| pts.iter().all(|c| in_front(p, c)))
+            .collect();
+        assert_eq!(all_in_front.iter().filter(|&&b| b).count(), 1);
+    }
+    // Robust estimation with the cheirality option still recovers the pose.
+    let c = robust_cases()
+        .into_iter()
+        .find(|c| c.outlier_share > 0.4)
+        .expect("a case");
+    let opts = RobustOptions {
+        cheirality: true,
+        ..Default::default()
+    };
+    let est = robust_essential(&c.corr, None, &opts).unwrap();
+    assert!(degrees(pose_error(&est.pose.pose, &c.gt)) < 1.0);
 }

@@ -479,40 +479,67 @@ fn real_roots(p: &[f64], out: &mut [f64; DEGREE]) -> usize {
     count
 }
 
-/// The residuals of the ten cubic constraints at `(x, y, z)` and their Jacobian.
-fn residuals(cubics: &[Cubic; 10], xyz: [f64; 3]) -> ([f64; 10], [[f64; 3]; 10]) {
+/// The ten cubic monomials' values at `(x, y, z, 1)`, in Nistér's order.
+fn monomials(xyz: [f64; 3]) -> Cubic {
     let v = [xyz[0], xyz[1], xyz[2], 1.0];
-    let mut mono = [0.0; 20];
-    let mut grad = [[0.0; 3]; 20];
-    for (col, &[a, b, c]) in NISTER_ORDER.iter().enumerate() {
-        mono[col] = v[a] * v[b] * v[c];
-        // d/dv_k of v_a v_b v_c, for the three unknowns (w = 1 is fixed).
-        for (k, g) in grad[col].iter_mut().enumerate() {
-            *g = (a == k) as u8 as f64 * v[b] * v[c]
-                + (b == k) as u8 as f64 * v[a] * v[c]
-                + (c == k) as u8 as f64 * v[a] * v[b];
-        }
-    }
-    let mut r = [0.0; 10];
-    let mut jac = [[0.0; 3]; 10];
-    for (i, row) in cubics.iter().enumerate() {
-        for col in 0..20 {
-            r[i] += row[col] * mono[col];
-            for k in 0..3 {
-                jac[i][k] += row[col] * grad[col][k];
-            }
-        }
-    }
-    (r, jac)
+    NISTER_ORDER.map(|[a, b, c]| v[a] * v[b] * v[c])
 }
 
+/// The residuals of the ten cubic constraints at `(x, y, z)` and the largest of them
+/// relative to the size of its terms (how far from exact, in units of rounding).
+fn residuals(cubics: &[Cubic; 10], xyz: [f64; 3]) -> ([f64; 10], f64) {
+    let mono = monomials(xyz);
+    let mut r = [0.0; 10];
+    let mut relative = 0.0_f64;
+    for (ri, row) in r.iter_mut().zip(cubics) {
+        let (mut sum, mut size) = (0.0, 0.0);
+        for (c, m) in row.iter().zip(&mono) {
+            sum += c * m;
+            size += (c * m).abs();
+        }
+        *ri = sum;
+        relative = relative.max(if size > 0.0 { sum.abs() / size } else { 0.0 });
+    }
+    (r, relative)
+}
+
+/// The Jacobian of [`residuals`] in `(x, y, z)`.
+fn jacobian(cubics: &[Cubic; 10], xyz: [f64; 3]) -> [[f64; 3]; 10] {
+    let v = [xyz[0], xyz[1], xyz[2], 1.0];
+    // d/dv_k of v_a v_b v_c, for the three unknowns (w = 1 is fixed).
+    let grad: [[f64; 3]; 20] = NISTER_ORDER.map(|[a, b, c]| {
+        std::array::from_fn(|k| {
+            (a == k) as u8 as f64 * v[b] * v[c]
+                + (b == k) as u8 as f64 * v[a] * v[c]
+                + (c == k) as u8 as f64 * v[a] * v[b]
+        })
+    });
+    cubics.map(|row| {
+        let mut j = [0.0; 3];
+        for (c, g) in row.iter().zip(&grad) {
+            for k in 0..3 {
+                j[k] += c * g[k];
+            }
+        }
+        j
+    })
+}
+
+/// Below this relative residual ([`residuals`]) a root counts as exact.
+const EXACT: f64 = 1e-13;
+
 /// Gauss-Newton steps on the ten cubic constraints themselves, each kept only where it
-/// lowers their residual (at most [`POLISH_STEPS`]): the tenth-degree polynomial's
-/// coefficients carry the rounding of the elimination, the constraints do not.
+/// lowers their residual (at most [`POLISH_STEPS`], none for a root already exact): the
+/// tenth-degree polynomial's coefficients carry the rounding of the elimination, the
+/// constraints do not.
 fn polish(cubics: &[Cubic; 10], mut xyz: [f64; 3]) -> [f64; 3] {
     let norm = |r: &[f64; 10]| r.iter().map(|a| a * a).sum::<f64>();
-    let (mut r, mut jac) = residuals(cubics, xyz);
+    let (mut r, mut relative) = residuals(cubics, xyz);
     for _ in 0..POLISH_STEPS {
+        if relative < EXACT {
+            break;
+        }
+        let jac = jacobian(cubics, xyz);
         let mut jtj = Matrix3::zeros();
         let mut jtr = nalgebra::Vector3::zeros();
         for (ri, ji) in r.iter().zip(&jac) {
@@ -520,23 +547,23 @@ fn polish(cubics: &[Cubic; 10], mut xyz: [f64; 3]) -> [f64; 3] {
             jtj += j * j.transpose();
             jtr += j * *ri;
         }
-        let Some(delta) = jtj.lu().solve(&jtr) else {
+        let Some(delta) = jtj.cholesky().map(|c| c.solve(&jtr)) else {
             break;
         };
         let next = [xyz[0] - delta[0], xyz[1] - delta[1], xyz[2] - delta[2]];
-        let (r_next, jac_next) = residuals(cubics, next);
+        let (r_next, relative_next) = residuals(cubics, next);
         if norm(&r_next).partial_cmp(&norm(&r)) != Some(std::cmp::Ordering::Less) {
             break;
         }
-        (xyz, r, jac) = (next, r_next, jac_next);
+        (xyz, r, relative) = (next, r_next, relative_next);
     }
     xyz
 }
 
-/// Gauss-Newton steps of [`polish`]: one takes a root from the polynomial's precision
-/// (about 1e-8 at worst) to the constraints' (1e-15); the rest is for the rare root
-/// further off.
-const POLISH_STEPS: usize = 3;
+/// Gauss-Newton steps of [`polish`] at most: one takes a typical root from the
+/// polynomial's precision (about 1e-8 at worst) to the constraints' (1e-15) and the
+/// next finds it exact; the rest are for the rare root near a double one.
+const POLISH_STEPS: usize = 8;
 
 /// The essential matrices consistent with five correspondences (camera-normalised,
 /// `x2^T E x1 = 0`), each of unit Frobenius norm, sign arbitrary. A degenerate sample

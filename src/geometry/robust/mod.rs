@@ -8,6 +8,7 @@
 //! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; [`five_point`] on a sample of indices) |
 //! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
+//! | cheirality | minimal solutions violating the oriented epipolar constraint are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`cheirality`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
 //! | local optimisation | Levenberg-Marquardt on the Sampson cost of the inliers ([`local_optimisation`]) |
 //! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models ([`iterations_needed_sprt`]) |
@@ -26,6 +27,7 @@
 //! # Ok(()) }
 //! ```
 
+mod cheirality;
 mod degeneracy;
 mod five_point;
 mod local_optimisation;
@@ -35,6 +37,7 @@ mod solver;
 mod sprt;
 mod termination;
 
+pub use cheirality::{in_front, oriented_epipolar};
 pub use degeneracy::check_input;
 pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
 pub use local_optimisation::local_optimisation;
@@ -68,6 +71,11 @@ pub struct RobustOptions {
     /// (the idea of MAGSAC's marginalisation over the noise scale). The inlier mask,
     /// the stopping rule and [`RobustEstimate::score`] use `threshold` itself.
     pub selection_factor: f64,
+    /// Use cheirality in the search ([`cheirality`]): drop minimal-sample solutions that
+    /// violate the oriented epipolar constraint on their five points, and choose the
+    /// best model with its inliers behind either camera counted as outliers
+    /// ([`Scorer::cheiral_score`]).
+    pub cheirality: bool,
 }
 
 impl Default for RobustOptions {
@@ -79,6 +87,7 @@ impl Default for RobustOptions {
             seed: 0,
             local_optimisation: true,
             selection_factor: 1.0,
+            cheirality: false,
         }
     }
 }
@@ -119,6 +128,38 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
     Ok(())
 }
 
+/// The model the search keeps for a verified candidate `model` (its MSAC score), or
+/// `None` where it does not beat `bound`: with [`RobustOptions::cheirality`] scored by
+/// [`Scorer::cheiral_score`] (the better of the candidate and its local optimisation),
+/// otherwise the candidate after local optimisation.
+fn select(
+    scorer: &Scorer<'_>,
+    model: Model,
+    bound: Option<f64>,
+    opts: &RobustOptions,
+    rounds: usize,
+) -> Option<Model> {
+    let refine = |m: Model| {
+        if opts.local_optimisation {
+            local_optimisation(scorer, m, rounds)
+        } else {
+            m
+        }
+    };
+    if !opts.cheirality {
+        return Some(refine(model));
+    }
+    let cheiral = |m: Model| Model {
+        score: scorer.cheiral_score(&m.essential, m.score),
+        ..m
+    };
+    let candidate = cheiral(model);
+    if bound.is_some_and(|b| candidate.score >= b) {
+        return None;
+    }
+    Some(cheiral(refine(model)))
+}
+
 /// Robust essential matrix and pose of camera-normalised correspondences.
 ///
 /// With `scores` (one per correspondence, higher = more likely an inlier, e.g. a
@@ -152,14 +193,17 @@ pub fn robust_essential(
         sampler.draw(&mut sample);
         five_point(corr, &sample, &mut candidates);
         sprt.record_sample(candidates.len());
+        if opts.cheirality {
+            candidates.retain(|e| oriented_epipolar(e, sample.iter().map(|&i| &corr[i])));
+        }
         for e in candidates.drain(..) {
             let bound = best.as_ref().map(|b| b.score);
-            let Some(mut model) = scorer.verify(&e, bound, &mut sprt) else {
+            let Some(model) = scorer.verify(&e, bound, &mut sprt) else {
                 continue;
             };
-            if opts.local_optimisation {
-                model = local_optimisation(&scorer, model, 2);
-            }
+            let Some(model) = select(&scorer, model, bound, opts, 2) else {
+                continue;
+            };
             sprt.set_epsilon(model.inliers as f64 / corr.len() as f64);
             needed = needed.min(iterations_needed_sprt(
                 opts.confidence,
@@ -175,7 +219,11 @@ pub fn robust_essential(
         what: format!("no minimal sample of {iterations} gave an essential matrix"),
     })?;
     // Final polish on all inliers, kept only where it does not lower the score.
-    let best = local_optimisation(&scorer, best, 5);
+    let best = local_optimisation(
+        &scorer,
+        scorer.score_below(&best.essential, None).unwrap_or(best),
+        5,
+    );
     let inlier_mask = scorer.inlier_mask(&best.essential);
     let pose = recover_pose(&best.essential, corr, Some(&inlier_mask))?;
     Ok(RobustEstimate {

@@ -6,8 +6,10 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
+use super::super::decompose_essential;
 use super::super::epipolar::sampson_error;
 use super::super::Correspondence;
+use super::cheirality::in_front;
 use super::sprt::{Sprt, Step};
 
 /// A candidate essential matrix with its score.
@@ -157,5 +159,39 @@ impl<'a> Scorer<'a> {
             .iter()
             .map(|p| sampson_error(p, e) <= bound)
             .collect()
+    }
+
+    /// `score` (`e`'s score by this scorer) with every inlier that the pose of `e`
+    /// puts behind a camera counted as an outlier, for the decomposition of `e` that
+    /// puts the most inliers in front ([`in_front`]; [`recover_pose`]'s choice, without
+    /// its distance limit). `e` of unit norm; infinite where it cannot be decomposed.
+    ///
+    /// [`recover_pose`]: super::super::recover_pose
+    pub fn cheiral_score(&self, e: &Matrix3<f64>, score: f64) -> f64 {
+        let Ok(poses) = decompose_essential(e) else {
+            return f64::INFINITY;
+        };
+        let inliers: Vec<(&Correspondence, f64)> = self
+            .corr
+            .iter()
+            .map(|p| (p, sampson_error(p, e)))
+            .filter(|&(_, d)| d <= self.threshold_sq)
+            .collect();
+        // An inlier's term in the score is d; as an outlier it is the truncation.
+        let outlier = self.score_sq.max(self.threshold_sq);
+        let mut best = f64::INFINITY;
+        for pose in &poses {
+            let mut penalty = 0.0;
+            for (p, d) in &inliers {
+                if !in_front(pose, p) {
+                    penalty += outlier - d;
+                    if penalty >= best {
+                        break;
+                    }
+                }
+            }
+            best = best.min(penalty);
+        }
+        score + best
     }
 }
