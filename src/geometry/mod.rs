@@ -5,7 +5,7 @@
 //! distance used for verification and inlier decisions, the relative pose with
 //! OpenCV `recoverPose` semantics, the evaluation metrics (pose errors, mAP,
 //! precision / recall / F1), and robust estimation of E and the pose from putative
-//! correspondences ([`robust`], built on kornia-3d's five-point solver).
+//! correspondences ([`robust`], built on Nistér's five-point solver).
 //!
 //! ```
 //! use gctnet::geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
