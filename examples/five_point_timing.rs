@@ -9,7 +9,7 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use gctnet::geometry::robust::five_point_essentials;
+use gctnet::geometry::robust::{five_point_essentials, kornia_five_point};
 use gctnet::geometry::Correspondence;
 use kornia_algebra::Vec2F64;
 use nalgebra::{Matrix3, Rotation3, Vector3};
@@ -78,17 +78,10 @@ fn main() {
 
     let dist = |a: &Matrix3<f64>, b: &Matrix3<f64>| (a - b).amax().min((a + b).amax());
     let (mut true_found, mut kornia_true_found, mut same_set) = (0, 0, 0);
-    for ((p, truth), (x1, x2)) in samples.iter().zip(&kornia_in) {
+    for (p, truth) in &samples {
         let ours = five_point_essentials(p);
         let ours = ours.as_slice();
-        let theirs: Vec<Matrix3<f64>> = kornia_3d::pose::essential_5pt(x1, x2)
-            .into_iter()
-            .map(|m| {
-                let cols: [f64; 9] = m.into();
-                let m = Matrix3::from_column_slice(&cols);
-                m / m.norm()
-            })
-            .collect();
+        let theirs = kornia_five_point(p);
         true_found += ours.iter().any(|e| dist(e, truth) < 1e-9) as usize;
         kornia_true_found += theirs.iter().any(|e| dist(e, truth) < 1e-9) as usize;
         let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {

@@ -8,8 +8,8 @@ use std::path::PathBuf;
 
 use gctnet::geometry::robust::{
     five_point, five_point_essentials, in_front, iterations_needed, iterations_needed_sprt,
-    local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler, Scorer, Sprt,
-    UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
+    kornia_five_point, local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler,
+    Scorer, Sprt, UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
 };
 mod common;
 
@@ -529,16 +529,7 @@ fn five_point_agrees_with_kornia() {
         let (pts, _) = random_minimal_sample(&mut rng);
         let ours = five_point_essentials(&pts);
         let ours = ours.as_slice();
-        let x1 = pts.map(|p| kornia_algebra::Vec2F64::new(p[0], p[1]));
-        let x2 = pts.map(|p| kornia_algebra::Vec2F64::new(p[2], p[3]));
-        let theirs: Vec<Matrix3<f64>> = kornia_3d::pose::essential_5pt(&x1, &x2)
-            .into_iter()
-            .map(|m| {
-                let cols: [f64; 9] = m.into();
-                let m = Matrix3::from_column_slice(&cols);
-                m / m.norm()
-            })
-            .collect();
+        let theirs = kornia_five_point(&pts);
         let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {
             a.iter()
                 .all(|x| b.iter().any(|y| dist_up_to_sign(x, y) < 1e-6))

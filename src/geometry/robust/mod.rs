@@ -43,7 +43,7 @@ pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
 pub use local_optimisation::local_optimisation;
 pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
 pub use scorer::{Model, Scorer};
-pub use solver::five_point;
+pub use solver::{five_point, kornia_five_point};
 pub use sprt::{Sprt, Step};
 pub use termination::{iterations_needed, iterations_needed_sprt};
 

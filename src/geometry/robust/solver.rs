@@ -30,3 +30,16 @@ pub fn five_point(
     let points = sample.map(|i| corr[i]);
     out.extend_from_slice(five_point_essentials(&points).as_slice());
 }
+
+/// kornia-3d's five-point solver (`essential_5pt`) on the same five correspondences,
+/// each solution of unit Frobenius norm: the reference [`five_point_essentials`] is
+/// compared with (tests, `examples/five_point_timing.rs`).
+pub fn kornia_five_point(sample: &[Correspondence; SAMPLE_SIZE]) -> Vec<Matrix3<f64>> {
+    let x1 = sample.map(|p| kornia_algebra::Vec2F64::new(p[0], p[1]));
+    let x2 = sample.map(|p| kornia_algebra::Vec2F64::new(p[2], p[3]));
+    kornia_3d::pose::essential_5pt(&x1, &x2)
+        .into_iter()
+        .map(from_kornia)
+        .map(|m| m / m.norm())
+        .collect()
+}
