@@ -764,27 +764,39 @@ fn usage_errors_exit_2_and_negative_values_reach_validation() {
         .flat_map(|p| [k[0] * p[0] + k[2], k[1] * p[1] + k[3]])
         .collect();
     let shifted = s.save("shifted.npy", vec![2000, 4], ArrayData::F64(px_rows));
-    let e = |args: &[&str]| -> Vec<f64> {
+    let result = |args: &[&str]| -> serde_json::Value {
         let o = run(&[&["--weights", &w, "--dtype", "f64", "--json"], args].concat());
         assert!(o.status.success(), "{}", stderr(&o));
         let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        v["results"][0]["essential"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
-            .collect()
+        v["results"][0].clone()
     };
     let kk = "800,810,-5,-7.5";
-    let from_px = e(&[
+    let px_args = [
         shifted.to_str().unwrap(),
         "--pixels",
         "--k1",
         kk,
         "--k2",
         kk,
-    ]);
-    assert!(rel_err_up_to_sign(&from_px, &e(&[&pairs])) < 1e-6);
+    ];
+    // The network's E, a smooth function of the normalised input, agrees to rounding.
+    let ev = ["--pose", "evaluation"];
+    let (a, b) = (
+        result(&[&px_args[..], &ev].concat()),
+        result(&[pairs.as_str(), ev[0], ev[1]]),
+    );
+    assert!(rel_err_up_to_sign(&floats(&a["essential"]), &floats(&b["essential"])) < 1e-6);
+    // The robust search on inputs that differ by rounding makes the same decisions; its
+    // final refinement stops on a flat objective, so the pose agrees to a small angle.
+    let (a, b) = (result(&px_args), result(&[pairs.as_str()]));
+    assert_eq!(a["inlier_mask"], b["inlier_mask"]);
+    assert_eq!(a["robust"]["iterations"], b["robust"]["iterations"]);
+    let (ta, tb) = (floats(&a["pose"]["t"]), floats(&b["pose"]["t"]));
+    let cos = ta.iter().zip(&tb).map(|(x, y)| x * y).sum::<f64>();
+    assert!(
+        cos.clamp(-1.0, 1.0).acos().to_degrees() < 0.1,
+        "{ta:?} {tb:?}"
+    );
 
     // float16 input: the message lists what correspondences may be, nothing else.
     let f16 = s.path("half.npy");

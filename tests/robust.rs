@@ -158,16 +158,22 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
         e[2].push(c.opencv_err[1]);
     }
     for (share, [o, r, a]) in &by_share {
-        println!(
-            "{share:>4} %  {:>10.2}  {:>6.2}  {:>13.2}",
+        let (o, r, a) = (
             share_within(o, 1.0),
             share_within(r, 1.0),
-            share_within(a, 1.0)
+            share_within(a, 1.0),
+        );
+        println!("{share:>4} %  {o:>10.2}  {r:>6.2}  {a:>13.2}");
+        // Every case up to 50 % outliers; at 80 % (where both OpenCV estimators find
+        // none within a degree) at least half; and never below OpenCV at any share.
+        let floor = if *share <= 50 { 1.0 } else { 0.5 };
+        assert!(
+            o >= floor && o >= r.max(a),
+            "{share} % outliers: {o:.2} within 1 degree (OpenCV {r:.2} / {a:.2})"
         );
     }
     let ok = share_within(&ours, 1.0);
     println!("all    {ok:>10.2}");
-    assert!(ok >= 0.95, "only {ok:.3} of the cases within 1 degree");
 }
 
 #[test]

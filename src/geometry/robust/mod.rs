@@ -8,7 +8,7 @@
 //! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; [`five_point`] on a sample of indices) |
 //! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
-//! | cheirality | minimal solutions violating the oriented epipolar constraint are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`cheirality`], [`RobustOptions::cheirality`]) |
+//! | cheirality | minimal solutions violating the oriented epipolar constraint are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`oriented_epipolar`], [`in_front`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
 //! | local optimisation | Levenberg-Marquardt on the Sampson cost of the inliers ([`local_optimisation`]) |
 //! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models ([`iterations_needed_sprt`]) |
@@ -71,7 +71,7 @@ pub struct RobustOptions {
     /// (the idea of MAGSAC's marginalisation over the noise scale). The inlier mask,
     /// the stopping rule and [`RobustEstimate::score`] use `threshold` itself.
     pub selection_factor: f64,
-    /// Use cheirality in the search ([`cheirality`]): drop minimal-sample solutions that
+    /// Use cheirality in the search ([`oriented_epipolar`], [`in_front`]; on by default): drop minimal-sample solutions that
     /// violate the oriented epipolar constraint on their five points, and choose the
     /// best model with its inliers behind either camera counted as outliers
     /// ([`Scorer::cheiral_score`]).
@@ -87,7 +87,7 @@ impl Default for RobustOptions {
             seed: 0,
             local_optimisation: true,
             selection_factor: 1.0,
-            cheirality: false,
+            cheirality: true,
         }
     }
 }
