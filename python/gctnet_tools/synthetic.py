@@ -7,7 +7,11 @@ Training data for GCT-Net when no image collection is at hand. Each pair:
   camera is the same camera half of the time.
 * Pose: camera 2 sits at a baseline of 2-40 % of the median scene depth in a random
   direction with lateral and forward components, looks at the scene (rotation then
-  up to ~30 deg, from the look-at, a small random tilt and a roll).
+  up to ~30 deg, from the look-at, a small random tilt and a roll). With
+  `stereo_rig_prob` > 0, that share of the pairs is a stereo rig instead: camera 2
+  beside camera 1 along its x axis (the same baseline range), optical axes nearly
+  parallel (rotation up to `rig_max_rotation_deg`), as calibrated stereo cameras
+  are; off (0) by default.
 * Scene: 1-4 planes at different depths and tilts; keypoints in image 1 are
   clustered (Gaussian blobs, each blob on one plane) plus a uniform share on the
   background plane, as SIFT keypoints cluster on textured regions.
@@ -71,6 +75,9 @@ class SyntheticConfig:
     near_epipolar_factor: tuple[float, float] = (1.2, 4.0)  # sqrt(ed / threshold)
     along_epipolar_px: tuple[float, float] = (10.0, 150.0)
     n_virtual: int = 200
+    stereo_rig_prob: float = 0.0
+    rig_max_rotation_deg: float = 2.0
+    rig_offset: float = 0.1  # y and z of the rig's baseline direction, of its x
     oversample: float = 2.0
 
 
@@ -351,6 +358,20 @@ def generate(
         (b,), -math.radians(cfg.max_roll_deg), math.radians(cfg.max_roll_deg)
     )
     r = rodrigues(roll) @ rodrigues(small) @ r
+    if cfg.stereo_rig_prob > 0:
+        # Drawn only when asked for, so that the default stream (and every set made
+        # from it) stays as it was.
+        rig = rng.uniform((b,), 0, 1) < cfg.stereo_rig_prob
+        side = rng.normal((b, 3)) * cfg.rig_offset
+        side[:, 0] = torch.where(rng.uniform((b,), 0, 1) < 0.5, -1.0, 1.0)
+        side = side / side.norm(dim=-1, keepdim=True)
+        c2_rig = side * c2.norm(dim=-1, keepdim=True)
+        axis = rng.normal((b, 3))
+        axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        angle = rng.uniform((b, 1), 0, math.radians(cfg.rig_max_rotation_deg))
+        r_rig = rodrigues(axis * angle)
+        c2 = torch.where(rig[:, None], c2_rig, c2)
+        r = torch.where(rig[:, None, None], r_rig, r)
     t = -(r @ c2[..., None])[..., 0]
     t_unit = t / t.norm(dim=-1, keepdim=True)
 

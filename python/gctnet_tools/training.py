@@ -254,10 +254,13 @@ def join_parts(part_dir: pathlib.Path, stem: str, out: pathlib.Path) -> pathlib.
 CURRICULUM_START = (0.3, 0.6)
 
 
-def curriculum_config(it: int, length: int) -> synthetic.SyntheticConfig:
+def curriculum_config(
+    it: int, length: int, stereo_rig: float = 0.0
+) -> synthetic.SyntheticConfig:
     """The data of iteration `it`: easy pairs (fewer outliers) first, so that the
-    scores learn to rank before they must find a few inliers among many."""
-    full = synthetic.SyntheticConfig()
+    scores learn to rank before they must find a few inliers among many; a share
+    `stereo_rig` of the pairs from a stereo rig (SyntheticConfig.stereo_rig_prob)."""
+    full = synthetic.SyntheticConfig(stereo_rig_prob=stereo_rig)
     if length <= 0 or it >= length:
         return full
     f = it / length
@@ -301,6 +304,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="iterations over which the outlier-ratio range widens from easy to the "
         "full range (0 = full range from the start)",
+    )
+    p.add_argument(
+        "--stereo-rig",
+        type=float,
+        default=0.0,
+        help="share of the training pairs from a stereo rig (camera 2 beside camera 1, "
+        "nearly parallel axes); 0 = none",
     )
     p.add_argument("--val-every", type=int, default=1000)
     p.add_argument("--log-every", type=int, default=50)
@@ -381,7 +391,10 @@ def main(argv=None) -> dict:
         if args.time_budget and time.time() - t0 > args.time_budget:
             break
         batch = synthetic.generate(
-            args.batch_size, args.n, generator, curriculum_config(it, args.curriculum)
+            args.batch_size,
+            args.n,
+            generator,
+            curriculum_config(it, args.curriculum, args.stereo_rig),
         )
         elapsed = time.time() - t0
         if (

@@ -147,3 +147,51 @@ def test_coordinates_are_camera_normalised(pb):
 def test_rejects_bad_sizes():
     with pytest.raises(ValueError, match="n >= 8"):
         make(1, 4)
+
+
+def test_stereo_rig_share():
+    """stereo_rig_prob = 0 leaves the stream untouched; = 1 gives rigs: small
+    rotation, baseline along camera 1's x axis, labels still the GT rule, and the
+    labelled inliers give the rig's pose under OpenCV."""
+    base = make(4, 500, seed=11)
+    off = make(4, 500, seed=11, config=synthetic.SyntheticConfig(stereo_rig_prob=0.0))
+    assert torch.equal(base.xs, off.xs) and torch.equal(base.R, off.R)
+    cfg = synthetic.SyntheticConfig(stereo_rig_prob=1.0)
+    rig = make(8, 2000, seed=5, config=cfg)
+    angle = torch.rad2deg(
+        torch.arccos(((rig.R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(-1, 1))
+    )
+    assert angle.max() <= cfg.rig_max_rotation_deg + 1e-9
+    # X2 = R X1 + t with camera 2's centre c2 = -R^T t: mostly along x.
+    c2 = -(rig.R.transpose(1, 2) @ rig.t[..., None])[..., 0]
+    assert (c2[:, 0].abs() > 0.9).all()
+    for i in range(4):
+        x = rig.xs[i, 0].double().numpy()
+        ed = numpy_ed(x, rig.R[i].numpy(), rig.t[i].numpy())
+        clear = np.abs(np.log(ed + 1e-30) - math.log(1e-4)) > 1e-2
+        np.testing.assert_array_equal((ed < 1e-4)[clear], rig.labels[i].numpy()[clear])
+        v = rig.virt[i].double().numpy()
+        e, _ = cv2.findEssentialMat(v[:, :2], v[:, 2:], np.eye(3), method=cv2.LMEDS)
+        _, r, t, _ = cv2.recoverPose(e[:3], v[:, :2], v[:, 2:], np.eye(3))
+        np.testing.assert_allclose(r, rig.R[i].numpy(), atol=2e-3)
+        np.testing.assert_allclose(t.ravel(), rig.t[i].numpy(), atol=5e-3)
+    mixed = make(64, 200, seed=2, config=synthetic.SyntheticConfig(stereo_rig_prob=0.5))
+    c2 = -(mixed.R.transpose(1, 2) @ mixed.t[..., None])[..., 0]
+    share = (
+        (
+            (c2[:, 0].abs() > 0.9)
+            & (
+                torch.rad2deg(
+                    torch.arccos(
+                        ((mixed.R.diagonal(dim1=1, dim2=2).sum(-1) - 1) / 2).clamp(
+                            -1, 1
+                        )
+                    )
+                )
+                <= 2.0
+            )
+        )
+        .double()
+        .mean()
+    )
+    assert 0.3 < share < 0.75

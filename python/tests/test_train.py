@@ -235,6 +235,10 @@ def test_curriculum_widens_the_outlier_range_to_the_full_one():
         tuple((a + b) / 2 for a, b in zip(training.CURRICULUM_START, full))
     )
     assert training.curriculum_config(100, 100).outlier_ratio == full
+    # The stereo-rig share passes through at every stage of the curriculum.
+    assert training.curriculum_config(0, 0).stereo_rig_prob == 0.0
+    for it in (0, 50, 100):
+        assert training.curriculum_config(it, 100, 0.3).stereo_rig_prob == 0.3
 
 
 def test_load_model_reads_a_converted_file_and_refuses_a_missing_one():
