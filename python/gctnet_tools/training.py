@@ -318,6 +318,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-n", type=int, default=2000)
     p.add_argument("--no-motorcycle", action="store_true")
     p.add_argument(
+        "--val-real",
+        type=pathlib.Path,
+        help="also validate on this directory of .npz pairs (e.g. testdata/stereo_pairs), "
+        "logged as 'real'",
+    )
+    p.add_argument(
         "--keep-snapshots",
         action="store_true",
         help="keep every validated iteration's weights in OUT/snapshots/",
@@ -382,6 +388,8 @@ def main(argv=None) -> dict:
     datasets = {"synthetic": evaluate.synthetic_dataset(args.val_pairs, args.val_n)}
     if not args.no_motorcycle:
         datasets["motorcycle"] = evaluate.motorcycle_dataset()
+    if args.val_real:
+        datasets["real"] = evaluate.npz_pairs_dataset(args.val_real)
     log = open(args.out / "log.jsonl", "a")
     t0 = time.time()
     it = start

@@ -5,6 +5,7 @@ reproduces an uninterrupted run exactly."""
 import json
 import pathlib
 
+import numpy as np
 import pytest
 import torch
 
@@ -115,7 +116,10 @@ def test_checkpoint_format_and_resume_is_exact(tmp_path):
 
 def test_snapshots_keep_every_validated_iteration_and_convert(tmp_path):
     out = tmp_path / "run"
-    run(out, 4, extra=["--keep-snapshots"])
+    run(out, 4, extra=["--keep-snapshots", "--val-real", str(evaluate.STEREO_PAIRS)])
+    lines = [json.loads(x) for x in (out / "log.jsonl").read_text().splitlines()]
+    real = [x["val"]["real"] for x in lines if "val" in x]
+    assert len(real) == 2 and {"mAP@5", "f1"} <= set(real[-1])
     snaps = sorted((out / "snapshots").glob("*.pth"))
     assert [p.name for p in snaps] == ["it000002.pth", "it000004.pth"]
     last = torch.load(snaps[-1], weights_only=True)
@@ -224,6 +228,22 @@ def test_opencv_baseline_solves_the_bundled_pair():
 
     m = evaluate.evaluate_opencv("RANSAC", evaluate.motorcycle_dataset())
     assert m["mAP@5"] == 1.0 and m["err_q_median"] < 1.0
+
+
+def test_npz_pairs_dataset_reads_the_bundled_real_set():
+    d = evaluate.npz_pairs_dataset()
+    assert d.xs.shape == (14, 2000, 4) and d.labels.shape == (14, 2000)
+    # The same Motorcycle pair as its own directory holds it (pairs.npy, labels.npy,
+    # gt.json), read by the other loader.
+    m = evaluate.motorcycle_dataset()
+    i = sorted(p.stem for p in evaluate.STEREO_PAIRS.glob("*.npz")).index("motorcycle")
+    np.testing.assert_array_equal(d.xs[i], m.xs[0])
+    np.testing.assert_array_equal(d.labels[i], m.labels[0])
+    np.testing.assert_allclose(d.R[i], m.R[0]) and np.testing.assert_allclose(
+        d.t[i], m.t[0]
+    )
+    with pytest.raises(ValueError, match="no .npz pairs"):
+        evaluate.npz_pairs_dataset(evaluate.REPO / "docs")
 
 
 def test_curriculum_widens_the_outlier_range_to_the_full_one():

@@ -84,6 +84,25 @@ def motorcycle_dataset(path: pathlib.Path = MOTORCYCLE) -> Dataset:
     )
 
 
+STEREO_PAIRS = REPO / "testdata" / "stereo_pairs"
+
+
+def npz_pairs_dataset(path: pathlib.Path = STEREO_PAIRS) -> Dataset:
+    """A directory of .npz pairs in the format `gct-infer eval` reads (xs [N, 4], R, t,
+    labels), in file-name order; all pairs must share N."""
+    files = sorted(path.glob("*.npz"))
+    if not files:
+        raise ValueError(f"{path}: no .npz pairs")
+    pairs = [np.load(f) for f in files]
+    return Dataset(
+        name=f"{path.name} ({len(files)} pairs)",
+        xs=np.stack([p["xs"].astype(np.float64) for p in pairs]),
+        labels=np.stack([p["labels"].astype(bool) for p in pairs]),
+        R=np.stack([p["R"].astype(np.float64) for p in pairs]),
+        t=np.stack([p["t"].astype(np.float64) for p in pairs]),
+    )
+
+
 def rotation_to_quaternion(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's branch choice)."""
     tr = np.trace(r)
