@@ -1,6 +1,6 @@
 """The benchmark's agreement metrics (gctnet_tools.bench.agreement) and the parts of the
-OpenVINO export that must not change a value (gctnet_tools.bench.export_openvino),
-without OpenVINO."""
+exported graph that must not change a value (gctnet_tools.bench.graph, what the OpenVINO
+and ONNX exports share), without OpenVINO or ONNX Runtime."""
 
 import math
 from unittest import mock
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from gctnet_tools import reference
-from gctnet_tools.bench import agreement, common, export_openvino
+from gctnet_tools.bench import agreement, common, graph
 
 
 def test_essential_difference_ignores_scale_and_sign():
@@ -86,7 +86,7 @@ def test_gather_rewrite_picks_the_same_elements():
     idx = torch.stack([torch.randperm(40, generator=g)[:15] for _ in range(2)])
     for t in (x, x[:, :, :, 0:4], torch.randn(2, 8, 40, 1, generator=g)):
         want = reference._gather_points(t, idx)
-        got = export_openvino.gather_points_by_index(t, idx)
+        got = graph.gather_points_by_index(t, idx)
         assert got.shape == want.shape
         assert torch.equal(got, want)
 
@@ -109,9 +109,9 @@ def test_exported_network_changes_no_value(one_thread):
     with torch.no_grad():
         trace = {}
         ref = model(x, trace=trace)
-        wrapped = export_openvino.network_to_system(model)
+        wrapped = graph.network_to_system(model)
         with mock.patch.object(
-            reference, "_gather_points", export_openvino.gather_points_by_index
+            reference, "_gather_points", graph.gather_points_by_index
         ):
             w0, w1, keep, a = wrapped(x)
     assert torch.equal(w0, ref.logits[0]) and torch.equal(w1, ref.logits[1])
@@ -121,7 +121,7 @@ def test_exported_network_changes_no_value(one_thread):
 
 def test_numpy_tail_matches_the_reference():
     # The eigen-solve and distances after the IR against reference.py's own, float64.
-    assert export_openvino.EPISYM_EPS == reference.EPISYM_EPS
+    assert graph.EPISYM_EPS == reference.EPISYM_EPS
     torch.manual_seed(5)
     pts = torch.rand(2, 1, 64, 4, dtype=torch.float64) * 2 - 1
     w2 = torch.randn(2, 2, 64, dtype=torch.float64)
@@ -129,9 +129,7 @@ def test_numpy_tail_matches_the_reference():
     e_ref = reference.weighted_eight_point(pts, w2, trace)
     x = pts.squeeze(1)
     ed_ref = reference.symmetric_epipolar_distance(x[..., 0:2], x[..., 2:4], e_ref)
-    e, ed = export_openvino.essential_and_distances(
-        trace["eight_point.A"].numpy(), x.numpy()
-    )
+    e, ed = graph.essential_and_distances(trace["eight_point.A"].numpy(), x.numpy())
     for i in range(2):
         assert agreement.essential_difference(e[i], e_ref[i].numpy()) < 1e-12
     # The sign of E does not change a distance.

@@ -1,10 +1,11 @@
 """What the timing programs share without importing an engine: their flags and input,
-peak memory, and writing one pair's outputs under gct-infer's field names for
-agreement."""
+peak memory, their JSON report and writing one pair's outputs under gct-infer's field
+names for agreement."""
 
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,23 @@ def timing_parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def exported_parser(description: str, cache: str) -> argparse.ArgumentParser:
+    """timing_parser's flags and those of a program that times an exported graph: its
+    cache (default target/`cache`) and --export-only."""
+    from gctnet_tools import REPO
+
+    p = timing_parser(description)
+    p.add_argument(
+        "--cache", type=Path, default=REPO / "target" / cache, help="export cache"
+    )
+    p.add_argument(
+        "--export-only",
+        action="store_true",
+        help="export the graph for the input's shape if absent and exit",
+    )
+    return p
+
+
 def load_input(path: Path, dtype) -> np.ndarray:
     """An [N, 4] or [B, N, 4] .npy as [B, N, 4] of `dtype`."""
     x = np.load(path).astype(dtype)
@@ -50,3 +68,13 @@ def save_outputs(path: Path, w0, w1, keep_0, essential, epipolar_distance) -> No
         essential=np.asarray(essential).reshape(3, 3),
         epipolar_distance=np.asarray(epipolar_distance),
     )
+
+
+def report(dump: Path | None, info: dict, times: list, outputs: tuple) -> None:
+    """Ends a timing program: writes `outputs` (save_outputs's order) to `dump` if given
+    and prints one JSON object, `info` with the timed runs and this process's peak memory
+    (taken before the dump)."""
+    rss = peak_rss_mib()
+    if dump:
+        save_outputs(dump, *outputs)
+    print(json.dumps({**info, "times_ms": times, "peak_rss_mib": rss}))

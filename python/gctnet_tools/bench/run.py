@@ -1,18 +1,21 @@
-"""Side-by-side CPU benchmark of the Rust engine (`gct-infer bench`), the PyTorch
-reference (`gctnet_tools.reference`, via torch_forward) and the reference exported to
-OpenVINO in f32 and bf16 (openvino_forward), on the same converted weights, the same
-inputs and the same thread count; and how far each engine's outputs are from a float64
-run of the reference (agreement).
+"""Side-by-side CPU benchmark of gct-infer, PyTorch, OpenVINO and ONNX Runtime.
 
-For every (N, B) the engines run in fresh processes, alternating (gct-infer, PyTorch,
-OpenVINO f32, OpenVINO bf16, gct-infer, ...), each process doing warm-up runs and then
-timed runs of one forward pass. The table reports the median over all timed runs, the
-spread (p25-p75, min-max), the ratio of each engine's median to gct-infer f32's and each
-process's peak resident memory (VmHWM, which includes the loaded weights and the engine's
-libraries).
+It times the Rust engine (`gct-infer bench`, f32, bf16, bf16x3), the PyTorch reference
+(`gctnet_tools.reference`, via torch_forward), the reference exported to OpenVINO in f32
+and bf16 (openvino_forward) and to ONNX under ONNX Runtime in f32 (onnxruntime_forward),
+on the same converted weights, the same inputs and the same thread count, and measures
+how far each engine's outputs are from a float64 run of the reference (agreement).
+
+For every (N, B) the engines run in fresh processes, alternating in the order of LABELS
+(gct-infer f32, gct-infer bf16, ..., ONNX Runtime f32, gct-infer f32, ...), each process
+doing warm-up runs and then timed runs of one forward pass. The table reports the median
+over all timed runs, the spread (p25-p75, min-max), the ratio of each engine's median to
+gct-infer f32's and each process's peak resident memory (VmHWM, which includes the
+loaded weights and the engine's libraries).
 
     .venv/bin/python bench/run.py            # the grid and the scaling run
     .venv/bin/python bench/run.py --quick    # N = 2000, B = 1 only
+    .venv/bin/python bench/run.py --engines rust,onnxruntime-f32   # a subset
 
 Writes bench/results/{results.json, results.md, scaling.png} (results-quick.* with
 --quick).
@@ -23,12 +26,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import platform
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
@@ -46,13 +51,24 @@ SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
 AGREEMENT_N = 2000
 MOTORCYCLE = REPO / "testdata" / "motorcycle" / "pairs.npy"
 DEMO_WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"
-# Engine key (results.json) -> its name in the tables, in the order the engines alternate.
+# Engine key (results.json, --engines) -> its name in the tables, in the order the engines
+# alternate.
 LABELS = {
     "rust": "gct-infer f32",
     "rust-bf16": "gct-infer bf16",
+    "rust-bf16x3": "gct-infer bf16x3",
     "pytorch": "PyTorch f32",
     "openvino-f32": "OpenVINO f32",
     "openvino-bf16": "OpenVINO bf16",
+    "onnxruntime-f32": "ONNX Runtime f32",
+}
+# gct-infer's --precision of each of its rows other than f32.
+RUST_PRECISIONS = {"rust-bf16": "bf16", "rust-bf16x3": "bf16x3"}
+# The timing programs of the exported graphs, by the engine keys they time: each is run
+# with --export-only for every shape before any timing.
+EXPORTED = {
+    "openvino_forward": ("openvino-f32", "openvino-bf16"),
+    "onnxruntime_forward": ("onnxruntime-f32",),
 }
 
 
@@ -103,19 +119,51 @@ def module(name: str) -> list:
     return ["-m", f"gctnet_tools.bench.{name}"]
 
 
-def has_precision_flag(*subcommand: str) -> bool:
-    """Whether this gct-infer takes `--precision f32|bf16` (after `subcommand`)."""
+def precision_values(*subcommand: str) -> set:
+    """The values this gct-infer's `--precision` takes (after `subcommand`), from its
+    help's "[possible values: ...]"; empty without the flag."""
     res = subprocess.run(
         [str(BIN), *subcommand, "--help"], capture_output=True, text=True
     )
-    return res.returncode == 0 and "--precision" in res.stdout
+    if res.returncode != 0:
+        return set()
+    m = re.search(r"--precision.*?\[possible values: ([^\]]*)\]", res.stdout, re.S)
+    return {v.strip() for v in m.group(1).split(",")} if m else set()
 
 
-def engines(rust_bf16: bool) -> dict:
-    """Engine key -> the command (before the timing flags) that times it."""
+def parse_engines(spec: str | None, precisions: set) -> list:
+    """The engine keys to run, in LABELS order: those of the comma list `spec`, or all
+    of them without one; a gct-infer row whose --precision value the binary lacks
+    (`precisions`, of both its commands) is dropped from the default with a note, and
+    refused when asked for."""
+    if spec is None:
+        names = list(LABELS)
+    else:
+        names = [s.strip() for s in spec.split(",") if s.strip()]
+        unknown = [s for s in names if s not in LABELS]
+        if unknown or not names:
+            raise SystemExit(
+                f"--engines: unknown engine(s) {unknown or [spec]}; "
+                f"known: {','.join(LABELS)}"
+            )
+    missing = [k for k, p in RUST_PRECISIONS.items() if p not in precisions]
+    for k in missing:
+        if k in names:
+            if spec is not None:
+                raise SystemExit(
+                    f"--engines {k}: {BIN} takes no --precision {RUST_PRECISIONS[k]}"
+                )
+            print(
+                f"{BIN.name} takes no --precision {RUST_PRECISIONS[k]}: no {LABELS[k]} row"
+            )
+    return [k for k in LABELS if k in names and k not in missing]
+
+
+def engines(names: list) -> dict:
+    """Engine key -> the command (before the timing flags) that times it, for `names`."""
     out = {"rust": [str(BIN), "bench"]}
-    if rust_bf16:
-        out["rust-bf16"] = [str(BIN), "bench", "--precision", "bf16"]
+    for k, p in RUST_PRECISIONS.items():
+        out[k] = [str(BIN), "bench", "--precision", p]
     out["pytorch"] = [sys.executable, *module("torch_forward")]
     for p in ("f32", "bf16"):
         out[f"openvino-{p}"] = [
@@ -124,7 +172,8 @@ def engines(rust_bf16: bool) -> dict:
             "--precision",
             p,
         ]
-    return out
+    out["onnxruntime-f32"] = [sys.executable, *module("onnxruntime_forward")]
+    return {k: out[k] for k in names}
 
 
 def time_engine(cmd: list, inp: Path, weights: Path, threads: int, runs: int, env):
@@ -141,11 +190,11 @@ def input_file(n: int, b: int, tmp: Path) -> Path:
     return inp
 
 
-def export_openvino(inp: Path, weights: Path, env: dict) -> None:
-    """Exports (or finds in the cache) the OpenVINO IR of this input's shape and these
-    weights before any timing."""
+def export_graph(program: str, inp: Path, weights: Path, env: dict) -> None:
+    """Exports (or finds in the cache) the graph that the timing program `program` (a key
+    of EXPORTED) runs for this input's shape and these weights, before any timing."""
     started = time.time()
-    cmd = [sys.executable, *module("openvino_forward"), "--export-only"]
+    cmd = [sys.executable, *module(program), "--export-only"]
     res = subprocess.run(
         cmd + ["--weights", str(weights), "--input", str(inp)],
         capture_output=True,
@@ -153,9 +202,10 @@ def export_openvino(inp: Path, weights: Path, env: dict) -> None:
         env=env,
     )
     if res.returncode != 0:
-        raise SystemExit(f"OpenVINO export for {inp}, {weights} failed:\n{res.stderr}")
+        raise SystemExit(f"{program} export for {inp}, {weights} failed:\n{res.stderr}")
     print(
-        f"OpenVINO IR for {inp.name}, {weights.name}: {time.time() - started:.0f} s",
+        f"{program} graph for {inp.name}, {weights.name}: "
+        f"{time.time() - started:.0f} s",
         flush=True,
     )
 
@@ -185,12 +235,15 @@ def measure(
             "peak_rss_mib": max(rss[name]),
         }
     for name in times:
-        # Each engine's median time relative to gct-infer f32's (> 1: slower).
-        row[name]["ratio"] = row[name]["median_ms"] / row["rust"]["median_ms"]
+        # Each engine's median time relative to gct-infer f32's (> 1: slower); none
+        # without a gct-infer f32 row.
+        row[name]["ratio"] = (
+            row[name]["median_ms"] / row["rust"]["median_ms"] if "rust" in row else None
+        )
     print(
         f"N={n:>5} B={b}: "
         + ", ".join(
-            f"{LABELS[k]} {row[k]['median_ms']:.1f} ms ({row[k]['ratio']:.2f}x, "
+            f"{LABELS[k]} {row[k]['median_ms']:.1f} ms ({ratio(row[k]['ratio'])}, "
             f"{row[k]['peak_rss_mib']:.0f} MiB)"
             for k in cmds
         ),
@@ -199,31 +252,38 @@ def measure(
     return row
 
 
+def ratio(r: float | None) -> str:
+    return "-" if r is None else f"{r:.2f}x"
+
+
 def agreement_rows(
-    inp: Path, weights: Path, threads: int, tmp: Path, env: dict, rust_bf16: bool
+    inp: Path, weights: Path, threads: int, tmp: Path, env: dict, names: list
 ) -> dict:
     """Engine key -> agreement columns against a float64 run of the reference, each
-    engine run once (no warm-up) on `inp`; pair 0's outputs compared."""
+    engine of `names` (and gct-infer f64, a check of the comparison) run once (no
+    warm-up) on `inp`; pair 0's outputs compared."""
     from gctnet_tools.bench.agreement import agreement, load_outputs
 
     once = ["--input", str(inp), "--weights", str(weights), "--threads", str(threads)]
     once += ["--warmup", "0", "--runs", "1"]
     torch_cmd = [sys.executable, *module("torch_forward"), *once]
     ov_cmd = [sys.executable, *module("openvino_forward"), *once]
+    ort_cmd = [sys.executable, *module("onnxruntime_forward"), *once]
     # gct-infer's main command: `--pose evaluation` keeps the network's own E and its
     # decision (epipolar distance < 1e-4) as `essential` and `inlier_mask`.
     rust_cmd = [str(BIN), str(inp), "--weights", str(weights), "--threads"]
     rust_cmd += [str(threads), "--pose", "evaluation", "--quiet"]
-    runs = {
-        "pytorch-f64": torch_cmd + ["--dtype", "f64"],
+    candidates = {
         "rust": rust_cmd,
-        "rust-f64": rust_cmd + ["--dtype", "f64"],
+        **{k: rust_cmd + ["--precision", p] for k, p in RUST_PRECISIONS.items()},
         "pytorch": torch_cmd,
         "openvino-f32": ov_cmd + ["--precision", "f32"],
         "openvino-bf16": ov_cmd + ["--precision", "bf16"],
+        "onnxruntime-f32": ort_cmd,
     }
-    if rust_bf16:
-        runs["rust-bf16"] = rust_cmd + ["--precision", "bf16"]
+    runs = {"pytorch-f64": torch_cmd + ["--dtype", "f64"]}
+    runs.update({k: candidates[k] for k in names})
+    runs["rust-f64"] = rust_cmd + ["--dtype", "f64"]
     outs = {}
     for name, cmd in runs.items():
         path = tmp / f"agreement-{inp.stem}-{weights.stem}-{name}.npz"
@@ -251,6 +311,14 @@ def rel(path: Path) -> str:
     return str(path.relative_to(REPO) if path.is_relative_to(REPO) else path)
 
 
+def package_version(name: str) -> str:
+    """The installed version of the Python package `name` (read without importing it)."""
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "not installed"
+
+
 def machine() -> dict:
     cpu = "unknown"
     for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -258,13 +326,6 @@ def machine() -> dict:
             cpu = line.split(":", 1)[1].strip()
             break
     flags = Path("/proc/cpuinfo").read_text()
-    import torch
-
-    ov = subprocess.run(
-        [sys.executable, "-c", "import openvino; print(openvino.__version__)"],
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
 
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"],
@@ -278,8 +339,9 @@ def machine() -> dict:
         "avx512f": " avx512f" in flags,
         "amx_bf16": " amx_bf16" in flags,
         "os": platform.platform(),
-        "torch": torch.__version__,
-        "openvino": ov,
+        "torch": package_version("torch"),
+        "openvino": package_version("openvino"),
+        "onnxruntime": package_version("onnxruntime"),
         "rustc": subprocess.run(
             ["rustc", "--version"], capture_output=True, text=True
         ).stdout.strip(),
@@ -300,7 +362,7 @@ def table(rows: list, names: list) -> str:
             out.append(
                 f"| {r['n']} | {r['batch']} | {LABELS[k]} | {e['median_ms']:.1f} "
                 f"| {e['p25_ms']:.1f}-{e['p75_ms']:.1f} | {e['min_ms']:.1f}-{e['max_ms']:.1f} "
-                f"| **{e['ratio']:.2f}x** | {e['peak_rss_mib']:.0f} |"
+                f"| **{ratio(e['ratio'])}** | {e['peak_rss_mib']:.0f} |"
             )
     return "\n".join(out)
 
@@ -330,7 +392,7 @@ def plot(rows: list, names: list, path: Path) -> None:
     rows = sorted((r for r in rows if r["batch"] == 1), key=lambda r: r["n"])
     n = [r["n"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
-    styles = ["o-", "o:", "s--", "^-.", "v-."]
+    styles = ["o-", "o:", "o--", "s--", "^-.", "v-.", "D-"]
     for name, style in zip(names, styles):
         a.plot(n, [r[name]["median_ms"] for r in rows], style, label=LABELS[name])
         a.fill_between(
@@ -360,6 +422,10 @@ def main(argv=None) -> int:
     p.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="only N = 2000, B = 1")
+    p.add_argument(
+        "--engines",
+        help=f"comma list of the engines to run (default all): {','.join(LABELS)}",
+    )
     p.add_argument("--no-build", action="store_true")
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = p.parse_args(argv)
@@ -373,10 +439,9 @@ def main(argv=None) -> int:
     env.pop("OMP_WAIT_POLICY", None)
     env.pop("RAYON_NUM_THREADS", None)
     env.pop("CANDLE_NUM_THREADS", None)
-    rust_bf16 = has_precision_flag("bench") and has_precision_flag()
-    if not rust_bf16:
-        print(f"{BIN.name} has no --precision flag: no gct-infer bf16 row", flush=True)
-    cmds = engines(rust_bf16)
+    precisions = precision_values("bench") & precision_values()
+    names = parse_engines(args.engines, precisions)
+    cmds = engines(names)
     info = machine()
     started = time.time()
     grid = [(2000, 1)] if args.quick else [(n, b) for b in GRID_B for n in GRID_N]
@@ -400,12 +465,14 @@ def main(argv=None) -> int:
         ]
         irs = [(input_file(n, b, tmp), args.weights) for n, b in shapes]
         irs += [(case["input"], case["weights"]) for case in cases]
+        programs = [p for p, keys in EXPORTED.items() if set(keys) & set(names)]
         for inp, weights in dict.fromkeys(irs):
-            export_openvino(inp, weights, env)
+            for program in programs:
+                export_graph(program, inp, weights, env)
         info["export_s"] = time.time() - started
         for case in cases:
             case["rows"] = agreement_rows(
-                case["input"], case["weights"], args.threads, tmp, env, rust_bf16
+                case["input"], case["weights"], args.threads, tmp, env, names
             )
             case["input"] = rel(case["input"])
             case["weights"] = rel(case["weights"])
@@ -435,15 +502,16 @@ def main(argv=None) -> int:
             indent=1,
         )
     )
-    names = list(cmds)
     scaling = sorted(scaling, key=lambda r: r["n"])
     md = [
         f"Machine: {info['cpu']}, {info['cores']} cores (AVX-512: {info['avx512f']}, "
         f"AMX-BF16: {info['amx_bf16']}), {info['os']}; torch {info['torch']}, "
-        f"OpenVINO {info['openvino']}, {info['rustc']}; commit {info['commit']}; "
+        f"OpenVINO {info['openvino']}, ONNX Runtime {info['onnxruntime']}, "
+        f"{info['rustc']}; commit {info['commit']}; "
         f"threads: {args.threads} per engine; load average {info['loadavg_start'][0]:.2f} at start, "
         f"{info['loadavg_end'][0]:.2f} at end; harness wall time {info['wall_s']:.0f} s "
-        f"(of it {info['export_s']:.0f} s OpenVINO export or cache lookup).",
+        f"(of it {info['export_s']:.0f} s exports of the OpenVINO and ONNX graphs or "
+        "cache lookups).",
         "",
         "### Agreement with the float64 reference",
         "",

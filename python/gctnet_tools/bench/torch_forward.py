@@ -20,12 +20,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file
 
-from gctnet_tools.bench.common import (
-    load_input,
-    peak_rss_mib,
-    save_outputs,
-    timing_parser,
-)
+from gctnet_tools.bench.common import load_input, report, timing_parser
 from gctnet_tools.reference import GCTNet, GCTNetConfig
 
 
@@ -69,30 +64,22 @@ def main(argv=None) -> int:
             dt = (time.perf_counter() - t0) * 1e3
             if i >= args.warmup:
                 times.append(dt)
-    rss = peak_rss_mib()
-    if args.dump:
-        save_outputs(
-            args.dump,
-            out.logits[0][0],
-            out.logits[1][0],
-            out.keep[0][0],
-            out.e_hat[0],
-            out.ed[0],
-        )
-    print(
-        json.dumps(
-            {
-                "engine": "pytorch",
-                "dtype": args.dtype,
-                "torch": torch.__version__,
-                "n": n,
-                "batch": b,
-                "threads": torch.get_num_threads(),
-                "times_ms": times,
-                "peak_rss_mib": rss,
-            }
-        )
+    info = {
+        "engine": "pytorch",
+        "dtype": args.dtype,
+        "torch": torch.__version__,
+        "n": n,
+        "batch": b,
+        "threads": torch.get_num_threads(),
+    }
+    outputs = (
+        out.logits[0][0],
+        out.logits[1][0],
+        out.keep[0][0],
+        out.e_hat[0],
+        out.ed[0],
     )
+    report(args.dump, info, times, outputs)
     return 0
 
 
