@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from gctnet_tools import reference
-from gctnet_tools.bench import agreement, common, graph
+from gctnet_tools.bench import agreement, common, export_onnx, graph
 
 
 def test_essential_difference_ignores_scale_and_sign():
@@ -100,9 +100,19 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def test_exported_network_changes_no_value(one_thread):
-    # The model as exported (every point gather rewritten) against the reference itself,
-    # two pairs: the same logits, keeps and eight-point system, bit for bit.
+# The rewrites of each export: the shared ones (graph.export_rewrites) and the ONNX
+# exporter's own top-index rewrite on top of them.
+EXPORT_REWRITES = {
+    "openvino": (),
+    "onnx": ((reference, "_top_indices", export_onnx.top_indices_by_topk),),
+}
+
+
+@pytest.mark.parametrize("export", EXPORT_REWRITES)
+def test_exported_network_changes_no_value(one_thread, export):
+    # The model as each export traces it (every rewrite in force, the eigen-solve a
+    # placeholder) against the reference itself, two pairs: the same logits, keeps and
+    # eight-point system, bit for bit.
     torch.manual_seed(4)
     model = reference.GCTNet().eval()
     x = torch.rand(2, 1, 64, 4) * 2 - 1
@@ -110,13 +120,21 @@ def test_exported_network_changes_no_value(one_thread):
         trace = {}
         ref = model(x, trace=trace)
         wrapped = graph.network_to_system(model)
-        with mock.patch.object(
-            reference, "_gather_points", graph.gather_points_by_index
-        ):
+        with graph.export_rewrites(*EXPORT_REWRITES[export]):
             w0, w1, keep, a = wrapped(x)
     assert torch.equal(w0, ref.logits[0]) and torch.equal(w1, ref.logits[1])
     assert torch.equal(keep, ref.keep[0])
     assert torch.equal(a, trace["eight_point.A"])
+
+
+def test_top_indices_by_topk_is_the_stable_sort():
+    # Distinct values (torch.topk orders ties as it likes; ONNX's TopK does not, which
+    # test_bench_onnx.py checks under ONNX Runtime).
+    g = torch.Generator().manual_seed(6)
+    values = torch.randn(3, 50, generator=g)
+    for count in (1, 10, 50):
+        want = reference._top_indices(values, count)
+        assert torch.equal(export_onnx.top_indices_by_topk(values, count), want)
 
 
 def test_numpy_tail_matches_the_reference():

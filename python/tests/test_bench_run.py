@@ -1,0 +1,66 @@
+"""The benchmark driver's engine selection and tables (gctnet_tools.bench.run), without
+running an engine."""
+
+import pytest
+
+from gctnet_tools.bench import run
+
+ALL = {"f32", "bf16", "bf16x3"}
+
+
+def test_engines_default_to_all_in_alternation_order():
+    assert run.parse_engines(None, ALL) == list(run.LABELS)
+    # A list is put in LABELS order, whatever order it is given in.
+    got = run.parse_engines("onnxruntime-f32, rust,pytorch", ALL)
+    assert got == ["rust", "pytorch", "onnxruntime-f32"]
+
+
+def test_engines_without_a_precision_of_the_binary(capsys):
+    # An older gct-infer: no bf16x3 row by default (with a note), an error when asked.
+    got = run.parse_engines(None, {"f32", "bf16"})
+    assert "rust-bf16x3" not in got and "rust-bf16" in got
+    assert "no gct-infer bf16x3 row" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="--precision bf16x3"):
+        run.parse_engines("rust,rust-bf16x3", {"f32", "bf16"})
+
+
+def test_engines_refuses_unknown_names():
+    with pytest.raises(SystemExit, match="unknown engine.*'openvino'"):
+        run.parse_engines("rust,openvino", ALL)
+    with pytest.raises(SystemExit, match="unknown engine"):
+        run.parse_engines(" , ", ALL)
+
+
+def test_every_engine_has_a_command_and_exported_ones_an_export():
+    cmds = run.engines(list(run.LABELS))
+    assert list(cmds) == list(run.LABELS)
+    exported = {k for keys in run.EXPORTED.values() for k in keys}
+    for k, cmd in cmds.items():
+        program = cmd[2].rsplit(".", 1)[-1] if cmd[1] == "-m" else None
+        assert (k in exported) == (program in run.EXPORTED), k
+        if program in run.EXPORTED:
+            assert k in run.EXPORTED[program]
+
+
+def row(n, **medians):
+    r = {"n": n, "batch": 1}
+    for k, m in medians.items():
+        r[k] = {
+            "median_ms": m,
+            "p25_ms": m,
+            "p75_ms": m,
+            "min_ms": m,
+            "max_ms": m,
+            "peak_rss_mib": 100.0,
+            "ratio": m / medians["rust"] if "rust" in medians else None,
+        }
+    return r
+
+
+def test_table_gives_the_ratio_to_gct_infer_f32_or_none():
+    lines = run.table([row(2000, rust=100.0, pytorch=250.0)], ["rust", "pytorch"])
+    lines = lines.splitlines()
+    assert "| PyTorch f32 | 250.0 |" in lines[3] and "**2.50x**" in lines[3]
+    assert "**1.00x**" in lines[2]
+    alone = run.table([row(2000, pytorch=250.0)], ["pytorch"]).splitlines()
+    assert "| **-** |" in alone[2]
