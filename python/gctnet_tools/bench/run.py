@@ -427,6 +427,12 @@ def main(argv=None) -> int:
         help=f"comma list of the engines to run (default all): {','.join(LABELS)}",
     )
     p.add_argument("--no-build", action="store_true")
+    p.add_argument(
+        "--export-only",
+        action="store_true",
+        help="export (or find cached) the OpenVINO and ONNX graphs of this run's shapes "
+        "and exit, so that a later timed run spends no time on them",
+    )
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = p.parse_args(argv)
     if not args.no_build:
@@ -470,6 +476,8 @@ def main(argv=None) -> int:
             for program in programs:
                 export_graph(program, inp, weights, env)
         info["export_s"] = time.time() - started
+        if args.export_only:
+            return 0
         for case in cases:
             case["rows"] = agreement_rows(
                 case["input"], case["weights"], args.threads, tmp, env, names
