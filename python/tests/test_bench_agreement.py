@@ -91,15 +91,6 @@ def test_gather_rewrite_picks_the_same_elements():
         assert torch.equal(got, want)
 
 
-@pytest.fixture
-def one_thread():
-    # A small forward pass: one thread is faster than two contending on a busy machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 # The rewrites of each export: the shared ones (graph.export_rewrites) and the ONNX
 # exporter's own top-index rewrite on top of them.
 EXPORT_REWRITES = {

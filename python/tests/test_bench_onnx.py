@@ -18,14 +18,6 @@ from gctnet_tools.bench.torch_forward import load  # noqa: E402
 WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"
 
 
-@pytest.fixture
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_topk_keeps_the_stable_order_of_ties_under_onnxruntime(tmp_path):
     # Values with many exact ties: ONNX's TopK must list equal values lower index first,
     # as the reference's stable sort does.
