@@ -253,6 +253,7 @@ def measure(
 
 
 def ratio(r: float | None) -> str:
+    """A ratio column's cell: `r` as "1.23x", "-" without a gct-infer f32 row."""
     return "-" if r is None else f"{r:.2f}x"
 
 
@@ -393,7 +394,8 @@ def plot(rows: list, names: list, path: Path) -> None:
     n = [r["n"] for r in rows]
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2))
     styles = ["o-", "o:", "o--", "s--", "^-.", "v-.", "D-"]
-    for name, style in zip(names, styles):
+    for i, name in enumerate(names):
+        style = styles[i % len(styles)]
         a.plot(n, [r[name]["median_ms"] for r in rows], style, label=LABELS[name])
         a.fill_between(
             n,
