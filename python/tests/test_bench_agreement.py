@@ -1,6 +1,6 @@
 """The benchmark's agreement metrics (gctnet_tools.bench.agreement) and the parts of the
-OpenVINO export that must not change a value (gctnet_tools.bench.export_openvino),
-without OpenVINO."""
+exported graph that must not change a value (gctnet_tools.bench.graph, what the OpenVINO
+and ONNX exports share), without OpenVINO or ONNX Runtime."""
 
 import math
 from unittest import mock
@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from gctnet_tools import reference
-from gctnet_tools.bench import agreement, common, export_openvino
+from gctnet_tools.bench import agreement, common, export_onnx, graph
 
 
 def test_essential_difference_ignores_scale_and_sign():
@@ -86,42 +86,51 @@ def test_gather_rewrite_picks_the_same_elements():
     idx = torch.stack([torch.randperm(40, generator=g)[:15] for _ in range(2)])
     for t in (x, x[:, :, :, 0:4], torch.randn(2, 8, 40, 1, generator=g)):
         want = reference._gather_points(t, idx)
-        got = export_openvino.gather_points_by_index(t, idx)
+        got = graph.gather_points_by_index(t, idx)
         assert got.shape == want.shape
         assert torch.equal(got, want)
 
 
-@pytest.fixture
-def one_thread():
-    # A small forward pass: one thread is faster than two contending on a busy machine.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# The rewrites of each export: the shared ones (graph.export_rewrites) and the ONNX
+# exporter's own top-index rewrite on top of them.
+EXPORT_REWRITES = {
+    "openvino": (),
+    "onnx": ((reference, "_top_indices", export_onnx.top_indices_by_topk),),
+}
 
 
-def test_exported_network_changes_no_value(one_thread):
-    # The model as exported (every point gather rewritten) against the reference itself,
-    # two pairs: the same logits, keeps and eight-point system, bit for bit.
+@pytest.mark.parametrize("export", EXPORT_REWRITES)
+def test_exported_network_changes_no_value(one_thread, export):
+    # The model as each export traces it (every rewrite in force, the eigen-solve a
+    # placeholder) against the reference itself, two pairs: the same logits, keeps and
+    # eight-point system, bit for bit.
     torch.manual_seed(4)
     model = reference.GCTNet().eval()
     x = torch.rand(2, 1, 64, 4) * 2 - 1
     with torch.no_grad():
         trace = {}
         ref = model(x, trace=trace)
-        wrapped = export_openvino.network_to_system(model)
-        with mock.patch.object(
-            reference, "_gather_points", export_openvino.gather_points_by_index
-        ):
+        wrapped = graph.network_to_system(model)
+        with graph.export_rewrites(*EXPORT_REWRITES[export]):
             w0, w1, keep, a = wrapped(x)
     assert torch.equal(w0, ref.logits[0]) and torch.equal(w1, ref.logits[1])
     assert torch.equal(keep, ref.keep[0])
     assert torch.equal(a, trace["eight_point.A"])
 
 
+def test_top_indices_by_topk_is_the_stable_sort():
+    # Distinct values (torch.topk orders ties as it likes; ONNX's TopK does not, which
+    # test_bench_onnx.py checks under ONNX Runtime).
+    g = torch.Generator().manual_seed(6)
+    values = torch.randn(3, 50, generator=g)
+    for count in (1, 10, 50):
+        want = reference._top_indices(values, count)
+        assert torch.equal(export_onnx.top_indices_by_topk(values, count), want)
+
+
 def test_numpy_tail_matches_the_reference():
     # The eigen-solve and distances after the IR against reference.py's own, float64.
-    assert export_openvino.EPISYM_EPS == reference.EPISYM_EPS
+    assert graph.EPISYM_EPS == reference.EPISYM_EPS
     torch.manual_seed(5)
     pts = torch.rand(2, 1, 64, 4, dtype=torch.float64) * 2 - 1
     w2 = torch.randn(2, 2, 64, dtype=torch.float64)
@@ -129,9 +138,7 @@ def test_numpy_tail_matches_the_reference():
     e_ref = reference.weighted_eight_point(pts, w2, trace)
     x = pts.squeeze(1)
     ed_ref = reference.symmetric_epipolar_distance(x[..., 0:2], x[..., 2:4], e_ref)
-    e, ed = export_openvino.essential_and_distances(
-        trace["eight_point.A"].numpy(), x.numpy()
-    )
+    e, ed = graph.essential_and_distances(trace["eight_point.A"].numpy(), x.numpy())
     for i in range(2):
         assert agreement.essential_difference(e[i], e_ref[i].numpy()) < 1e-12
     # The sign of E does not change a distance.
