@@ -175,26 +175,16 @@ impl ResNetBlock<Edges> {
         trace.mark("right0");
         let (s6, t6) = (self.bn6.scale::<T>(), self.bn6.shift::<T>());
         // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
+        let nb = cpu::Neighbours::new(idx, n, k);
         let mut mx = Mat::zeros(o, n);
         mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
             let zr = &z[oc * nk..(oc + 1) * nk];
-            let (rr, sr) = (r.row(oc), s.row(oc));
-            let (sc, sh) = (s6[oc], t6[oc]);
             cpu::simd(
                 #[inline(always)]
                 || {
                     let (mean, var) = cpu::moments(zr);
-                    let a = sc / (var + eps).sqrt();
-                    for (((m, zs), nb), &ri) in
-                        out.iter_mut().zip(zr.chunks(k)).zip(idx.chunks(k)).zip(rr)
-                    {
-                        let mut best = T::zero();
-                        for (&z, &j) in zs.iter().zip(nb) {
-                            let y = (z - mean) * a + sh;
-                            best = best.maxv(y + (ri - sr[j as usize]));
-                        }
-                        *m = best;
-                    }
+                    let a = s6[oc] / (var + eps).sqrt();
+                    cpu::max_over_neighbours(out, zr, nb, r.row(oc), s.row(oc), mean, a, t6[oc]);
                 },
             )
         });

@@ -9,6 +9,7 @@
 //! than the arithmetic (bench/README.md, "Profile").
 
 mod amx;
+mod edges;
 mod elementwise;
 mod exp;
 mod mat;
@@ -23,6 +24,7 @@ mod topk;
 pub use amx::{
     amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
 };
+pub use edges::{max_over_neighbours, Neighbours};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
 pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};

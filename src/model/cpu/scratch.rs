@@ -7,8 +7,13 @@ use super::param::Real;
 /// that size are new pages to the kernel, and faulting them in cost ~4 % of a forward pass
 /// at N = 2000; reused buffers are already mapped. Buffers above 64 MiB are not kept, and
 /// the pool holds at most four, so a thread keeps at most 256 MiB after a forward pass.
+///
+/// A pooled buffer keeps the length it was last grown to and lends out its first `len`
+/// elements: shortening it and growing it back on the next use zero-filled the difference
+/// each time (a memset of up to the whole `[2C, N k]` matrix, ~3 % of a forward pass).
 pub struct Scratch<T: Real> {
     buf: Vec<T>,
+    len: usize,
 }
 
 impl<T: Real> Scratch<T> {
@@ -19,28 +24,30 @@ impl<T: Real> Scratch<T> {
     pub fn new(len: usize) -> Self {
         let mut buf = T::with_pool(|pool| {
             let fits = (0..pool.len())
-                .filter(|&i| pool[i].capacity() >= len)
-                .min_by_key(|&i| pool[i].capacity());
-            let largest = (0..pool.len()).max_by_key(|&i| pool[i].capacity());
+                .filter(|&i| pool[i].len() >= len)
+                .min_by_key(|&i| pool[i].len());
+            let largest = (0..pool.len()).max_by_key(|&i| pool[i].len());
             fits.or(largest).map(|i| pool.swap_remove(i))
         })
         .flatten()
         .unwrap_or_default();
-        buf.resize(len, T::zero());
-        Self { buf }
+        if buf.len() < len {
+            buf.resize(len, T::zero());
+        }
+        Self { buf, len }
     }
 }
 
 impl<T: Real> std::ops::Deref for Scratch<T> {
     type Target = [T];
     fn deref(&self) -> &[T] {
-        &self.buf
+        &self.buf[..self.len]
     }
 }
 
 impl<T: Real> std::ops::DerefMut for Scratch<T> {
     fn deref_mut(&mut self) -> &mut [T] {
-        &mut self.buf
+        &mut self.buf[..self.len]
     }
 }
 
