@@ -289,6 +289,7 @@ impl Gcet {
         trace.mark("conv.0");
         let o = centre.rows;
         // y[o * 3 + g, i] = relu(centre[o, i] - sum_t nb[t * O + o, idx[i, 3g + t]]).
+        let lists = cpu::Neighbours::new(idx, n, k);
         let mut y = Scratch::<T>::new(o * 3 * n);
         y.par_chunks_mut(3 * n).enumerate().for_each(|(oc, rows)| {
             let p = centre.row(oc);
@@ -297,11 +298,7 @@ impl Gcet {
                 #[inline(always)]
                 || {
                     for (g, row) in rows.chunks_mut(n).enumerate() {
-                        for (i, v) in row.iter_mut().enumerate() {
-                            let e = &idx[i * k + 3 * g..i * k + 3 * g + 3];
-                            let s = q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
-                            *v = (p[i] - s).maxv(T::zero());
-                        }
+                        cpu::relu_centre_minus_taps(row, &lists, p, q, 3 * g);
                     }
                 },
             )

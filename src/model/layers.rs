@@ -149,16 +149,12 @@ impl ResNetBlock<Edges> {
         let eps = T::from_f64(IN_EPS);
         // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges, each
         // row produced where left.4 reads it (in bf16, straight into its operand).
+        let nb = cpu::Neighbours::new(idx, n, k);
         let in1_row = |oc: usize, row: &mut [T]| {
-            let (pr, qr) = (p.row(oc), q.row(oc));
             cpu::simd(
                 #[inline(always)]
                 || {
-                    for ((out, nb), &pi) in row.chunks_mut(k).zip(idx.chunks(k)).zip(pr) {
-                        for (v, &j) in out.iter_mut().zip(nb) {
-                            *v = pi - qr[j as usize];
-                        }
-                    }
+                    cpu::edge_differences(row, &nb, p.row(oc), q.row(oc));
                     let (mean, var) = cpu::moments(row);
                     let (a, t) = (s2[oc] / (var + eps).sqrt(), t2[oc]);
                     for v in row.iter_mut() {
@@ -175,7 +171,6 @@ impl ResNetBlock<Edges> {
         trace.mark("right0");
         let (s6, t6) = (self.bn6.scale::<T>(), self.bn6.shift::<T>());
         // IN + BN of left.4, plus the shortcut right.0 per edge, ReLU, max over neighbours.
-        let nb = cpu::Neighbours::new(idx, n, k);
         let mut mx = Mat::zeros(o, n);
         mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
             let zr = &z[oc * nk..(oc + 1) * nk];
@@ -184,7 +179,7 @@ impl ResNetBlock<Edges> {
                 || {
                     let (mean, var) = cpu::moments(zr);
                     let a = s6[oc] / (var + eps).sqrt();
-                    cpu::max_over_neighbours(out, zr, nb, r.row(oc), s.row(oc), mean, a, t6[oc]);
+                    cpu::max_over_neighbours(out, zr, &nb, r.row(oc), s.row(oc), mean, a, t6[oc]);
                 },
             )
         });

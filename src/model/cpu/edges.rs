@@ -10,10 +10,12 @@
 use super::param::Real;
 
 /// Neighbour lists `[N * k]` (point `i`'s neighbours at `i k ..`), every index checked to
-/// be below `N` once, so that the kernels can gather without checking each read.
-#[derive(Clone, Copy)]
+/// be below `N` once, so that the kernels can gather without checking each read; with
+/// the same lists rank-major (`[k, N]`, row `j` the `j`-th neighbour of every point), so
+/// that 16 consecutive points' `j`-th neighbours are one load, not a gather.
 pub struct Neighbours<'a> {
     idx: &'a [u32],
+    by_rank: Vec<u32>,
     n: usize,
     k: usize,
 }
@@ -32,7 +34,18 @@ impl<'a> Neighbours<'a> {
             n == 0 || max < n,
             "neighbour index {max} out of range for {n} points"
         );
-        Self { idx, n, k }
+        let mut by_rank = vec![0; n * k];
+        for (i, list) in idx.chunks_exact(k).enumerate() {
+            for (j, &v) in list.iter().enumerate() {
+                by_rank[j * n + i] = v;
+            }
+        }
+        Self { idx, by_rank, n, k }
+    }
+
+    /// The `j`-th neighbour of every point, `N` long.
+    fn of_rank(&self, j: usize) -> &[u32] {
+        &self.by_rank[j * self.n..(j + 1) * self.n]
     }
 }
 
@@ -46,7 +59,7 @@ impl<'a> Neighbours<'a> {
 pub fn max_over_neighbours<T: Real>(
     out: &mut [T],
     z: &[T],
-    nb: Neighbours,
+    nb: &Neighbours,
     r: &[T],
     s: &[T],
     mean: T,
@@ -81,6 +94,71 @@ pub fn max_over_neighbours<T: Real>(
     }
 }
 
+/// `row[i k + j] = p[i] - q[idx[i k + j]]`: one channel of an edge convolution over all
+/// `N k` edges from its per-point products (`p` the centre's, `q` the neighbour's).
+#[inline(always)]
+pub fn edge_differences<T: Real>(row: &mut [T], nb: &Neighbours, p: &[T], q: &[T]) {
+    let (n, k) = (nb.n, nb.k);
+    assert!(
+        row.len() == n * k && p.len() == n && q.len() == n,
+        "edge differences: operands do not fit"
+    );
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if super::simd::unit() == super::simd::Unit::Avx512 && k <= 16 {
+        if let (Some(o), Some(p), Some(q)) = (T::as_f32_mut(row), T::as_f32(p), T::as_f32(q)) {
+            // SAFETY: the unit is AVX-512; the lengths were checked above, `k <= 16`, and
+            // every index of `nb` is below `n` (`Neighbours::new`).
+            done = unsafe { vector::edge_differences(o, nb, p, q) };
+        }
+    }
+    let edges = row.chunks_mut(k).zip(nb.idx.chunks(k)).zip(p);
+    for ((out, list), &pi) in edges.skip(done) {
+        for (v, &j) in out.iter_mut().zip(list) {
+            *v = pi - q[j as usize];
+        }
+    }
+}
+
+/// `out[i] = max(p[i] - ((q[0][idx[i k + t0]] + q[1][idx[i k + t0 + 1]]) + q[2][idx[i k + t0
+/// + 2]]), 0)`: one output channel of GCET's first (1,3) convolution at column group
+/// `t0 / 3` (the taps `t0 ..`), with its ReLU.
+#[inline(always)]
+pub fn relu_centre_minus_taps<T: Real>(
+    out: &mut [T],
+    nb: &Neighbours,
+    p: &[T],
+    q: [&[T]; 3],
+    t0: usize,
+) {
+    let (n, k) = (nb.n, nb.k);
+    assert!(
+        out.len() == n && p.len() == n && q.iter().all(|q| q.len() == n) && t0 + 3 <= k,
+        "(1,3) taps: operands do not fit"
+    );
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if super::simd::unit() == super::simd::Unit::Avx512 {
+        if let (Some(o), Some(p), Some(q0), Some(q1), Some(q2)) = (
+            T::as_f32_mut(out),
+            T::as_f32(p),
+            T::as_f32(q[0]),
+            T::as_f32(q[1]),
+            T::as_f32(q[2]),
+        ) {
+            // SAFETY: the unit is AVX-512; the lengths were checked above and every index
+            // of `nb` is below `n` (`Neighbours::new`).
+            done = unsafe { vector::relu_centre_minus_taps(o, nb, p, [q0, q1, q2], t0) };
+        }
+    }
+    let idx = nb.idx;
+    for i in done..n {
+        let e = &idx[i * k + t0..i * k + t0 + 3];
+        let sum = q[0][e[0] as usize] + q[1][e[1] as usize] + q[2][e[2] as usize];
+        out[i] = (p[i] - sum).maxv(T::zero());
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod vector {
     use super::Neighbours;
@@ -100,7 +178,7 @@ mod vector {
     pub unsafe fn max_over_neighbours(
         out: &mut [f32],
         z: &[f32],
-        nb: Neighbours,
+        nb: &Neighbours,
         r: &[f32],
         s: &[f32],
         mean: f32,
@@ -118,8 +196,8 @@ mod vector {
         let lanes = unsafe { _mm512_loadu_si512(lanes.as_ptr().cast()) };
         let full = n / 16 * 16;
         for i0 in (0..full).step_by(16) {
-            // SAFETY: lane `p` reads edge `(i0 + p) k + j` (< n k, the length of `z` and
-            // of the lists) and the neighbour index found there (< n, the length of `s`);
+            // SAFETY: lane `p` reads edge `(i0 + p) k + j` (< n k, the length of `z`) and
+            // its neighbour index, `of_rank(j)[i0 + p]` (< n, the length of `s`);
             // `r` and `out` are read and written at `i0 .. i0 + 16` <= n. Offsets fit i32
             // (`Neighbours::new`).
             unsafe {
@@ -128,13 +206,78 @@ mod vector {
                 for j in 0..k {
                     let at = _mm512_add_epi32(lanes, _mm512_set1_epi32((i0 * k + j) as i32));
                     let zv = _mm512_i32gather_ps::<4>(at, z.as_ptr());
-                    let jv = _mm512_i32gather_epi32::<4>(at, nb.idx.as_ptr().cast());
+                    let jv = _mm512_loadu_si512(nb.of_rank(j).as_ptr().add(i0).cast());
                     let sv = _mm512_i32gather_ps::<4>(jv, s.as_ptr());
                     let y = _mm512_add_ps(_mm512_mul_ps(_mm512_sub_ps(zv, mean), a), shift);
                     let v = _mm512_add_ps(y, _mm512_sub_ps(ri, sv));
                     best = _mm512_max_ps(v, best);
                 }
                 _mm512_storeu_ps(out.as_mut_ptr().add(i0), best);
+            }
+        }
+        full
+    }
+
+    /// [`super::edge_differences`] for every point, one point's `k <= 16` edges per step
+    /// (masked to `k` lanes); returns `nb.n`.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `nb.k <= 16`, `p` and `q` hold `nb.n` values and `row`
+    /// `nb.n * nb.k`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn edge_differences(
+        row: &mut [f32],
+        nb: &Neighbours,
+        p: &[f32],
+        q: &[f32],
+    ) -> usize {
+        let (n, k) = (nb.n, nb.k);
+        let m: __mmask16 = ((1u32 << k) - 1) as u16;
+        for (i, &pi) in p.iter().enumerate().take(n) {
+            // SAFETY: the masked lanes read and write `i k .. i k + k` (< n k, the length
+            // of `row` and of the lists); the gathered indices are below n (`q`'s length)
+            // and the masked-off lanes read nothing.
+            unsafe {
+                let jv = _mm512_maskz_loadu_epi32(m, nb.idx.as_ptr().add(i * k).cast());
+                let qv = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), m, jv, q.as_ptr());
+                let v = _mm512_sub_ps(_mm512_set1_ps(pi), qv);
+                _mm512_mask_storeu_ps(row.as_mut_ptr().add(i * k), m, v);
+            }
+        }
+        n
+    }
+
+    /// [`super::relu_centre_minus_taps`] for the first `16 * (n / 16)` points, 16 at a
+    /// time; returns how many points it did. `_mm512_max_ps(x, 0)` is `x.max(0)`: 0 when
+    /// `x` is NaN.
+    ///
+    /// # Safety
+    /// The CPU must have AVX-512F; `out`, `p` and each `q` hold `nb.n` values and
+    /// `t0 + 3 <= nb.k`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn relu_centre_minus_taps(
+        out: &mut [f32],
+        nb: &Neighbours,
+        p: &[f32],
+        q: [&[f32]; 3],
+        t0: usize,
+    ) -> usize {
+        let full = nb.n / 16 * 16;
+        let ranks = [nb.of_rank(t0), nb.of_rank(t0 + 1), nb.of_rank(t0 + 2)];
+        for i0 in (0..full).step_by(16) {
+            // SAFETY: loads and stores at `i0 .. i0 + 16` <= n of `n`-long slices; the
+            // gathered indices are below n, the length of each `q`.
+            unsafe {
+                let g = |t: usize| {
+                    let jv = _mm512_loadu_si512(ranks[t].as_ptr().add(i0).cast());
+                    _mm512_i32gather_ps::<4>(jv, q[t].as_ptr())
+                };
+                let sum = _mm512_add_ps(_mm512_add_ps(g(0), g(1)), g(2));
+                let v = _mm512_sub_ps(_mm512_loadu_ps(p.as_ptr().add(i0)), sum);
+                _mm512_storeu_ps(
+                    out.as_mut_ptr().add(i0),
+                    _mm512_max_ps(v, _mm512_setzero_ps()),
+                );
             }
         }
         full
@@ -159,7 +302,7 @@ mod tests {
         let nb = Neighbours::new(&idx, n, k);
         let (mean, a, shift) = (0.3f32, 1.7f32, -0.2f32);
         let mut got = vec![0f32; n];
-        max_over_neighbours(&mut got, &z, nb, &r, &s, mean, a, shift);
+        max_over_neighbours(&mut got, &z, &nb, &r, &s, mean, a, shift);
         let want: Vec<f32> = (0..n)
             .map(|i| {
                 (0..k).fold(0f32, |best, j| {
@@ -171,6 +314,37 @@ mod tests {
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&got), bits(&want));
         assert!(got.iter().all(|v| !v.is_nan()));
+    }
+
+    /// The vector paths of the two gathers give the scalar formulas' bits.
+    #[test]
+    fn vector_gathers_are_the_scalar_gathers() {
+        let (n, k) = (203, 9);
+        let val = |i: usize, m: usize| ((i * m % 1013) as f32 / 37.0 - 13.0).sin() * 4.0;
+        let idx: Vec<u32> = (0..n * k).map(|i| ((i * 2654435761) % n) as u32).collect();
+        let nb = Neighbours::new(&idx, n, k);
+        let p: Vec<f32> = (0..n).map(|i| val(i, 104729)).collect();
+        let q: Vec<Vec<f32>> = (0..3)
+            .map(|t| (0..n).map(|i| val(i + t, 7907)).collect())
+            .collect();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let mut row = vec![0f32; n * k];
+        edge_differences(&mut row, &nb, &p, &q[0]);
+        let want: Vec<f32> = (0..n * k)
+            .map(|e| p[e / k] - q[0][idx[e] as usize])
+            .collect();
+        assert_eq!(bits(&row), bits(&want));
+        for t0 in [0, 3, 6] {
+            let mut out = vec![0f32; n];
+            relu_centre_minus_taps(&mut out, &nb, &p, [&q[0], &q[1], &q[2]], t0);
+            let want: Vec<f32> = (0..n)
+                .map(|i| {
+                    let e = |t: usize| idx[i * k + t0 + t] as usize;
+                    (p[i] - (q[0][e(0)] + q[1][e(1)] + q[2][e(2)])).max(0.0)
+                })
+                .collect();
+            assert_eq!(bits(&out), bits(&want));
+        }
     }
 
     #[test]

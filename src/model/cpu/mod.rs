@@ -24,7 +24,7 @@ mod topk;
 pub use amx::{
     amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
 };
-pub use edges::{max_over_neighbours, Neighbours};
+pub use edges::{edge_differences, max_over_neighbours, relu_centre_minus_taps, Neighbours};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
 pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
