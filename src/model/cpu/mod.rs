@@ -30,7 +30,7 @@ pub use mat::{mats, stack, Mat, View};
 pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
 pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
 pub use param::{values, Buf, Real};
-pub use scratch::Scratch;
+pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;

@@ -66,3 +66,27 @@ impl<T: Real> Drop for Scratch<T> {
         });
     }
 }
+
+/// Keeps memory that the fused engine frees mapped for its next allocations, process-wide
+/// and once: glibc's mmap threshold fixed at its 32 MiB maximum and its trim threshold at
+/// 512 MiB. By default both move with the sizes freed, so the `[C, N]` matrices of one
+/// forward pass come from fresh pages often enough that ~3000 page faults (~12 MB) were
+/// taken per pass at N = 2000, ~5 % of its time; with the thresholds
+/// fixed a warm process takes almost none. The cost: freed memory up to the peak of a
+/// pass stays with the process. Elsewhere than glibc, nothing to do.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            // SAFETY: `mallopt` takes no pointers and only sets allocator parameters under
+            // the main arena's lock; its one hazard in glibc's manual (`init`) is racing
+            // the allocator's first-use initialisation, long done once a network is loaded.
+            // A refused value (return 0) leaves glibc's defaults, which stay correct.
+            unsafe {
+                libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+                libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+            }
+        });
+    }
+}
