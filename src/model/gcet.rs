@@ -33,7 +33,7 @@ pub(crate) fn knn_pair<T: Real>(f: &Mat<T>, k: usize) -> Vec<u32> {
         .chunks(c.max(1))
         .map(|r| T::from_f64(r.iter().map(|&v| (v * v).to_f64()).sum::<f64>()))
         .collect();
-    const BLOCK: usize = 64;
+    const BLOCK: usize = 256;
     let mut out = vec![0u32; n * k];
     let two = T::from_f64(-2.0);
     out.par_chunks_mut(BLOCK * k)

@@ -485,16 +485,54 @@ impl Bf16Weight {
             Form::Amx { left, .. } => {
                 let (b, width) = pairs_of_right(x, self.terms.tile_parts().1);
                 let dims = (x.rows, x.cols);
+                let out = SharedOut::accumulating(dst);
+                let b = as_pairs(&b);
+                amx_left(&out, self.rows, left, dims, b, width, self.terms, parallel)
+            }
+        }
+    }
+
+    /// `W x + bias` (`bias` per row of the result) for `x [cols, L]`, a new dense `[rows,
+    /// L]` matrix with the same bits as [`Bf16Weight::left_product`] onto the bias written
+    /// out first. On AMX the tiles start from the bias instead, so the result is written
+    /// once and never read (filling it first, then reading it back into the tiles, was a
+    /// full extra pass over every output of a bf16 forward).
+    pub fn affine(&self, bias: &[f32], x: View<f32>, parallel: bool) -> Vec<f32> {
+        assert!(
+            x.rows == self.cols && bias.len() == self.rows && x.fits(),
+            "bf16 product operands do not fit"
+        );
+        let (m, n) = (self.rows, x.cols);
+        match &self.form {
+            Form::Emulated { .. } => {
+                let mut dst = super::mat::filled(m, n, |r, _| bias[r]);
+                self.left_product(&mut dst, x, parallel);
+                dst
+            }
+            Form::Amx { left, .. } => {
+                let (b, width) = pairs_of_right(x, self.terms.tile_parts().1);
+                let mut dst: Vec<f32> = Vec::with_capacity(m * n);
+                let out = SharedOut {
+                    ptr: dst.as_mut_ptr(),
+                    len: m * n,
+                    init: Some(bias_tiles(bias)),
+                };
                 amx_left(
-                    dst,
-                    self.rows,
+                    &out,
+                    m,
                     left,
-                    dims,
+                    (x.rows, n),
                     as_pairs(&b),
                     width,
                     self.terms,
                     parallel,
-                )
+                );
+                // SAFETY: the capacity is m n, and `amx_left` with a bias writes every
+                // element of the dense [m, n] result (`run_blocks` visits every 32 x 32
+                // block of it and `Tiles::block` stores each block's whole clipped extent),
+                // reading none of them.
+                unsafe { dst.set_len(m * n) };
+                dst
             }
         }
     }
@@ -528,7 +566,17 @@ impl Bf16Weight {
             Form::Amx { left, .. } => {
                 let (b, width) = pairs_of_produced_rows(k, n, self.terms.tile_parts().1, row);
                 let b = as_pairs(&b);
-                amx_left(dst, self.rows, left, (k, n), b, width, self.terms, parallel)
+                let out = SharedOut::accumulating(dst);
+                amx_left(
+                    &out,
+                    self.rows,
+                    left,
+                    (k, n),
+                    b,
+                    width,
+                    self.terms,
+                    parallel,
+                )
             }
         }
     }
@@ -817,11 +865,12 @@ fn as_pairs(v: &[f32]) -> &[u32] {
     unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u32>(), v.len()) }
 }
 
-/// `dst [M, N] += A x` on AMX, `A` packed as tiles at load, `x [K, N]` given as its
-/// right-operand pairs `b` (row stride `width`, [`pairs_of_right`]).
+/// `out [M, N] += A x` (or `= bias + A x`, [`SharedOut::init`]) on AMX, `A` packed as
+/// tiles at load, `x [K, N]` given as its right-operand pairs `b` (row stride `width`,
+/// [`pairs_of_right`]).
 #[allow(clippy::too_many_arguments)]
 fn amx_left(
-    dst: &mut [f32],
+    out: &SharedOut,
     m: usize,
     a: &[u32],
     (k, n): (usize, usize),
@@ -835,7 +884,11 @@ fn amx_left(
     let wkb = kb1 * w_parts.len();
     assert!(
         a.len() == round_up(m.max(1), BLOCK) * wkb * TILE_K / 2
-            && dst.len() == m * n
+            && out.len == m * n
+            && out
+                .init
+                .as_ref()
+                .is_none_or(|t| t.len() >= round_up(m.max(1), BLOCK) * 16)
             && width >= round_up(n.max(1), BLOCK)
             && b.len() == kb1 * x_parts.len() * 16 * width,
         "AMX operand layout"
@@ -854,7 +907,7 @@ fn amx_left(
         stride: width,
         k_step: 16 * width,
     };
-    run_blocks(dst, (m, n), kb1, sweeps, true, left, right, parallel);
+    run_blocks(out, (m, n), kb1, sweeps, true, left, right, parallel);
 }
 
 /// `dst [L, O] += x B` on AMX, `x [L, K]` converted here, `B [K, O]` packed at load.
@@ -868,6 +921,7 @@ fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, terms: Terms, p
     );
     let (a, width) = pairs_of_left(x, x_parts);
     let a = as_pairs(&a);
+    let dst = SharedOut::accumulating(dst);
     let left = |r0: usize, _| Operand {
         pairs: a,
         first: r0 * width,
@@ -882,7 +936,7 @@ fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, terms: Terms, p
         stride: 16,
         k_step: TILE_PAIRS,
     };
-    run_blocks(dst, (l, o), kb1, sweeps, false, left, right, parallel);
+    run_blocks(&dst, (l, o), kb1, sweeps, false, left, right, parallel);
 }
 
 /// Every 32 x 32 block of `dst [rows, cols] += A B`, summed over `sweeps` (`(first weight
@@ -891,7 +945,7 @@ fn amx_right(dst: &mut [f32], o: usize, b: &[u32], x: View<f32>, terms: Terms, p
 /// columns (`by_columns`) or rows, each task on its own tile configuration.
 #[allow(clippy::too_many_arguments)]
 fn run_blocks<'a>(
-    dst: &mut [f32],
+    out: &SharedOut,
     (rows, cols): (usize, usize),
     kb1: usize,
     sweeps: &[(usize, usize)],
@@ -903,10 +957,6 @@ fn run_blocks<'a>(
     if rows == 0 || cols == 0 {
         return;
     }
-    let out = SharedOut {
-        ptr: dst.as_mut_ptr(),
-        len: dst.len(),
-    };
     let split = if by_columns { cols } else { rows };
     let task = |chunk: usize| {
         let tiles = Tiles::start();
@@ -936,7 +986,7 @@ fn run_blocks<'a>(
             };
             // SAFETY: the chunks cover disjoint column (or row) ranges of `dst`, which
             // outlives every task (the parallel loop joins before return).
-            unsafe { tiles.block(first, second, &out, rows, cols, r0, c0) };
+            unsafe { tiles.block(first, second, out, rows, cols, r0, c0) };
         }
     };
     let chunks = split.div_ceil(CHUNK);
@@ -959,6 +1009,32 @@ struct Sweep<'a> {
 struct SharedOut {
     ptr: *mut f32,
     len: usize,
+    /// `None`: the product is added to the matrix's values. `Some(t)`: the matrix is
+    /// overwritten, never read, with the product added to a bias given as [`bias_tiles`]
+    /// (only for left products, where the bias is per row); it may then be uninitialised.
+    init: Option<Vec<f32>>,
+}
+
+impl SharedOut {
+    /// `dst += ..`.
+    fn accumulating(dst: &mut [f32]) -> Self {
+        Self {
+            ptr: dst.as_mut_ptr(),
+            len: dst.len(),
+            init: None,
+        }
+    }
+}
+
+/// A per-row bias as tile rows: row `r` of the result holds `bias[r]` 16 times, `[M
+/// padded to 32, 16]` (zero past `M`), so that the 16 rows of a C tile load at a 64-byte
+/// stride with the bias of each output row in every column.
+fn bias_tiles(bias: &[f32]) -> Vec<f32> {
+    let mut t = vec![0.0; round_up(bias.len().max(1), BLOCK) * 16];
+    for (row, &b) in t.chunks_mut(16).zip(bias) {
+        row.fill(b);
+    }
+    t
 }
 
 // SAFETY: tasks holding a `SharedOut` write disjoint elements (the callers' contract), and
@@ -1015,9 +1091,12 @@ impl Tiles {
     /// 16-row strips of the left operand and `b` its two 16-column strips of the right
     /// one, `k_blocks` tiles each; the second sweep has the first's strides and steps.
     ///
+    /// With `out.init` the block is not read: the tiles start from the bias of its rows.
+    ///
     /// # Safety
     /// `out` must point to a live dense `rows x cols` f32 matrix (`len == rows * cols`)
-    /// whose block `[r0 .., c0 ..]` no other thread accesses during the call.
+    /// whose block `[r0 .., c0 ..]` no other thread accesses during the call; with
+    /// `out.init` its elements may be uninitialised (they are only written).
     #[allow(clippy::too_many_arguments)]
     unsafe fn block(
         &self,
@@ -1046,7 +1125,11 @@ impl Tiles {
                 && b.stride >= 16
                 && out.len == rows * cols
                 && r0 < rows
-                && c0 < cols,
+                && c0 < cols
+                && out
+                    .init
+                    .as_ref()
+                    .is_none_or(|t| t.len() >= (r0 + BLOCK) * 16),
             "AMX block out of bounds"
         );
         let full = r0 + BLOCK <= rows && c0 + BLOCK <= cols;
@@ -1057,12 +1140,46 @@ impl Tiles {
         } else {
             for r in 0..(rows - r0).min(BLOCK) {
                 for j in 0..(cols - c0).min(BLOCK) {
-                    // SAFETY: inside the matrix (clipped above).
-                    tmp[r * BLOCK + j] = unsafe { *out.ptr.add((r0 + r) * cols + c0 + j) };
+                    tmp[r * BLOCK + j] = match &out.init {
+                        Some(t) => t[(r0 + r) * 16],
+                        // SAFETY: inside the matrix (clipped above), initialised without
+                        // `init`.
+                        None => unsafe { *out.ptr.add((r0 + r) * cols + c0 + j) },
+                    };
                 }
             }
             (tmp.as_mut_ptr(), BLOCK * 4)
         };
+        // Where the C tiles start from: the block itself (or `tmp`), or, for a full block
+        // with a bias, the bias rows (64-byte stride, the same for both column halves).
+        let (src, lds, half) = match (&out.init, full) {
+            (Some(t), true) => (t[r0 * 16..].as_ptr(), 64usize, 0usize),
+            _ => (c.cast_const(), ldc, 64),
+        };
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: tiles are configured as 16 rows x 64 bytes. The four loads read 16 rows
+        // at stride `lds` from `src`, `src + half`, `src + 16 lds` and `src + 16 lds +
+        // half`: for the block (or `tmp`) its 32 rows of 128 bytes (see the main kernel's
+        // comment); for the bias, rows `r0 .. r0 + 32` of 64 bytes, inside `init` (checked
+        // above). Nothing is written and only the flags and the named registers change.
+        unsafe {
+            std::arch::asm!(
+                "tileloadd tmm0, [{s} + {lds}*1]",
+                "lea {t}, [{s} + {half}]",
+                "tileloadd tmm1, [{t} + {lds}*1]",
+                "mov {t}, {lds}",
+                "shl {t}, 4",
+                "add {t}, {s}",
+                "tileloadd tmm2, [{t} + {lds}*1]",
+                "add {t}, {half}",
+                "tileloadd tmm3, [{t} + {lds}*1]",
+                s = in(reg) src,
+                lds = in(reg) lds,
+                half = in(reg) half,
+                t = out(reg) _,
+                options(nostack, readonly),
+            );
+        }
         let (base_a, base_b) = (a.pairs.as_ptr(), b.pairs.as_ptr());
         // The second sweep's start pointers and tile count (0: none), and both operands'
         // steps along `K` in bytes, read by the kernel from memory.
@@ -1086,22 +1203,14 @@ impl Tiles {
         // Each tile load reads 16 rows of 16 pairs at its operand's stride, from
         // `first (+ next) + kb k_step` for kb < k_blocks of each sweep: inside the
         // operand's slice by the `end` checks above (the second sweep's pointers, count
-        // and both steps come from `plan`, a live local read only). The C tiles are read
-        // and written at `c` with row stride `ldc`: 32 rows of 128 bytes, inside the
+        // and both steps come from `plan`, a live local read only). The C tiles are
+        // written at `c` with row stride `ldc`: 32 rows of 128 bytes, inside the
         // matrix for a full block (`r0 + 32 <= rows`, `c0 + 32 <= cols`) and inside `tmp`
         // otherwise. No other memory is touched, the stack is not used, and only the
-        // named registers change (and the flags).
+        // named registers change (and the flags). The C tiles hold what the asm block
+        // above loaded (no other code touches tile registers).
         unsafe {
             std::arch::asm!(
-                "tileloadd tmm0, [{c} + {ldc}*1]",
-                "lea {t}, [{c} + 64]",
-                "tileloadd tmm1, [{t} + {ldc}*1]",
-                "mov {t}, {ldc}",
-                "shl {t}, 4",
-                "add {t}, {c}",
-                "tileloadd tmm2, [{t} + {ldc}*1]",
-                "add {t}, 64",
-                "tileloadd tmm3, [{t} + {ldc}*1]",
                 "xor {t}, {t}",
                 "2:",
                 "tileloadd tmm4, [{a0} + {sa}*1]",
@@ -1378,6 +1487,36 @@ mod tests {
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{kernel:?} {terms:?} {o}x{i}x{l}: not the same bits");
             }
+        }
+    }
+
+    /// `affine` (on AMX, the tiles started from the bias) against `left_product` onto the
+    /// bias written out: the same bits, partial blocks included.
+    fn check_affine(kernel: Bf16Kernel) {
+        for (o, i, l) in [(128, 128, 300), (33, 41, 77), (2, 256, 1000), (256, 6, 17)] {
+            let w = data(o * i, 1);
+            let x = data(i * l, 2);
+            let bias = data(o, 3);
+            for terms in [Terms::One, Terms::Three] {
+                let weight = Bf16Weight::new(&w, o, i, kernel, terms);
+                let mut want: Vec<f32> = (0..o * l).map(|e| bias[e / l]).collect();
+                weight.left_product(&mut want, View::dense(&x, i, l), true);
+                let got = weight.affine(&bias, View::dense(&x, i, l), true);
+                let same = got.len() == want.len()
+                    && got
+                        .iter()
+                        .zip(&want)
+                        .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "{kernel:?} {terms:?} {o}x{i}x{l}: not the same bits");
+            }
+        }
+    }
+
+    #[test]
+    fn affine_is_the_product_onto_the_bias() {
+        check_affine(Bf16Kernel::Emulated);
+        if amx_available() {
+            check_affine(Bf16Kernel::Amx);
         }
     }
 

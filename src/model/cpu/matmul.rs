@@ -93,6 +93,11 @@ fn weight_product<T: Real>(dst: &mut [T], w: &[T], bf16: Option<&Bf16Weight>, x:
 /// accumulated onto it (in bf16 when `bf16` is given, see [`weight_product`]).
 pub fn affine<T: Real>(w: &[T], bf16: Option<&Bf16Weight>, bias: &[T], x: View<T>) -> Mat<T> {
     let (o, l) = (bias.len(), x.cols);
+    if let (Some(p), Some(b), Some(xv)) = (bf16, T::as_f32(bias), f32_view(x)) {
+        let data = p.affine(b, xv, true);
+        let data = T::from_f32s(data).expect("T is f32 here");
+        return Mat::from_vec(o, l, data);
+    }
     let mut data = filled(o, l, |r, _| bias[r]);
     weight_product(&mut data, w, bf16, x);
     Mat::from_vec(o, l, data)

@@ -19,13 +19,18 @@ pub trait Real: WithDType + std::ops::Neg<Output = Self> + std::iter::Sum {
     fn as_f32(s: &[Self]) -> Option<&[f32]>;
     /// The same, mutable.
     fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
+    /// An f32 vector as `Self`'s when `Self` is f32 (the results of the bf16 products).
+    fn from_f32s(v: Vec<f32>) -> Option<Vec<Self>>;
     /// This thread's pool of [`Scratch`] buffers (`None` while the thread shuts down).
     fn with_pool<R>(f: impl FnOnce(&mut Vec<Vec<Self>>) -> R) -> Option<R>;
 }
 
 macro_rules! real {
-    ($t:ty, $variant:ident, $exp:path, $as_f32:path, $as_f32_mut:path) => {
+    ($t:ty, $variant:ident, $exp:path, $as_f32:path, $as_f32_mut:path, $from_f32s:path) => {
         impl Real for $t {
+            fn from_f32s(v: Vec<f32>) -> Option<Vec<Self>> {
+                $from_f32s(v)
+            }
             fn as_f32(s: &[Self]) -> Option<&[f32]> {
                 $as_f32(s)
             }
@@ -79,8 +84,11 @@ fn not_f32<T>(_: T) -> Option<&'static mut [f32]> {
 fn not_f32_ref<T>(_: T) -> Option<&'static [f32]> {
     None
 }
-real!(f32, F32, exp_f32, same, same);
-real!(f64, F64, f64::exp, not_f32_ref, not_f32);
+fn not_f32_vec(_: Vec<f32>) -> Option<Vec<f64>> {
+    None
+}
+real!(f32, F32, exp_f32, same, same, same);
+real!(f64, F64, f64::exp, not_f32_ref, not_f32, not_f32_vec);
 
 /// A parameter in the network's dtype.
 #[derive(Debug, Clone)]
