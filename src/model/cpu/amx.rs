@@ -538,24 +538,34 @@ impl Bf16Weight {
     }
 
     /// [`Bf16Weight::left_product`] of the `x [cols, n]` whose row `r` `row(r, buf)`
-    /// writes into `buf` (`n` long, every element; each row once, in parallel). On AMX
-    /// the rows go from a small per-task buffer straight into the operand's bf16 pairs,
-    /// and `x` is never stored in f32; the result has the same bits as `left_product` of
-    /// the stored `x`. `T` must be f32 (the `T` of the caller's generic code).
+    /// writes into `buf` (`n` long, every element; each row once, in parallel), added to
+    /// `dst`, or with `bias` (per row of `dst`) written over `dst` as `bias + W x` (on
+    /// AMX the tiles start from the bias and `dst` is never read). On AMX the rows go from
+    /// a small per-task buffer straight into the operand's bf16 pairs, and `x` is never
+    /// stored in f32; the result has the same bits as `left_product` of the stored `x`
+    /// (onto the bias written out). `T` must be f32 (the `T` of the caller's generic code).
     pub fn left_product_of_rows<T: Real>(
         &self,
         dst: &mut [f32],
+        bias: Option<&[f32]>,
         n: usize,
         row: impl Fn(usize, &mut [T]) + Sync,
         parallel: bool,
     ) {
         assert!(
-            dst.len() == self.rows * n && T::as_f32(&[T::zero()]).is_some(),
+            dst.len() == self.rows * n
+                && T::as_f32(&[T::zero()]).is_some()
+                && bias.is_none_or(|b| b.len() == self.rows),
             "bf16 product operands do not fit"
         );
         let k = self.cols;
         match &self.form {
             Form::Emulated { .. } => {
+                if let Some(b) = bias {
+                    dst.par_chunks_mut(n.max(1))
+                        .zip(b.par_iter())
+                        .for_each(|(r, &b)| r.fill(b));
+                }
                 let mut x = Scratch::<T>::new(k * n);
                 x.par_chunks_mut(n.max(1))
                     .enumerate()
@@ -566,17 +576,10 @@ impl Bf16Weight {
             Form::Amx { left, .. } => {
                 let (b, width) = pairs_of_produced_rows(k, n, self.terms.tile_parts().1, row);
                 let b = as_pairs(&b);
-                let out = SharedOut::accumulating(dst);
-                amx_left(
-                    &out,
-                    self.rows,
-                    left,
-                    (k, n),
-                    b,
-                    width,
-                    self.terms,
-                    parallel,
-                )
+                let mut out = SharedOut::accumulating(dst);
+                out.init = bias.map(bias_tiles);
+                let dims = (k, n);
+                amx_left(&out, self.rows, left, dims, b, width, self.terms, parallel)
             }
         }
     }
@@ -1480,12 +1483,26 @@ mod tests {
                 let bias = data(o * l, 9);
                 let (mut stored, mut produced) = (bias.clone(), bias.clone());
                 weight.left_product(&mut stored, View::dense(&x, i, l), true);
-                weight.left_product_of_rows(&mut produced, l, produce, true);
+                weight.left_product_of_rows(&mut produced, None, l, produce, true);
                 let same = stored
                     .iter()
                     .zip(&produced)
                     .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{kernel:?} {terms:?} {o}x{i}x{l}: not the same bits");
+                // Over the bias rows instead: `dst`'s old values (NaN here) are not read.
+                let b = data(o, 4);
+                let mut stored: Vec<f32> = (0..o * l).map(|e| b[e / l]).collect();
+                weight.left_product(&mut stored, View::dense(&x, i, l), true);
+                let mut produced = vec![f32::NAN; o * l];
+                weight.left_product_of_rows(&mut produced, Some(&b), l, produce, true);
+                let same = stored
+                    .iter()
+                    .zip(&produced)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(
+                    same,
+                    "{kernel:?} {terms:?} {o}x{i}x{l}: bias, not the same bits"
+                );
             }
         }
     }

@@ -133,11 +133,8 @@ pub fn affine_rows_into<T: Real>(
 ) {
     let inputs = w.len() / bias.len().max(1);
     if let Some(p) = bf16 {
-        if let Some(d) = T::as_f32_mut(dst) {
-            rows_mut(d, cols)
-                .zip(bias.par_iter())
-                .for_each(|(r, &b)| r.fill(b.to_f64() as f32));
-            p.left_product_of_rows(d, cols, row, true);
+        if let (Some(d), Some(b)) = (T::as_f32_mut(dst), T::as_f32(bias)) {
+            p.left_product_of_rows(d, Some(b), cols, row, true);
             return;
         }
     }
