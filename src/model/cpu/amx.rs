@@ -1159,28 +1159,27 @@ impl Tiles {
             (Some(t), true) => (t[r0 * 16..].as_ptr(), 64usize, 0usize),
             _ => (c.cast_const(), ldc, 64),
         };
+        // The four tiles' first rows: both column halves of rows `0 .. 16`, then of rows
+        // `16 .. 32`.
+        let (p0, p2) = (src as usize, src as usize + 16 * lds);
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: tiles are configured as 16 rows x 64 bytes. The four loads read 16 rows
-        // at stride `lds` from `src`, `src + half`, `src + 16 lds` and `src + 16 lds +
-        // half`: for the block (or `tmp`) its 32 rows of 128 bytes (see the main kernel's
-        // comment); for the bias, rows `r0 .. r0 + 32` of 64 bytes, inside `init` (checked
-        // above). Nothing is written and only the flags and the named registers change.
+        // SAFETY: tiles are configured as 16 rows x 64 bytes. Each load reads 16 rows at
+        // stride `lds` from its first row: for the block (or `tmp`) its 32 rows of 128
+        // bytes (see the main kernel's comment); for the bias, rows `r0 .. r0 + 32` of 64
+        // bytes, inside `init` (checked above). Nothing is written and only the tile
+        // registers change.
         unsafe {
             std::arch::asm!(
-                "tileloadd tmm0, [{s} + {lds}*1]",
-                "lea {t}, [{s} + {half}]",
-                "tileloadd tmm1, [{t} + {lds}*1]",
-                "mov {t}, {lds}",
-                "shl {t}, 4",
-                "add {t}, {s}",
-                "tileloadd tmm2, [{t} + {lds}*1]",
-                "add {t}, {half}",
-                "tileloadd tmm3, [{t} + {lds}*1]",
-                s = in(reg) src,
+                "tileloadd tmm0, [{p0} + {lds}*1]",
+                "tileloadd tmm1, [{p1} + {lds}*1]",
+                "tileloadd tmm2, [{p2} + {lds}*1]",
+                "tileloadd tmm3, [{p3} + {lds}*1]",
+                p0 = in(reg) p0,
+                p1 = in(reg) p0 + half,
+                p2 = in(reg) p2,
+                p3 = in(reg) p2 + half,
                 lds = in(reg) lds,
-                half = in(reg) half,
-                t = out(reg) _,
-                options(nostack, readonly),
+                options(nostack, readonly, preserves_flags),
             );
         }
         let (base_a, base_b) = (a.pairs.as_ptr(), b.pairs.as_ptr());
