@@ -1136,11 +1136,15 @@ impl Tiles {
             "AMX block out of bounds"
         );
         let full = r0 + BLOCK <= rows && c0 + BLOCK <= cols;
-        let mut tmp = [0.0f32; BLOCK * BLOCK];
+        // A partial block goes through a zeroed 32 x 32 copy; a full block (nearly all of
+        // them) needs none, and zeroing 4 KiB on the stack per block was a visible share
+        // of the tile kernel's time.
+        let mut tmp = Vec::new();
         let (c, ldc) = if full {
             // SAFETY: `r0 * cols + c0` < `len` (checked above).
             (unsafe { out.ptr.add(r0 * cols + c0) }, cols * 4)
         } else {
+            tmp = vec![0.0f32; BLOCK * BLOCK];
             for r in 0..(rows - r0).min(BLOCK) {
                 for j in 0..(cols - c0).min(BLOCK) {
                     tmp[r * BLOCK + j] = match &out.init {
