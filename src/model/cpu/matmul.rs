@@ -93,6 +93,11 @@ fn weight_product<T: Real>(dst: &mut [T], w: &[T], bf16: Option<&Bf16Weight>, x:
 /// accumulated onto it (in bf16 when `bf16` is given, see [`weight_product`]).
 pub fn affine<T: Real>(w: &[T], bf16: Option<&Bf16Weight>, bias: &[T], x: View<T>) -> Mat<T> {
     let (o, l) = (bias.len(), x.cols);
+    if let (Some(p), Some(b), Some(xv)) = (bf16, T::as_f32(bias), f32_view(x)) {
+        let data = p.affine(b, xv, true);
+        let data = T::from_f32s(data).expect("T is f32 here");
+        return Mat::from_vec(o, l, data);
+    }
     let mut data = filled(o, l, |r, _| bias[r]);
     weight_product(&mut data, w, bf16, x);
     Mat::from_vec(o, l, data)
@@ -128,11 +133,8 @@ pub fn affine_rows_into<T: Real>(
 ) {
     let inputs = w.len() / bias.len().max(1);
     if let Some(p) = bf16 {
-        if let Some(d) = T::as_f32_mut(dst) {
-            rows_mut(d, cols)
-                .zip(bias.par_iter())
-                .for_each(|(r, &b)| r.fill(b.to_f64() as f32));
-            p.left_product_of_rows(d, cols, row, true);
+        if let (Some(d), Some(b)) = (T::as_f32_mut(dst), T::as_f32(bias)) {
+            p.left_product_of_rows(d, Some(b), cols, row, true);
             return;
         }
     }

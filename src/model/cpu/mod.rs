@@ -9,6 +9,7 @@
 //! than the arithmetic (bench/README.md, "Profile").
 
 mod amx;
+mod edges;
 mod elementwise;
 mod exp;
 mod mat;
@@ -23,12 +24,13 @@ mod topk;
 pub use amx::{
     amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
 };
+pub use edges::{edge_differences, max_over_neighbours, relu_centre_minus_taps, Neighbours};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
 pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
 pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
 pub use param::{values, Buf, Real};
-pub use scratch::Scratch;
+pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;
