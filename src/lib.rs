@@ -37,5 +37,5 @@ pub use error::{
     ConfigError, DataError, DatasetError, DatasetErrorKind, Error, GeometryStage, InputError,
     Result, WeightsError,
 };
-pub use model::{Config, ForwardOutput, GctNet, Trace};
+pub use model::{keep_freed_memory, Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -181,7 +181,6 @@ impl GctNet {
         x: &Tensor,
         trace: &Trace,
     ) -> CandleResult<(DsOutput, DsOutput, Tensor)> {
-        cpu::keep_freed_memory();
         let xs = cpu::mats::<T>(x)?;
         let pairs = trace.per_pair_par(xs.len(), |p, tr| {
             let s0 = self.ds_0.run(&xs[p], &tr.scope("ds_0"))?;

@@ -26,7 +26,7 @@ pub mod layers;
 pub mod nn;
 mod trace;
 
-pub use cpu::{amx_available, Bf16Kernel, Terms};
+pub use cpu::{amx_available, keep_freed_memory, Bf16Kernel, Terms};
 pub use gctnet::{ForwardOutput, GctNet, MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 pub use trace::Trace;
 

@@ -224,6 +224,7 @@ struct InferArgs {
 }
 
 fn main() -> ExitCode {
+    gctnet::keep_freed_memory();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(e) => {

@@ -69,7 +69,8 @@ impl<T: Real> Drop for Scratch<T> {
 
 /// Keeps memory that the fused engine frees mapped for its next allocations, process-wide
 /// and once: glibc's mmap threshold fixed at its 32 MiB maximum and its trim threshold at
-/// 512 MiB. By default both move with the sizes freed, so the `[C, N]` matrices of one
+/// 512 MiB. The library never calls it, since it changes the whole process's allocator;
+/// a program that runs many forward passes calls it once at start-up (`gct-infer` does). By default both move with the sizes freed, so the `[C, N]` matrices of one
 /// forward pass come from fresh pages often enough that ~3000 page faults (~12 MB) were
 /// taken per pass at N = 2000, ~5 % of its time; with the thresholds
 /// fixed a warm process takes almost none. The cost: freed memory up to the peak of a
