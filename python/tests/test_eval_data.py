@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 
-from gctnet_tools.evaluation import metrics, opencv_baselines
+from gctnet_tools.evaluation import evaluate, metrics, opencv_baselines
 from gctnet_tools.fixtures import eval_data
 
 TESTDATA = pathlib.Path(__file__).resolve().parents[2] / "testdata"
@@ -111,7 +111,7 @@ def test_opencv_baselines_recover_an_exact_pose(tmp_path):
     p2 = pts @ r.T + t
     xs = np.concatenate([pts[:, :2] / pts[:, 2:], p2[:, :2] / p2[:, 2:]], 1)
     np.savez(tmp_path / "p.npz", xs=xs, R=r, t=t, labels=np.ones(300, bool))
-    pairs = list(opencv_baselines.read_pairs(tmp_path))
+    pairs = list(evaluate.read_pairs(tmp_path))
     out = opencv_baselines.baselines(
         pairs,
         orders=2,

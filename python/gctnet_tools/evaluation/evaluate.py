@@ -87,19 +87,45 @@ def motorcycle_dataset(path: pathlib.Path = MOTORCYCLE) -> Dataset:
 STEREO_PAIRS = REPO / "testdata" / "stereo_pairs"
 
 
+def read_pairs(path: pathlib.Path, limit: int | None = None):
+    """Yields (name, xs [N, 4] float64, labels [N] bool, R, t) one pair at a time."""
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix == ".npz")
+        for f in files[:limit]:
+            with np.load(f) as z:
+                if "labels" in z:
+                    labels = z["labels"].astype(bool).ravel()
+                else:
+                    labels = z["ys"].reshape(len(z["xs"]), -1)[:, 0] < 1e-4
+                yield f.stem, z["xs"].astype(np.float64).reshape(-1, 4), labels, z[
+                    "R"
+                ].astype(np.float64).reshape(3, 3), z["t"].astype(np.float64).ravel()
+        return
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        count = len(f["xs"])
+        for i in range(count if limit is None else min(limit, count)):
+            k = str(i)
+            xs = np.asarray(f["xs"][k], dtype=np.float64).reshape(-1, 4)
+            ys = np.asarray(f["ys"][k], dtype=np.float64).reshape(len(xs), -1)[:, 0]
+            yield k, xs, ys < 1e-4, np.asarray(f["Rs"][k], np.float64).reshape(
+                3, 3
+            ), np.asarray(f["ts"][k], np.float64).ravel()
+
+
 def npz_pairs_dataset(path: pathlib.Path = STEREO_PAIRS) -> Dataset:
-    """A directory of .npz pairs in the format `gct-infer eval` reads (xs [N, 4], R, t,
-    labels), in file-name order; all pairs must share N."""
-    files = sorted(path.glob("*.npz"))
-    if not files:
+    """A directory of .npz pairs in the format `gct-infer eval` reads (`read_pairs`), in
+    file-name order; all pairs must share N."""
+    pairs = list(read_pairs(path))
+    if not pairs:
         raise ValueError(f"{path}: no .npz pairs")
-    pairs = [np.load(f) for f in files]
     return Dataset(
-        name=f"{path.name} ({len(files)} pairs)",
-        xs=np.stack([p["xs"].astype(np.float64) for p in pairs]),
-        labels=np.stack([p["labels"].astype(bool) for p in pairs]),
-        R=np.stack([p["R"].astype(np.float64) for p in pairs]),
-        t=np.stack([p["t"].astype(np.float64) for p in pairs]),
+        name=f"{path.name} ({len(pairs)} pairs)",
+        xs=np.stack([p[1] for p in pairs]),
+        labels=np.stack([p[2] for p in pairs]),
+        R=np.stack([p[3] for p in pairs]),
+        t=np.stack([p[4] for p in pairs]),
     )
 
 

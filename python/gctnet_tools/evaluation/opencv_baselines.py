@@ -44,33 +44,6 @@ SETTING_NAMES = {"default": "", "0.9999/10k": "@0.9999/10k"}
 THRESHOLD = 1e-3
 
 
-def read_pairs(path: pathlib.Path, limit: int | None = None):
-    """Yields (name, xs [N, 4] float64, labels [N] bool, R, t) one pair at a time."""
-    if path.is_dir():
-        files = sorted(p for p in path.iterdir() if p.suffix == ".npz")
-        for f in files[:limit]:
-            with np.load(f) as z:
-                if "labels" in z:
-                    labels = z["labels"].astype(bool).ravel()
-                else:
-                    labels = z["ys"].reshape(len(z["xs"]), -1)[:, 0] < 1e-4
-                yield f.stem, z["xs"].astype(np.float64).reshape(-1, 4), labels, z[
-                    "R"
-                ].astype(np.float64).reshape(3, 3), z["t"].astype(np.float64).ravel()
-        return
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        count = len(f["xs"])
-        for i in range(count if limit is None else min(limit, count)):
-            k = str(i)
-            xs = np.asarray(f["xs"][k], dtype=np.float64).reshape(-1, 4)
-            ys = np.asarray(f["ys"][k], dtype=np.float64).reshape(len(xs), -1)[:, 0]
-            yield k, xs, ys < 1e-4, np.asarray(f["Rs"][k], np.float64).reshape(
-                3, 3
-            ), np.asarray(f["ts"][k], np.float64).ravel()
-
-
 def opencv_pose(x: np.ndarray, method: int, prob: float, max_iters: int):
     """(pose or None, inlier mask) for one ordering of the rows. An OpenCV exception
     (its five-point solver asserts on some degenerate samples) is a failed pair."""
@@ -166,7 +139,7 @@ def main(argv=None) -> int:
     except KeyError as e:
         raise SystemExit(f"opencv_baselines: unknown method or setting {e}")
     cv2.setNumThreads(args.threads)
-    pairs = [p for d in args.data for p in read_pairs(d, args.limit)]
+    pairs = [p for d in args.data for p in evaluate.read_pairs(d, args.limit)]
     if not pairs:
         raise SystemExit("opencv_baselines: no pairs")
     result = baselines(pairs, args.orders, methods, settings)
