@@ -18,21 +18,22 @@ reported as the mean and standard deviation over orders. `--methods` and `--sett
 pick a subset of the configurations (all six by default).
 
 Metrics and JSON keys are those of `gct-infer eval --json` (metrics: the authors' mAP
-and P/R/F from evaluate, SuperGlue's AUC, medians in degrees); `ms_per_pair` is the wall time of findEssentialMat + recoverPose.
+and P/R/F from evaluate, SuperGlue's AUC, medians in degrees); `ms_per_pair` is the wall
+time of findEssentialMat + recoverPose, `cpu_ms_per_pair` their process CPU time. The
+loop, the mean and spread and the table are gctnet_tools.evaluation.baselines', shared
+with the PoseLib and pycolmap baselines (poselib_baselines).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 import sys
-import time
 
 import cv2
 import numpy as np
 
-from gctnet_tools.evaluation import evaluate, metrics
+from gctnet_tools.evaluation import baselines as common
+from gctnet_tools.evaluation import evaluate
 
 METHODS = {
     "RANSAC": cv2.RANSAC,
@@ -63,70 +64,31 @@ def opencv_pose(x: np.ndarray, method: int, prob: float, max_iters: int):
     return evaluate.recover_pose(e, x, mask), mask
 
 
-def run_config(pairs, method: int, prob: float, max_iters: int, order: int) -> dict:
-    cv2.setRNGSeed(0)
-    rng = np.random.default_rng(order)
-    errors, prfs, failures, seconds = [], [], 0, 0.0
-    for _, xs, labels, r_gt, t_gt in pairs:
-        perm = rng.permutation(len(xs))
-        x = np.ascontiguousarray(xs[perm])
-        t0 = time.perf_counter()
-        pose, mask = opencv_pose(x, method, prob, max_iters)
-        seconds += time.perf_counter() - t0
-        if pose is None:
-            failures += 1
-            errors.append(evaluate.FAILED)
-        else:
-            errors.append(evaluate.pose_errors(*pose, r_gt, t_gt))
-        prfs.append(evaluate.prf(mask, labels[perm]))
-    return metrics.summary(errors, prfs, failures, 1000.0 * seconds / len(pairs))
-
-
-def mean_std(runs: list[dict]) -> dict:
-    out = {}
-    for k in metrics.KEYS:
-        v = np.array([r[k] for r in runs], dtype=np.float64)
-        out[k] = float(v.mean())
-    out["seeds"] = len(runs)
-    out["std"] = {
-        k: float(np.std([r[k] for r in runs], ddof=1)) if len(runs) > 1 else 0.0
-        for k in metrics.KEYS
-    }
-    return out
-
-
 def baselines(pairs, orders: int = 10, methods=METHODS, settings=SETTINGS) -> dict:
     out = {}
     for name, method in methods.items():
         for suffix, (prob, iters) in settings.items():
-            runs = [run_config(pairs, method, prob, iters, o) for o in range(orders)]
-            out[f"opencv-{name.lower()}{suffix}"] = mean_std(runs)
+
+            def estimate(x, _seed, method=method, prob=prob, iters=iters):
+                return opencv_pose(x, method, prob, iters)
+
+            runs = []
+            for o in range(orders):
+                # OpenCV's RNG is reset once per order, and the order's shuffles come
+                # from a generator seeded by its index, drawn pair after pair.
+                cv2.setRNGSeed(0)
+                rng = np.random.default_rng(o)
+                perms = [rng.permutation(len(p[1])) for p in pairs]
+                runs.append(common.run_config(pairs, estimate, o, perms))
+            out[f"opencv-{name.lower()}{suffix}"] = common.mean_std(runs)
     return {"pairs": len(pairs), "methods": out}
-
-
-def markdown(result: dict) -> str:
-    rows = [
-        "| method | mAP@5 | mAP@10 | mAP@20 | AUC@5 | AUC@10 | AUC@20 | P | R | F1 | ms/pair |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
-    ]
-    for name, m in result["methods"].items():
-        s = m["std"]
-        rows.append(
-            f"| {name} | {m['map5']:.3f} ± {s['map5']:.3f} | {m['map10']:.3f} | {m['map20']:.3f} | "
-            f"{m['auc5']:.3f} | {m['auc10']:.3f} | {m['auc20']:.3f} | {m['precision']:.3f} | "
-            f"{m['recall']:.3f} | {m['f1']:.3f} | {m['ms_per_pair']:.1f} |"
-        )
-    return "\n".join(rows)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("data", nargs="+", type=pathlib.Path)
+    common.add_common_arguments(parser)
     parser.add_argument("--orders", type=int, default=10)
-    parser.add_argument("--limit", type=int)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--json", type=pathlib.Path)
-    parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--settings", default=",".join(SETTING_NAMES))
     args = parser.parse_args(argv)
@@ -139,14 +101,11 @@ def main(argv=None) -> int:
     except KeyError as e:
         raise SystemExit(f"opencv_baselines: unknown method or setting {e}")
     cv2.setNumThreads(args.threads)
-    pairs = [p for d in args.data for p in evaluate.read_pairs(d, args.limit)]
-    if not pairs:
-        raise SystemExit("opencv_baselines: no pairs")
+    pairs = common.read_all(args.data, args.limit, "opencv_baselines")
     result = baselines(pairs, args.orders, methods, settings)
-    text = json.dumps(result, indent=2)
-    if args.json:
-        args.json.write_text(text + "\n")
-    print(markdown(result) if args.markdown else text)
+    result["versions"] = {"opencv": cv2.__version__}
+    result["threads"] = args.threads
+    common.emit(result, args)
     return 0
 
 
