@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import platform
 import subprocess
+import sys
 import time
 from typing import Callable, Sequence
 
@@ -117,7 +119,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def machine() -> dict:
-    """The processor and the date, for a stored result."""
+    """The processor, the date and the load average (1, 5, 15 min, taken when the
+    result is written: the machine is shared), for a stored result."""
     model = platform.processor() or platform.machine()
     try:
         out = subprocess.run(
@@ -135,11 +138,17 @@ def machine() -> dict:
         "date": time.strftime("%Y-%m-%d"),
         "python": platform.python_version(),
         "numpy": np.__version__,
+        "load_average": [round(v, 2) for v in os.getloadavg()],
     }
 
 
-def emit(result: dict, args: argparse.Namespace) -> None:
-    """Writes --json (pretty, newline-terminated) and prints the table or the JSON."""
+def emit(result: dict, args: argparse.Namespace, module: str, argv=None) -> None:
+    """Adds the machine and the command line (`python -m module ARGS`) to `result`,
+    writes --json (pretty, newline-terminated) and prints the table or the JSON."""
+    result["machine"] = machine()
+    result["command"] = " ".join(
+        ["python", "-m", module] + list(sys.argv[1:] if argv is None else argv)
+    )
     text = json.dumps(result, indent=2)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)

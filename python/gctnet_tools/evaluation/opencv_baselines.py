@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     result = baselines(pairs, args.orders, methods, settings)
     result["versions"] = {"opencv": cv2.__version__}
     result["threads"] = args.threads
-    common.emit(result, args)
+    common.emit(result, args, "gctnet_tools.evaluation.opencv_baselines", argv)
     return 0
 
 
