@@ -13,14 +13,20 @@ principal point 0), so each library's threshold, which it states in the camera's
 units, is on normalised coordinates, as OpenCV's and ours are:
 
 * PoseLib `estimate_relative_pose(x1, x2, cam, cam, ransac_opt, bundle_opt)`,
-  `max_epipolar_error` 1e-3. PoseLib's README gives every threshold in pixels; for
-  relative pose it is on the Sampson error, divided by the mean focal length to bring it
-  to normalised coordinates (1 here), and a point is an inlier when its squared Sampson
-  error is below the threshold squared (and it passes a cheirality check). That is our
-  `RobustOptions::threshold` of 1e-3 and OpenCV's `findEssentialMat` threshold. Checked
-  in python/tests/test_poselib_baselines.py: PoseLib's mask equals Sampson < 1e-3 under
-  its returned pose on all but the rows within the final refinement's shift of the
-  threshold. Seeds: `seed` in the RANSAC options. Defaults otherwise: success_prob
+  `max_epipolar_error` 1e-3. PoseLib's README states every threshold in pixels, the
+  2D-2D ones (`max_epipolar_error`) on the Sampson error; `estimate_relative_pose`
+  takes the threshold to the unprojected (normalised) points by the cameras' focal
+  lengths (PoseLib/robust.cc scales it by (1/f1 + 1/f2) / 2: by 1 here) and counts a
+  point as an inlier when its squared Sampson error is below the threshold squared and
+  it passes a cheirality check. So 1e-3 here is our `RobustOptions::threshold` of 1e-3
+  and OpenCV's `findEssentialMat` threshold (squared Sampson error below 1e-6 on
+  normalised coordinates). Checked in python/tests/test_poselib_baselines.py: PoseLib's
+  mask equals Sampson < 1e-3 under its returned pose on every row not within 20 % of the
+  threshold (the rows between may differ: the mask is from the RANSAC model, the pose
+  from the refinement after it), and disagrees with 1e-6 or sqrt(1e-3) on over 10 % of
+  the rows. Measured on 3000 rows: 99.8 % agreement at 1e-3, 29 % at 1e-6, 71 % at
+  sqrt(1e-3), 88 % at 2e-3.
+  Seeds: `seed` in the RANSAC options. Defaults otherwise: success_prob
   0.9999, at least 1 000 and at most 100 000 iterations, then PoseLib's non-linear
   refinement on the inliers (BundleOptions defaults, Cauchy loss). The pose is
   PoseLib's (R, t), a pair with fewer than 5 inliers a failure; the inlier mask is its
@@ -30,14 +36,20 @@ units, is on normalised coordinates, as OpenCV's and ours are:
   sampling score, highest first (network_order: the Rust library's `sampling_scores` on
   `gct-infer`'s outputs).
 * pycolmap `estimate_essential_matrix(x1, x2, cam, cam, RANSACOptions)`, `max_error`
-  1e-3. COLMAP's RANSACOptions document that an estimator's residual "corresponds to a
-  squared error" and the RANSAC compares it to max_error squared; pycolmap 4.2.1's
-  essential-matrix residual is the squared (tangent) Sampson error in the camera's
-  pixels, which for an identity PINHOLE camera is the Sampson error on normalised
-  coordinates. So max_error 1e-3 is the same Sampson < 1e-3 (the test above checks its
-  mask against it exactly). Seeds: its `random_seed` option. Confidence 0.9999, at
-  least 1 000 trials, min_inlier_ratio 0.01 (its defaults), one thread. The pose is
-  its `cam2_from_cam1` (from E by its cheirality check), the mask its `inlier_mask`.
+  1e-3. `help(pycolmap.RANSACOptions)` gives only the default (4.0); COLMAP's
+  RANSACOptions (src/colmap/optim/ransac.h) say that an estimator's residual
+  "corresponds to a squared error", and its RANSAC counts a residual at most
+  max_error squared as an inlier. pycolmap 4.2.1's essential-matrix residual is the
+  squared tangent Sampson error (ComputeSquaredTangentSampsonError in its library) in
+  the camera's pixels, with no focal-length conversion of the threshold; for an
+  identity PINHOLE camera that is the Sampson error on normalised coordinates. So
+  max_error 1e-3 is the same Sampson < 1e-3, not squared again: the test above finds
+  its inlier mask equal to Sampson < 1e-3 under its returned E on every row (3000 of
+  3000; 29 % agreement at 1e-6, 71 % at sqrt(1e-3)). Seeds: its `random_seed` option.
+  Its defaults otherwise (confidence 0.9999, at least 1 000 trials, min_inlier_ratio
+  0.01, LO-RANSAC), one thread. The pose is its `cam2_from_cam1` (from E by its
+  cheirality check; X2 = R X1 + t as ours), the mask its `inlier_mask`; no result, or
+  fewer than 5 inliers, is a failure.
 
 Configurations (`--configs`, all by default):
 
