@@ -1,5 +1,5 @@
-//! Per-call time of the five-point solver against kornia-3d's `essential_5pt` on the same
-//! random minimal samples, and how often their solution sets agree.
+//! Per-call time of the five-point solver on random minimal samples, and how often the
+//! true essential matrix is among its solutions.
 //!
 //!     cargo run --release --example five_point_timing [SAMPLES]
 //!
@@ -9,9 +9,8 @@
 use std::hint::black_box;
 use std::time::Instant;
 
-use gctnet::geometry::robust::{five_point_essentials, kornia_five_point};
+use gctnet::geometry::robust::five_point_essentials;
 use gctnet::geometry::Correspondence;
-use kornia_algebra::Vec2F64;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -49,16 +48,6 @@ fn main() {
         .unwrap_or(20_000);
     let mut rng = StdRng::seed_from_u64(1);
     let samples: Vec<_> = (0..n).map(|_| random_sample(&mut rng)).collect();
-    let kornia_in: Vec<_> = samples
-        .iter()
-        .map(|(p, _)| {
-            (
-                p.map(|c| Vec2F64::new(c[0], c[1])),
-                p.map(|c| Vec2F64::new(c[2], c[3])),
-            )
-        })
-        .collect();
-
     let start = Instant::now();
     let mut ours_count = 0;
     for (p, _) in &samples {
@@ -68,40 +57,21 @@ fn main() {
     }
     let ours = start.elapsed().as_secs_f64() / n as f64;
 
-    let start = Instant::now();
-    let mut kornia_count = 0;
-    for (x1, x2) in &kornia_in {
-        kornia_count +=
-            black_box(kornia_3d::pose::essential_5pt(black_box(x1), black_box(x2))).len();
-    }
-    let kornia = start.elapsed().as_secs_f64() / n as f64;
-
     let dist = |a: &Matrix3<f64>, b: &Matrix3<f64>| (a - b).amax().min((a + b).amax());
-    let (mut true_found, mut kornia_true_found, mut same_set) = (0, 0, 0);
-    for (p, truth) in &samples {
-        let ours = five_point_essentials(p);
-        let ours = ours.as_slice();
-        let theirs = kornia_five_point(p);
-        true_found += ours.iter().any(|e| dist(e, truth) < 1e-9) as usize;
-        kornia_true_found += theirs.iter().any(|e| dist(e, truth) < 1e-9) as usize;
-        let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {
-            a.iter().all(|x| b.iter().any(|y| dist(x, y) < 1e-6))
-        };
-        if covered(ours, &theirs) && covered(&theirs, ours) {
-            same_set += 1;
-        }
-    }
+    let true_found = samples
+        .iter()
+        .filter(|(p, truth)| {
+            five_point_essentials(p)
+                .as_slice()
+                .iter()
+                .any(|e| dist(e, truth) < 1e-9)
+        })
+        .count();
     println!("{n} samples");
     println!(
-        "ours:   {:.2} us/call, {:.2} solutions/call",
+        "{:.2} us/call, {:.2} solutions/call",
         ours * 1e6,
         ours_count as f64 / n as f64
     );
-    println!(
-        "kornia: {:.2} us/call, {:.2} solutions/call",
-        kornia * 1e6,
-        kornia_count as f64 / n as f64
-    );
-    println!("true E among the solutions to 1e-9: ours {true_found} / {n}, kornia {kornia_true_found} / {n}");
-    println!("same solution set (1e-6): {same_set} / {n}");
+    println!("true E among the solutions to 1e-9: {true_found} / {n}");
 }

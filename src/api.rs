@@ -170,10 +170,11 @@ pub struct Pruned {
     /// unless the pose is robust, then the robust one (Sampson error within its threshold).
     pub inlier_mask: Vec<bool>,
     /// Per correspondence: the network's decision, symmetric epipolar distance to
-    /// [`Pruned::network_essential`] below the threshold.
+    /// [`Pruned::network_essential`] below the threshold (all `false` without one).
     pub network_inlier_mask: Vec<bool>,
-    /// Per correspondence: symmetric epipolar distance to [`Pruned::network_essential`].
-    pub epipolar_distance: Vec<f64>,
+    /// Per correspondence: symmetric epipolar distance to [`Pruned::network_essential`]
+    /// (`None` where there is none).
+    pub epipolar_distance: Option<Vec<f64>>,
     /// Per correspondence: the first stage's logit `w0` (input order).
     pub w0: Vec<f64>,
     /// Per correspondence: the first stage's logit `w1` (input order).
@@ -183,8 +184,11 @@ pub struct Pruned {
     /// The essential matrix (unit Frobenius norm, arbitrary sign), `x2^T E x1 = 0`: the
     /// network's unless the pose is robust, then the robust one.
     pub essential: Matrix3<f64>,
-    /// The network's essential matrix (weighted eight-point on its last weights).
-    pub network_essential: Matrix3<f64>,
+    /// The network's essential matrix (weighted eight-point on its last weights);
+    /// `None` where the head gave every correspondence it saw zero weight. Under a robust
+    /// pose the pair is still estimated, guided by the network's scores; under the
+    /// network's own pose such a pair is an error.
+    pub network_essential: Option<Matrix3<f64>>,
     /// The relative pose, or `None` when too few correspondences support one.
     pub pose: Option<RecoveredPose>,
     /// The robust estimate in full (iterations, score, ...) when the pose is robust and
@@ -515,10 +519,14 @@ impl Pruner {
             row(&out.logits[2])?,
             row(&out.logits[3])?,
         ];
-        let essential = out.essential[b];
+        let network_essential = out.essential[b];
         let ed = out.epipolar_distance[b].clone();
-        let network_inlier_mask: Vec<bool> =
-            ed.iter().map(|&d| d < self.options.threshold).collect();
+        // Without a network E (the head gave every survivor zero weight) the network
+        // decides no inliers; a robust pose is still estimated from its scores.
+        let network_inlier_mask: Vec<bool> = match &ed {
+            Some(ed) => ed.iter().map(|&d| d < self.options.threshold).collect(),
+            None => vec![false; corr.len()],
+        };
         let inlier_mask = network_inlier_mask.clone();
         let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
         let geometry_err = |stage| {
@@ -540,13 +548,26 @@ impl Pruner {
                 .map_err(geometry_err(GeometryStage::Robust))?,
             _ => None,
         };
+        let no_network_e = || Error::Geometry {
+            pair: b,
+            stage: GeometryStage::EightPoint,
+            source: geometry::GeometryError::AllWeightsZero {
+                count: keep[1].len(),
+            },
+        };
         let pose = match self.options.pose_from {
-            PoseFrom::Evaluation => geometry::evaluation_pose(&essential, corr, &ed)
-                .map_err(geometry_err(GeometryStage::Pose))?,
+            PoseFrom::Evaluation => {
+                let (e, ed) = network_essential
+                    .zip(ed.as_ref())
+                    .ok_or_else(no_network_e)?;
+                geometry::evaluation_pose(&e, corr, ed)
+                    .map_err(geometry_err(GeometryStage::Pose))?
+            }
             PoseFrom::Inliers => {
+                let e = network_essential.ok_or_else(no_network_e)?;
                 if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
                     Some(
-                        geometry::recover_pose(&essential, corr, Some(&inlier_mask))
+                        geometry::recover_pose(&e, corr, Some(&inlier_mask))
                             .map_err(geometry_err(GeometryStage::Pose))?,
                     )
                 } else {
@@ -559,7 +580,7 @@ impl Pruner {
         };
         let (essential, inlier_mask) = match &robust {
             Some(r) => (r.essential, r.inlier_mask.clone()),
-            None => (essential, inlier_mask),
+            None => (network_essential.ok_or_else(no_network_e)?, inlier_mask),
         };
         let probability = stage_logits[1]
             .iter()
@@ -573,7 +594,7 @@ impl Pruner {
             w1: stage_logits[1].clone(),
             probability,
             essential,
-            network_essential: out.essential[b],
+            network_essential,
             pose,
             robust,
             keep,

@@ -80,11 +80,14 @@ pub struct Estimate {
 }
 
 /// Runs one method on one pair: the single place where methods differ.
-pub fn estimate(pruner: &Pruner, method: Method, pair: &Pair, seed: u64) -> Result<Estimate> {
-    let opts = RobustOptions {
-        seed,
-        ..RobustOptions::default()
-    };
+pub fn estimate(
+    pruner: &Pruner,
+    method: Method,
+    pair: &Pair,
+    robust: &RobustOptions,
+    seed: u64,
+) -> Result<Estimate> {
+    let opts = RobustOptions { seed, ..*robust };
     // A robust search that finds no model (too few distinct points, a degenerate sample
     // set) is a failed pair, as a missing evaluation pose is, not an error of the run.
     let robust =
@@ -282,6 +285,7 @@ pub struct Evaluator {
     pruner: Pruner,
     methods: Vec<Method>,
     seeds: usize,
+    robust: RobustOptions,
 }
 
 impl Evaluator {
@@ -297,7 +301,14 @@ impl Evaluator {
             pruner,
             methods: methods.to_vec(),
             seeds: seeds.max(1),
+            robust: RobustOptions::default(),
         })
+    }
+
+    /// The same evaluator with the robust methods run with `robust` (its seed is
+    /// replaced by each run's).
+    pub fn with_robust_options(self, robust: RobustOptions) -> Self {
+        Self { robust, ..self }
     }
 
     /// The methods, in the order given.
@@ -338,7 +349,7 @@ impl Evaluator {
         for &method in &self.methods {
             for seed in 0..self.runs(method) as u64 {
                 let start = Instant::now();
-                let est = estimate(&self.pruner, method, pair, seed)?;
+                let est = estimate(&self.pruner, method, pair, &self.robust, seed)?;
                 let ms = start.elapsed().as_secs_f64() * 1e3;
                 let errors = est
                     .pose

@@ -270,3 +270,58 @@ fn backends_are_selected_by_name_and_agree() {
         assert!(m.contains("--features metal"), "{m}");
     }
 }
+
+#[test]
+fn a_pair_without_a_network_e_still_gets_the_robust_pose() {
+    use gctnet::api::sampling_scores;
+    use gctnet::geometry::{robust_essential, GeometryError, RobustOptions};
+    use gctnet::{GeometryStage, Options, PoseFrom};
+    // The head's weight logit biased to -1e4: exp(-1e4) is 0, so every eight-point
+    // weight is zero and the network has no E, while its stage logits are unchanged.
+    let bytes = common::rewrite_fixture(|tensors, _| {
+        let bias = tensors
+            .iter_mut()
+            .find(|t| t.0 == "linear.bias")
+            .expect("the head's bias");
+        assert_eq!(
+            bias.1,
+            safetensors::tensor::Dtype::F32,
+            "the fixture is f32"
+        );
+        bias.3 = [0.0f32, -1e4]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+    });
+    let weights = || Weights::from_bytes(bytes.clone(), "head-rejects-all.safetensors").unwrap();
+    let corr = scene(0, 256);
+    let opts = RobustOptions::default();
+    let robust = Pruner::from_weights(weights(), Precision::F64)
+        .expect("builds")
+        .with_options(Options {
+            pose_from: PoseFrom::Robust(opts),
+            ..Options::default()
+        });
+    let pruned = robust
+        .prune(&corr)
+        .expect("a robust pose without a network E");
+    assert!(pruned.network_essential.is_none() && pruned.epipolar_distance.is_none());
+    assert!(pruned.network_inlier_mask.iter().all(|&m| !m));
+    let est = pruned.robust.as_ref().expect("the robust estimate");
+    let scores = sampling_scores(&pruned.stage_logits, &pruned.keep);
+    let want = robust_essential(&corr, Some(&scores), &opts).expect("robust");
+    assert_eq!(est.essential, want.essential);
+    assert_eq!(pruned.essential, est.essential);
+    assert_eq!(pruned.inlier_mask, want.inlier_mask);
+    assert_eq!(pruned.pose.as_ref().map(|p| p.pose), Some(want.pose.pose));
+    // The network's own pose has nothing to start from: an error naming the step.
+    let own = Pruner::from_weights(weights(), Precision::F64).expect("builds");
+    match own.prune(&corr) {
+        Err(Error::Geometry {
+            stage: GeometryStage::EightPoint,
+            source: GeometryError::AllWeightsZero { .. },
+            ..
+        }) => {}
+        other => panic!("expected the eight-point step's error, got {other:?}"),
+    }
+}

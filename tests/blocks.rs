@@ -215,19 +215,20 @@ macro_rules! block_checks {
                     tol,
                 );
 
-                let e_golden: Vec<nalgebra::Matrix3<f64>> = golden
+                let e_golden: Vec<Option<nalgebra::Matrix3<f64>>> = golden
                     .array("E")
                     .to_f64()
                     .chunks(9)
-                    .map(nalgebra::Matrix3::from_row_slice)
+                    .map(|e| Some(nalgebra::Matrix3::from_row_slice(e)))
                     .collect();
-                let ed = gctnet::GctNet::verify(&g.tensor("x", &[B, N, 4]), &e_golden)
-                    .unwrap_or_else(|e| panic!("ed: {e}"));
-                check.report.check(
-                    "ed",
-                    rel_err(&ed.concat(), &golden.array("ed").to_f64()),
-                    tol,
-                );
+                let ed: Vec<f64> = gctnet::GctNet::verify(&g.tensor("x", &[B, N, 4]), &e_golden)
+                    .unwrap_or_else(|e| panic!("ed: {e}"))
+                    .into_iter()
+                    .flat_map(|d| d.expect("every golden pair has an E"))
+                    .collect();
+                check
+                    .report
+                    .check("ed", rel_err(&ed, &golden.array("ed").to_f64()), tol);
 
                 check.report
             }

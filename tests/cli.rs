@@ -538,13 +538,42 @@ fn geometry_errors_name_the_file_and_pair() {
         });
         let weights = s.path(&format!("head-{logit}.safetensors"));
         std::fs::write(&weights, bytes).unwrap();
+        // Without a network E only the network's own poses fail; the robust pose (the
+        // default) is still estimated, guided by the network's scores.
+        let pose = if logit < 0.0 { "evaluation" } else { "robust" };
         fails(
-            &[&input, "--weights", weights.to_str().unwrap()],
+            &[
+                &input,
+                "--weights",
+                weights.to_str().unwrap(),
+                "--pose",
+                pose,
+            ],
             1,
             &format!(
                 "error: {input}: pair 0: the network's weighted eight-point step failed: {message}"
             ),
         );
+        if logit < 0.0 {
+            let o = bin()
+                .args([&input, "--weights", weights.to_str().unwrap(), "--json"])
+                .output()
+                .expect("runs");
+            assert!(o.status.success(), "{}", stderr(&o));
+            let v: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON");
+            let r = &v["results"][0];
+            assert!(r["network_essential"].is_null(), "{r}");
+            assert!(r["network_inlier_mask"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .all(|b| b == false));
+            assert!(
+                r["robust"]["num_inliers"].as_u64().unwrap() > 100,
+                "{}",
+                r["robust"]
+            );
+        }
     }
 }
 

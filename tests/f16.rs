@@ -57,15 +57,15 @@ fn f16_weights_run_end_to_end() {
         "  E          {:.3e}",
         rel_err_up_to_sign(&values(&got["E"]), &golden.array("E").to_f64())
     );
-    let flips = out.epipolar_distance[0]
+    let ed = out.epipolar_distance[0]
+        .as_ref()
+        .expect("the golden pair has a network E");
+    let flips = ed
         .iter()
         .zip(golden.array("ed").to_f64())
         .filter(|(a, b)| (**a < 1e-4) != (*b < 1e-4))
         .count();
-    println!(
-        "  inlier decisions that differ: {flips} of {}",
-        out.epipolar_distance[0].len()
-    );
+    println!("  inlier decisions that differ: {flips} of {}", ed.len());
 }
 
 /// bf16 files (`convert.py --dtype bf16`) load too and compute in f32. The file is made
@@ -125,11 +125,9 @@ fn bf16_weights_load_and_run() {
         .expect("builds in f32");
     let golden = Golden::new("f32", "b2_n256");
     let out = net.forward(&golden.input(), &Trace::off()).expect("runs");
-    assert!(out
-        .epipolar_distance
-        .iter()
-        .flatten()
-        .all(|d| d.is_finite()));
+    assert!(out.epipolar_distance.iter().all(|ed| ed
+        .as_ref()
+        .is_some_and(|ed| ed.iter().all(|d| d.is_finite()))));
     let w1 = values(&out.logits[1]);
     let err = rel_err(&w1, &golden.array("ds_0.w1").to_f64());
     println!("bf16 weights: ds_0.w1 moves {err:.2e} from the f32 golden (information)");

@@ -8,8 +8,8 @@ use std::path::PathBuf;
 
 use gctnet::geometry::robust::{
     five_point, five_point_essentials, in_front, iterations_needed, iterations_needed_sprt,
-    kornia_five_point, local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler,
-    Scorer, Sprt, UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
+    local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler, Scorer, Sprt,
+    UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
 };
 mod common;
 
@@ -55,6 +55,10 @@ struct RobustCase {
     outlier_share: f64,
     gt: Pose,
     opencv_err: [f64; 2],
+    /// PoseLib 2.0.5 at its defaults on the same case, seed 0 (larger of the rotation
+    /// and translation errors, degrees; `testdata/robust/poselib.npz`,
+    /// `convert/make_robust_poselib.py`).
+    poselib_err: f64,
 }
 
 fn robust_cases() -> Vec<RobustCase> {
@@ -67,6 +71,21 @@ fn robust_cases() -> Vec<RobustCase> {
     let t = c.f64s("t_gt");
     let ransac = c.f64s("ransac_err_deg");
     let accurate = c.f64s("usac_accurate_err_deg");
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata/robust/poselib.npz");
+    let mut poselib = npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (run convert/make_robust_poselib.py)",
+            path.display()
+        )
+    });
+    let poselib_q = read::<f64>(&mut poselib, "err_q_deg_defaults");
+    let poselib_t = read::<f64>(&mut poselib, "err_t_deg_defaults");
+    assert_eq!(
+        poselib_q.len(),
+        share.len(),
+        "{}: one row per case",
+        path.display()
+    );
     (0..share.len())
         .map(|i| {
             let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
@@ -82,6 +101,7 @@ fn robust_cases() -> Vec<RobustCase> {
                     ransac[2 * i].max(ransac[2 * i + 1]),
                     accurate[2 * i].max(accurate[2 * i + 1]),
                 ],
+                poselib_err: poselib_q[i].max(poselib_t[i]),
             }
         })
         .collect()
@@ -121,8 +141,8 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
     let cases = robust_cases();
     let opts = RobustOptions::default();
     let mut ours = Vec::new();
-    println!("share  ours(<1deg)  RANSAC  USAC_ACCURATE  (OpenCV stored by make_robust_cases.py)");
-    let mut by_share = std::collections::BTreeMap::<u64, [Vec<f64>; 3]>::new();
+    println!("share  ours(<1deg)  RANSAC  USAC_ACCURATE  PoseLib  (stored by make_robust_cases.py, make_robust_poselib.py)");
+    let mut by_share = std::collections::BTreeMap::<u64, [Vec<f64>; 4]>::new();
     for c in &cases {
         let est = robust_essential(&c.corr, None, &opts).expect("robust estimate");
         let err = degrees(pose_error(&est.pose.pose, &c.gt));
@@ -156,20 +176,27 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
         e[0].push(err);
         e[1].push(c.opencv_err[0]);
         e[2].push(c.opencv_err[1]);
+        e[3].push(c.poselib_err);
     }
-    for (share, [o, r, a]) in &by_share {
-        let (o, r, a) = (
+    for (share, [o, r, a, p]) in &by_share {
+        let (o, r, a, p) = (
             share_within(o, 1.0),
             share_within(r, 1.0),
             share_within(a, 1.0),
+            share_within(p, 1.0),
         );
-        println!("{share:>4} %  {o:>10.2}  {r:>6.2}  {a:>13.2}");
+        println!("{share:>4} %  {o:>10.2}  {r:>6.2}  {a:>13.2}  {p:>7.2}");
         // Every case up to 50 % outliers; at 80 % (where both OpenCV estimators find
-        // none within a degree) at least half; and never below OpenCV at any share.
+        // none within a degree) at least half; never below OpenCV at any share; and
+        // PoseLib's share up to 50 %, within one case of it (a tenth) at 80 %: there,
+        // at a threshold equal to the noise, both searches end in one of several
+        // nearby minima of the truncated cost, PoseLib's at seed 0 all within a degree
+        // (48 of 50 over seeds 0-4), ours 9 of 10.
         let floor = if *share <= 50 { 1.0 } else { 0.5 };
+        let poselib_floor = if *share <= 50 { p } else { p - 0.1 - 1e-9 };
         assert!(
-            o >= floor && o >= r.max(a),
-            "{share} % outliers: {o:.2} within 1 degree (OpenCV {r:.2} / {a:.2})"
+            o >= floor && o >= r.max(a) && o >= poselib_floor,
+            "{share} % outliers: {o:.2} within 1 degree (OpenCV {r:.2} / {a:.2}, PoseLib {p:.2})"
         );
     }
     let ok = share_within(&ours, 1.0);
@@ -522,42 +549,6 @@ fn five_point_random_scenes_true_e_and_constraints() {
     assert!(
         worst < 1e-9,
         "a returned E violates the constraints by {worst:e}"
-    );
-}
-
-#[test]
-fn five_point_agrees_with_kornia() {
-    use rand::SeedableRng;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
-    let samples = 500;
-    let (mut same, mut theirs_exact, mut theirs_missing) = (0, 0, 0);
-    for _ in 0..samples {
-        let (pts, _) = random_minimal_sample(&mut rng);
-        let ours = five_point_essentials(&pts);
-        let ours = ours.as_slice();
-        let theirs = kornia_five_point(&pts);
-        let covered = |a: &[Matrix3<f64>], b: &[Matrix3<f64>]| {
-            a.iter()
-                .all(|x| b.iter().any(|y| dist_up_to_sign(x, y) < 1e-6))
-        };
-        same += (covered(ours, &theirs) && covered(&theirs, ours)) as usize;
-        // Every solution of kornia's that is exact to 1e-10 is one of ours.
-        for t in theirs
-            .iter()
-            .filter(|t| essential_residual(t, &pts) < 1e-10)
-        {
-            theirs_exact += 1;
-            theirs_missing += !ours.iter().any(|e| dist_up_to_sign(e, t) < 1e-6) as usize;
-        }
-    }
-    println!("five-point: same solution set as kornia-3d on {same} / {samples} samples; {theirs_missing} of kornia's {theirs_exact} exact solutions missing from ours");
-    assert!(
-        theirs_missing * 100 <= theirs_exact,
-        "{theirs_missing} of {theirs_exact} missing"
-    );
-    assert!(
-        same * 100 >= 95 * samples,
-        "same set on only {same} of {samples}"
     );
 }
 

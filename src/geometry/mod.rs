@@ -25,6 +25,7 @@ mod eight_point;
 mod epipolar;
 mod metrics;
 mod pose;
+mod refine;
 pub mod robust;
 mod svd;
 
@@ -42,6 +43,7 @@ pub use pose::{
     decompose_essential, evaluation_pose, recover_pose, recover_pose_candidates, Pose,
     RecoveredPose, DISTANCE_THRESHOLD, EVALUATION_MIN_POINTS,
 };
+pub use refine::{refine_pose, Loss, RefineOptions, RefinedPose, MIN_REFINE_POINTS};
 pub use robust::{robust_essential, RobustEstimate, RobustOptions};
 
 /// (x1, y1, x2, y2): camera-normalised coordinates of one correspondence, image 1 then 2.

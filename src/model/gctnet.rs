@@ -88,10 +88,12 @@ pub struct ForwardOutput {
     pub sample: [Tensor; 2],
     /// The eight-point head's logits, `[B, 2, N2]`.
     pub w2: Tensor,
-    /// The essential matrix of each pair, unit Frobenius norm (its sign is arbitrary).
-    pub essential: Vec<Matrix3<f64>>,
-    /// Symmetric epipolar distance of every input correspondence to its pair's E, `[B][N]`.
-    pub epipolar_distance: Vec<Vec<f64>>,
+    /// The essential matrix of each pair, unit Frobenius norm (its sign is arbitrary);
+    /// `None` where the eight-point step had no non-zero weight.
+    pub essential: Vec<Option<Matrix3<f64>>>,
+    /// Symmetric epipolar distance of every input correspondence to its pair's E, `[B][N]`
+    /// (`None` where the pair has no E).
+    pub epipolar_distance: Vec<Option<Vec<f64>>>,
 }
 
 #[derive(Debug, Clone)]
@@ -223,8 +225,30 @@ impl GctNet {
     }
 
     /// The weighted eight-point step of each pair, from the survivors' coordinates
-    /// `[B, N2, 4]` and the head's logits `[B, 2, N2]`, solved in f64.
+    /// `[B, N2, 4]` and the head's logits `[B, 2, N2]`, solved in f64. A pair whose
+    /// weights are all zero is an error here; [`ForwardOutput::essential`] holds `None`
+    /// for it instead.
     pub fn essential(x_kept: &Tensor, w2: &Tensor) -> Result<Vec<Matrix3<f64>>> {
+        Self::essential_per_pair(x_kept, w2)?
+            .into_iter()
+            .enumerate()
+            .map(|(pair, e)| {
+                e.ok_or_else(|| Error::Geometry {
+                    pair,
+                    stage: GeometryStage::EightPoint,
+                    source: geometry::GeometryError::AllWeightsZero {
+                        count: x_kept.dim(1).unwrap_or(0),
+                    },
+                })
+            })
+            .collect()
+    }
+
+    /// [`GctNet::essential`] with `None` for each pair whose weights are all zero (the
+    /// head rejected every survivor): that pair has no network E, while its logits, and
+    /// so a robust estimate guided by them, are still defined. Any other failure is an
+    /// error naming the pair.
+    fn essential_per_pair(x_kept: &Tensor, w2: &Tensor) -> Result<Vec<Option<Matrix3<f64>>>> {
         let corr = rows4(x_kept)?;
         let logits = w2.to_dtype(DType::F64)?.to_vec3::<f64>()?;
         corr.iter()
@@ -232,11 +256,15 @@ impl GctNet {
             .enumerate()
             .map(|(pair, (c, l))| {
                 let l: Vec<[f64; 2]> = l[0].iter().zip(&l[1]).map(|(&a, &b)| [a, b]).collect();
-                geometry::eight_point_from_logits(c, &l).map_err(|source| Error::Geometry {
-                    pair,
-                    stage: GeometryStage::EightPoint,
-                    source,
-                })
+                match geometry::eight_point_from_logits(c, &l) {
+                    Ok(e) => Ok(Some(e)),
+                    Err(geometry::GeometryError::AllWeightsZero { .. }) => Ok(None),
+                    Err(source) => Err(Error::Geometry {
+                        pair,
+                        stage: GeometryStage::EightPoint,
+                        source,
+                    }),
+                }
             })
             .collect()
     }
@@ -265,12 +293,15 @@ impl GctNet {
     }
 
     /// The full-size verification: symmetric epipolar distance of every correspondence of
-    /// `x [B, N, 4]` to its pair's E.
-    pub fn verify(x: &Tensor, essential: &[Matrix3<f64>]) -> Result<Vec<Vec<f64>>> {
+    /// `x [B, N, 4]` to its pair's E (`None` where the pair has none).
+    pub fn verify(x: &Tensor, essential: &[Option<Matrix3<f64>>]) -> Result<Vec<Option<Vec<f64>>>> {
         Ok(rows4(x)?
             .iter()
             .zip(essential)
-            .map(|(c, e)| geometry::symmetric_epipolar_distance(c, e))
+            .map(|(c, e)| {
+                e.as_ref()
+                    .map(|e| geometry::symmetric_epipolar_distance(c, e))
+            })
             .collect())
     }
 }
@@ -337,23 +368,24 @@ pub(crate) fn geometric_step(
     w2: Tensor,
     trace: &Trace,
 ) -> Result<ForwardOutput> {
-    let essential = GctNet::essential(&s1.x_kept, &w2)?;
+    let essential = GctNet::essential_per_pair(&s1.x_kept, &w2)?;
     trace.mark("eight_point");
     let epipolar_distance = GctNet::verify(x, &essential)?;
     trace.mark("verify");
     if trace.is_on() {
         GctNet::record_eight_point(&s1.x_kept, &w2, trace)?;
-        let flat: Vec<f64> = essential.iter().flat_map(row_major).collect();
-        trace.record(
-            "E",
-            &Tensor::from_vec(flat, (essential.len(), 9), x.device())?,
-        );
-        let n = x.dim(1)?;
-        let ed: Vec<f64> = epipolar_distance.concat();
-        trace.record(
-            "ed",
-            &Tensor::from_vec(ed, (essential.len(), n), x.device())?,
-        );
+        // E and ed are recorded where every pair has them (the goldens always do).
+        let all: Option<Vec<Matrix3<f64>>> = essential.iter().copied().collect();
+        let ed: Option<Vec<Vec<f64>>> = epipolar_distance.iter().cloned().collect();
+        if let (Some(all), Some(ed)) = (all, ed) {
+            let flat: Vec<f64> = all.iter().flat_map(row_major).collect();
+            trace.record("E", &Tensor::from_vec(flat, (all.len(), 9), x.device())?);
+            let n = x.dim(1)?;
+            trace.record(
+                "ed",
+                &Tensor::from_vec(ed.concat(), (all.len(), n), x.device())?,
+            );
+        }
     }
     Ok(ForwardOutput {
         logits: [s0.w0, s0.w1, s1.w0, s1.w1],

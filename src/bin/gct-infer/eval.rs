@@ -13,7 +13,7 @@ use gctnet::Error;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Map, Value};
 
-use super::{load, ModelArgs, Usage};
+use super::{load, ModelArgs, RobustArgs, Usage};
 
 const EXAMPLE: &str = "Examples:
   gct-infer eval testdata/stereo_pairs testdata/synthetic_heldout
@@ -29,6 +29,8 @@ pub struct EvalArgs {
     data: Vec<PathBuf>,
     #[command(flatten)]
     model: ModelArgs,
+    #[command(flatten)]
+    robust: RobustArgs,
     /// Comma-separated methods: network (the authors' evaluation pose),
     /// network+robust, robust.
     #[arg(long, value_delimiter = ',', default_value = "network")]
@@ -254,7 +256,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     for path in &args.data {
         datasets.push(Dataset::open(path)?);
     }
-    let evaluator = Evaluator::new(load(&args.model)?, &methods, args.seeds)?;
+    let evaluator = Evaluator::new(load(&args.model)?, &methods, args.seeds)?
+        .with_robust_options(args.robust.options(0)?);
     let counts: Vec<usize> = datasets
         .iter()
         .map(|d| args.limit.map_or(d.len(), |k| k.min(d.len())))

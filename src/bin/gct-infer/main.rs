@@ -83,6 +83,67 @@ enum Command {
     Eval(eval::EvalArgs),
 }
 
+/// Robust estimation's flags, shared by inference, `match` and `eval` (the seed is
+/// each command's own).
+#[derive(Args, Debug, Clone)]
+struct RobustArgs {
+    /// Robust estimation's inlier threshold on the Sampson error (camera-normalised
+    /// units, compared squared, as OpenCV's findEssentialMat threshold).
+    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().threshold)]
+    robust_threshold: f64,
+    /// Robust estimation's confidence (stops sampling once reached).
+    #[arg(long, value_name = "P", default_value_t = RobustOptions::default().confidence)]
+    robust_confidence: f64,
+    /// Robust estimation's smallest number of minimal samples.
+    #[arg(long, value_name = "N", default_value_t = RobustOptions::default().min_iterations)]
+    robust_min_iterations: usize,
+    /// Robust estimation's largest number of minimal samples.
+    #[arg(long, value_name = "N", default_value_t = RobustOptions::default().max_iterations)]
+    robust_max_iterations: usize,
+    /// No local optimisation (Levenberg-Marquardt refits of new best models and of the
+    /// winner): plain RANSAC with MSAC scoring.
+    #[arg(long)]
+    no_local_optimisation: bool,
+}
+
+impl RobustArgs {
+    /// The robust options with `seed`, or a usage error naming the flag at fault.
+    fn options(&self, seed: u64) -> Result<RobustOptions> {
+        let robust = RobustOptions {
+            threshold: self.robust_threshold,
+            confidence: self.robust_confidence,
+            min_iterations: self.robust_min_iterations,
+            max_iterations: self.robust_max_iterations,
+            local_optimisation: !self.no_local_optimisation,
+            seed,
+            ..RobustOptions::default()
+        };
+        if !(robust.threshold > 0.0 && robust.threshold.is_finite()) {
+            usage!(
+                "--robust-threshold must be a positive number, got {}",
+                robust.threshold
+            );
+        }
+        if !(robust.confidence > 0.0 && robust.confidence < 1.0) {
+            usage!(
+                "--robust-confidence must lie strictly between 0 and 1, got {}",
+                robust.confidence
+            );
+        }
+        if robust.max_iterations == 0 {
+            usage!("--robust-max-iterations must be at least 1");
+        }
+        if robust.min_iterations > robust.max_iterations {
+            usage!(
+                "--robust-min-iterations ({}) must not exceed --robust-max-iterations ({})",
+                robust.min_iterations,
+                robust.max_iterations
+            );
+        }
+        Ok(robust)
+    }
+}
+
 /// Flags shared by inference and the benchmark.
 #[derive(Args, Debug, Clone)]
 struct ModelArgs {
@@ -196,16 +257,8 @@ struct InferArgs {
     /// How the essential matrix and pose are estimated.
     #[arg(long, value_enum, default_value_t = PoseArg::Robust)]
     pose: PoseArg,
-    /// Robust estimation's inlier threshold on the Sampson error (camera-normalised
-    /// units, compared squared, as OpenCV's findEssentialMat threshold).
-    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().threshold)]
-    robust_threshold: f64,
-    /// Robust estimation's confidence (stops sampling once reached).
-    #[arg(long, value_name = "P", default_value_t = RobustOptions::default().confidence)]
-    robust_confidence: f64,
-    /// Robust estimation's largest number of minimal samples.
-    #[arg(long, value_name = "N", default_value_t = RobustOptions::default().max_iterations)]
-    robust_max_iterations: usize,
+    #[command(flatten)]
+    robust: RobustArgs,
     /// Seed of robust estimation's sampler (the same seed gives the same output).
     #[arg(long, default_value_t = RobustOptions::default().seed)]
     seed: u64,
@@ -572,28 +625,7 @@ fn infer(args: &InferArgs) -> Result<()> {
             );
         }
     }
-    let robust = RobustOptions {
-        threshold: args.robust_threshold,
-        confidence: args.robust_confidence,
-        max_iterations: args.robust_max_iterations,
-        seed: args.seed,
-        ..RobustOptions::default()
-    };
-    if !(robust.threshold > 0.0 && robust.threshold.is_finite()) {
-        usage!(
-            "--robust-threshold must be a positive number, got {}",
-            robust.threshold
-        );
-    }
-    if !(robust.confidence > 0.0 && robust.confidence < 1.0) {
-        usage!(
-            "--robust-confidence must lie strictly between 0 and 1, got {}",
-            robust.confidence
-        );
-    }
-    if robust.max_iterations == 0 {
-        usage!("--robust-max-iterations must be at least 1");
-    }
+    let robust = args.robust.options(args.seed)?;
     if args.no_network && args.pose != PoseArg::Robust {
         usage!(
             "--no-network estimates the pose robustly; it cannot be combined with --pose {}",

@@ -66,7 +66,9 @@ fn robust_json(opts: &RobustOptions, est: Option<&RobustEstimate>) -> Value {
     json!({
         "threshold": opts.threshold,
         "confidence": opts.confidence,
+        "min_iterations": opts.min_iterations,
         "max_iterations": opts.max_iterations,
+        "local_optimisation": opts.local_optimisation,
         "seed": opts.seed,
         "iterations": est.map(|e| e.iterations),
         "num_inliers": est.map(|e| e.num_inliers),
@@ -114,7 +116,10 @@ pub fn pair_json(p: &PairOutput) -> Value {
     // Fields that exist only under a robust pose, so that the other pose modes print
     // exactly what they always have.
     if let (Some(opts), Value::Object(m)) = (&p.robust, &mut v) {
-        m.insert("network_essential".into(), rows(&r.network_essential));
+        m.insert(
+            "network_essential".into(),
+            r.network_essential.as_ref().map_or(Value::Null, rows),
+        );
         m.insert("network_inlier_mask".into(), json!(r.network_inlier_mask));
         m.insert(
             "network_num_inliers".into(),
@@ -192,18 +197,17 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
         }
     };
     if p.robust.is_some() {
-        put(
-            "network_essential",
-            f64s(vec![3, 3], flat(&r.network_essential)),
-        );
+        // Absent where the network has no E (its head gave every survivor zero weight).
+        if let Some(e) = &r.network_essential {
+            put("network_essential", f64s(vec![3, 3], flat(e)));
+        }
         put("network_inlier_mask", bools(&r.network_inlier_mask));
     }
     let n = r.inlier_mask.len();
     put("inlier_mask", bools(&r.inlier_mask));
-    put(
-        "epipolar_distance",
-        f64s(vec![n], r.epipolar_distance.clone()),
-    );
+    if let Some(ed) = &r.epipolar_distance {
+        put("epipolar_distance", f64s(vec![n], ed.clone()));
+    }
     put("w0", f64s(vec![n], r.w0.clone()));
     put("w1", f64s(vec![n], r.w1.clone()));
     put("probability", f64s(vec![n], r.probability.clone()));
@@ -338,7 +342,15 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
                     "  network: {} inliers (epipolar distance below the threshold)",
                     r.network_inlier_mask.iter().filter(|&&b| b).count()
                 );
-                essential_lines(&mut s, "  network E =", &r.network_essential);
+                match &r.network_essential {
+                    Some(e) => essential_lines(&mut s, "  network E =", e),
+                    None => {
+                        let _ = writeln!(
+                            s,
+                            "  network E: none (the eight-point step had no non-zero weight)"
+                        );
+                    }
+                }
             }
         }
     }

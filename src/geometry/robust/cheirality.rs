@@ -1,10 +1,13 @@
 //! Cheirality: a true pose puts every inlier in front of both cameras. Two uses in the
 //! search (both under [`RobustOptions::cheirality`]):
 //!
-//! - the oriented epipolar constraint (Chum, Werner & Matas, ICPR 2004) on the minimal
-//!   sample: `(e2 x x2) . (E x1)` has one sign over all correspondences that can lie in
-//!   front of both cameras, `e2` the epipole in image 2 (`e2^T E = 0`). A solution whose
-//!   five points disagree cannot be the true E and is dropped before it is scored;
+//! - on the minimal sample, a solution must admit a pose with all five points in front
+//!   of both cameras ([`sample_in_front`], PoseLib's rule): the oriented epipolar
+//!   constraint (Chum, Werner & Matas, ICPR 2004) first, cheap and necessary
+//!   (`(e2 x x2) . (E x1)` has one sign over all correspondences that can lie in front of
+//!   both cameras, `e2` the epipole in image 2, `e2^T E = 0`), then the depths under the
+//!   four decompositions of E. A solution that fails cannot be the true E and is dropped
+//!   before it is scored;
 //! - the model's score with inliers behind a camera counted as outliers
 //!   ([`Scorer::cheiral_score`]): on a near-planar scene, such as a chessboard, the
 //!   five-point solutions of a plane's points fit that plane equally well, and only the
@@ -15,7 +18,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::super::{Correspondence, Pose};
+use super::super::{decompose_essential, Correspondence, Pose};
 
 fn rays(p: &Correspondence) -> (Vector3<f64>, Vector3<f64>) {
     (Vector3::new(p[0], p[1], 1.0), Vector3::new(p[2], p[3], 1.0))
@@ -58,4 +61,16 @@ pub fn in_front(pose: &Pose, p: &Correspondence) -> bool {
     let depth1 = -x2.cross(&pose.t).dot(&x2.cross(&rx1));
     let depth2 = rx1.cross(&pose.t).dot(&rx1.cross(&x2));
     depth1 > 0.0 && depth2 > 0.0
+}
+
+/// Whether one of the four poses of `e` ([`decompose_essential`]) puts every one of
+/// `sample`'s correspondences in front of both cameras (the oriented epipolar constraint
+/// [`oriented_epipolar`] is checked first: it is necessary and cheaper).
+pub fn sample_in_front(e: &Matrix3<f64>, corr: &[Correspondence], sample: &[usize]) -> bool {
+    oriented_epipolar(e, sample.iter().map(|&i| &corr[i]))
+        && decompose_essential(e).is_ok_and(|poses| {
+            poses
+                .iter()
+                .any(|pose| sample.iter().all(|&i| in_front(pose, &corr[i])))
+        })
 }

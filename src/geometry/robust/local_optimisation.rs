@@ -1,72 +1,101 @@
 //! Local optimisation (Chum, Matas & Kittler, 2003), specific to E: the correspondences
-//! near the model are refitted by Levenberg-Marquardt on their Sampson error over
-//! `SO(3) x S^2` (kornia-3d's `refine_pose_lm`, identity intrinsics), then the result is
-//! rescored on all correspondences and kept only if its score is lower. A linear
-//! eight-point refit of the inliers is the generic choice, but a poor one on scenes of
-//! near-planar structure such as chessboards.
+//! near a model are refitted by Levenberg-Marquardt on their Sampson error over the
+//! essential manifold ([`refine_pose`]), then the result is rescored on all
+//! correspondences and kept only where its score is lower. A linear eight-point refit of
+//! the inliers is the generic choice, but a poor one on scenes of near-planar structure
+//! such as chessboards.
 //!
-//! The refit looks beyond the inlier threshold: at a threshold near the noise level a
-//! good share of the true inliers lie just outside it, and a fit to the rest is biased
-//! towards the current model. So every correspondence within [`WIDEN`] thresholds takes
-//! part, weighted by Tukey's biweight of its error at that scale (a MAGSAC-like
-//! marginalisation over the noise scale, in one kernel); the inlier mask stays that of
-//! the user's threshold, and a refit is kept by the scorer's own score.
+//! The refit reaches beyond the inlier threshold: at a threshold near the noise level a
+//! good share of the true inliers lie just outside it, and a fit to the rest alone is
+//! biased towards the current model. So the correspondences within [`REACH`] thresholds
+//! take part, with the loss truncated at the threshold itself: the LM's reweighting lets
+//! a correspondence in or out of the fit as the model moves (PoseLib's choice for its
+//! LO-RANSAC, at the same reach).
+//!
+//! [`final_refinement`] is the last step of the search: the winner refitted on all of
+//! its inliers with a Cauchy loss, which keeps every inlier in the fit but discounts the
+//! ones near the threshold, where most outliers that pass the test lie.
 
-use kornia_3d::pose::{refine_pose_lm, LmPoseConfig};
-use kornia_3d::ransac::RobustKernelKind;
-use kornia_algebra::{Vec2F64, Vec3F64};
-use nalgebra::Vector3;
+use nalgebra::Matrix3;
 
-use super::super::decompose_essential;
+use super::super::{
+    decompose_essential, refine_pose, Correspondence, Loss, Pose, RefineOptions, MIN_REFINE_POINTS,
+};
 use super::scorer::{Model, Scorer};
-use super::solver::{from_kornia, to_kornia};
 
-/// The fewest correspondences worth refitting (kornia's refinement needs six).
-const MIN_INLIERS: usize = 6;
+/// How many thresholds out the refit reaches: `sqrt(5)`, the squared error within five
+/// squared thresholds.
+pub const REACH: f64 = 2.236_067_977_499_79;
 
-/// How many thresholds out the refit reaches (Tukey's weight is zero beyond).
-pub const WIDEN: f64 = 3.0;
+/// Levenberg-Marquardt iterations per local optimisation.
+pub const LM_ITERATIONS: usize = 25;
 
-/// Up to `rounds` rounds of "refit the inliers, rescore everything", each kept only when
-/// it lowers the MSAC score; returns the best model seen (never worse than `model`).
-pub fn local_optimisation(scorer: &Scorer<'_>, mut model: Model, rounds: usize) -> Model {
+/// Levenberg-Marquardt iterations of the final refinement.
+pub const FINAL_LM_ITERATIONS: usize = 100;
+
+/// A pose with `E = [t]x R` equal to `e` up to sign. Every decomposition gives the same
+/// E back, so the Sampson cost does not care which one seeds the refinement.
+fn seed_pose(e: &Matrix3<f64>) -> Option<Pose> {
+    decompose_essential(e).ok().map(|[first, ..]| first)
+}
+
+/// The correspondences within `factor` thresholds of `e`.
+fn near(scorer: &Scorer<'_>, e: &Matrix3<f64>, factor: f64) -> Vec<Correspondence> {
+    let mask = scorer.within(e, factor);
     let corr = scorer.correspondences();
+    corr.iter()
+        .zip(&mask)
+        .filter(|(_, &m)| m)
+        .map(|(p, _)| *p)
+        .collect()
+}
+
+/// `e` refitted by LM on the correspondences within `reach` thresholds with `loss`, or
+/// `None` where there are too few of them or the refit fails.
+fn refit(
+    scorer: &Scorer<'_>,
+    e: &Matrix3<f64>,
+    reach: f64,
+    opts: &RefineOptions,
+) -> Option<Matrix3<f64>> {
+    let pts = near(scorer, e, reach);
+    if pts.len() <= MIN_REFINE_POINTS {
+        return None;
+    }
+    let seed = seed_pose(e)?;
+    let refined = refine_pose(&pts, None, &seed, opts).ok()?;
+    Some(refined.pose.essential())
+}
+
+/// Up to `rounds` rounds of "refit the correspondences near the model, rescore
+/// everything", each kept only when it lowers the MSAC score; returns the best model
+/// seen (never worse than `model`).
+pub fn local_optimisation(scorer: &Scorer<'_>, mut model: Model, rounds: usize) -> Model {
+    let threshold = scorer.threshold_sq().sqrt();
+    let opts =
+        RefineOptions::new(Loss::Truncated { scale: threshold }).with_max_iterations(LM_ITERATIONS);
     for _ in 0..rounds {
-        let mask = scorer.within(&model.essential, WIDEN);
-        let (x1, x2): (Vec<Vec2F64>, Vec<Vec2F64>) = corr
-            .iter()
-            .zip(&mask)
-            .filter(|(_, &m)| m)
-            .map(|(p, _)| (Vec2F64::new(p[0], p[1]), Vec2F64::new(p[2], p[3])))
-            .unzip();
-        if x1.len() < MIN_INLIERS {
-            break;
-        }
-        // Every decomposition of E gives the same E back ([t]x R up to sign), so the
-        // Sampson cost does not care which one seeds the refinement.
-        let Ok([seed, ..]) = decompose_essential(&model.essential) else {
+        let Some(e) = refit(scorer, &model.essential, REACH, &opts) else {
             break;
         };
-        let t = Vec3F64::new(seed.t[0], seed.t[1], seed.t[2]);
-        let k = to_kornia(&nalgebra::Matrix3::identity());
-        let (r, t) = refine_pose_lm(
-            to_kornia(&seed.r),
-            t,
-            &x1,
-            &x2,
-            &k,
-            &k,
-            &LmPoseConfig {
-                robust: RobustKernelKind::Tukey,
-                robust_scale_sq: scorer.threshold_sq() * WIDEN * WIDEN,
-                ..LmPoseConfig::default()
-            },
-        );
-        let e = Vector3::new(t.x, t.y, t.z).cross_matrix() * from_kornia(r);
         match scorer.score_below(&e, Some(model.score)) {
             Some(better) => model = better,
             None => break,
         }
     }
     model
+}
+
+/// The final refinement of the search's winner: LM with a Cauchy loss at the threshold
+/// on every inlier of `model`. Returned as scored by `scorer`, whether or not the MSAC
+/// score went down (the Cauchy fit trades a little of the truncated score for the
+/// inliers it no longer lets one outlier near the threshold pull); `model` itself where
+/// the refit cannot run.
+pub fn final_refinement(scorer: &Scorer<'_>, model: Model) -> Model {
+    let threshold = scorer.threshold_sq().sqrt();
+    let opts = RefineOptions::new(Loss::Cauchy { scale: threshold })
+        .with_max_iterations(FINAL_LM_ITERATIONS);
+    refit(scorer, &model.essential, 1.0, &opts)
+        .and_then(|e| scorer.score_below(&e, None))
+        .unwrap_or(model)
 }

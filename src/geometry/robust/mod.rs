@@ -8,16 +8,17 @@
 //! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; [`five_point`] on a sample of indices) |
 //! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
-//! | cheirality | minimal solutions violating the oriented epipolar constraint are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`oriented_epipolar`], [`in_front`], [`RobustOptions::cheirality`]) |
+//! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`sample_in_front`], [`in_front`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
-//! | local optimisation | Levenberg-Marquardt on the Sampson cost of the inliers ([`local_optimisation`]) |
+//! | local optimisation | Levenberg-Marquardt on the truncated Sampson cost of the correspondences near each new best minimal model, and on the Cauchy cost of the winner's inliers at the end ([`local_optimisation`], [`final_refinement`], on [`refine_pose`](super::refine_pose)) |
 //! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models ([`iterations_needed_sprt`]) |
 //!
-//! The semantics follow OpenCV's `findEssentialMat` + `recoverPose` with identity
+//! The semantics are OpenCV's `findEssentialMat` + `recoverPose` with identity
 //! intrinsics: camera-normalised coordinates, a correspondence is an inlier when its
-//! squared Sampson error is at most `threshold^2` (threshold 1e-3 by default), confidence
-//! 0.999, and the pose is the decomposition of the final E that puts most inliers in
-//! front of both cameras ([`recover_pose`]).
+//! squared Sampson error is at most `threshold^2` (threshold 1e-3 by default), and the
+//! pose is the decomposition of the final E that puts most inliers in front of both
+//! cameras ([`recover_pose`]). The search's budget is PoseLib's (confidence 0.9999,
+//! 1 000 to 100 000 samples).
 //!
 //! ```
 //! use gctnet::geometry::{robust_essential, RobustOptions};
@@ -37,13 +38,13 @@ mod solver;
 mod sprt;
 mod termination;
 
-pub use cheirality::{in_front, oriented_epipolar};
+pub use cheirality::{in_front, oriented_epipolar, sample_in_front};
 pub use degeneracy::check_input;
 pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
-pub use local_optimisation::local_optimisation;
+pub use local_optimisation::{final_refinement, local_optimisation};
 pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
 pub use scorer::{Model, Scorer};
-pub use solver::{five_point, kornia_five_point};
+pub use solver::five_point;
 pub use sprt::{Sprt, Step};
 pub use termination::{iterations_needed, iterations_needed_sprt};
 
@@ -51,19 +52,27 @@ use nalgebra::Matrix3;
 
 use super::{recover_pose, Correspondence, GeometryError, RecoveredPose};
 
-/// Settings of [`robust_essential`]; the defaults are OpenCV `findEssentialMat`'s for
-/// camera-normalised coordinates, with more iterations allowed.
+/// Settings of [`robust_essential`]. The defaults are LO-RANSAC's as the field runs it
+/// for relative pose (PoseLib's: success probability 0.9999, at least 1 000 and at most
+/// 100 000 samples), with the inlier threshold of OpenCV's `findEssentialMat` on
+/// camera-normalised coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RobustOptions {
     /// Inlier threshold on the Sampson error (not squared), in normalised image units.
     pub threshold: f64,
     /// Probability that the search has drawn at least one all-inlier sample when it stops.
     pub confidence: f64,
+    /// The fewest minimal samples drawn, whatever the confidence bound says: the bound
+    /// trusts the best model's inlier count, which early in a search at high outlier
+    /// rates is that of a wrong model.
+    pub min_iterations: usize,
     /// Upper bound on the number of minimal samples drawn.
     pub max_iterations: usize,
     /// Seed of the sampler; the same seed and input give the same result.
     pub seed: u64,
-    /// Refine each new best model on its inliers (Levenberg-Marquardt on the Sampson cost).
+    /// Refine each new best minimal model on the correspondences near it
+    /// (Levenberg-Marquardt on the Sampson error, [`local_optimisation`]), and the
+    /// winner on all its inliers at the end ([`final_refinement`]).
     pub local_optimisation: bool,
     /// The search keeps the model of lowest MSAC score truncated at this many
     /// thresholds (at least 1): a looser truncation than the inlier test's, so that
@@ -82,8 +91,9 @@ impl Default for RobustOptions {
     fn default() -> Self {
         Self {
             threshold: 1e-3,
-            confidence: 0.999,
-            max_iterations: 10_000,
+            confidence: 0.9999,
+            min_iterations: 1_000,
+            max_iterations: 100_000,
             seed: 0,
             local_optimisation: true,
             selection_factor: 1.0,
@@ -128,39 +138,28 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
     Ok(())
 }
 
-/// The model the search keeps for a verified candidate `model` (its MSAC score), or
-/// `None` where it does not beat `bound`: with [`RobustOptions::cheirality`] scored by
-/// [`Scorer::cheiral_score`] (the better of the candidate and its local optimisation),
-/// otherwise the candidate after local optimisation.
-fn select(
-    scorer: &Scorer<'_>,
-    model: Model,
-    bound: Option<f64>,
-    opts: &RobustOptions,
-    rounds: usize,
-) -> Option<Model> {
-    let refine = |m: Model| {
-        if opts.local_optimisation {
-            local_optimisation(scorer, m, rounds)
-        } else {
-            m
-        }
-    };
+/// `model` with, under [`RobustOptions::cheirality`], its score by
+/// [`Scorer::cheiral_score`].
+fn cheiral(scorer: &Scorer<'_>, model: Model, opts: &RobustOptions) -> Model {
     if !opts.cheirality {
-        return Some(refine(model));
+        return model;
     }
-    let cheiral = |m: Model| Model {
-        score: scorer.cheiral_score(&m.essential, m.score),
-        ..m
-    };
-    let candidate = cheiral(model);
-    if bound.is_some_and(|b| candidate.score >= b) {
-        return None;
+    Model {
+        score: scorer.cheiral_score(&model.essential, model.score),
+        ..model
     }
-    Some(cheiral(refine(model)))
 }
 
-/// Robust essential matrix and pose of camera-normalised correspondences.
+/// Robust essential matrix and pose of camera-normalised correspondences: LO-RANSAC
+/// (Chum, Matas & Kittler, 2003) on Nistér's five-point solver.
+///
+/// Each minimal sample's solutions are verified (SPRT) and scored (MSAC) on all
+/// correspondences; every solution that scores better than all earlier minimal
+/// solutions is refined at once by local optimisation, and the better of it and its
+/// refinement replaces the best model where it beats it. The search stops when the
+/// confidence bound on the best model's inlier share is met (after at least
+/// [`RobustOptions::min_iterations`] samples); the winner is refined once more on all its
+/// inliers ([`final_refinement`]).
 ///
 /// With `scores` (one per correspondence, higher = more likely an inlier, e.g. a
 /// matcher's confidence or the network's weights) minimal samples are drawn most
@@ -185,45 +184,76 @@ pub fn robust_essential(
     let scorer = Scorer::shuffled(corr, opts.threshold, opts.selection_factor, opts.seed);
     let mut sprt = Sprt::default();
     let mut best: Option<Model> = None;
+    // Local optimisation runs on a minimal model with more inliers than every earlier
+    // minimal model (PoseLib's trigger) or a lower score than all of them (LO-RANSAC's),
+    // whether or not it beats the best refined model: a minimal model is a noisy fit,
+    // and its refinement is what competes.
+    let mut best_minimal: Option<(f64, usize)> = None;
     let (mut needed, mut iterations) = (opts.max_iterations, 0);
     let mut sample = [0usize; SAMPLE_SIZE];
     let mut candidates = Vec::new();
-    while iterations < needed {
+    while iterations < opts.max_iterations
+        && (iterations < opts.min_iterations || iterations < needed)
+    {
         iterations += 1;
         sampler.draw(&mut sample);
         five_point(corr, &sample, &mut candidates);
         sprt.record_sample(candidates.len());
         if opts.cheirality {
-            candidates.retain(|e| oriented_epipolar(e, sample.iter().map(|&i| &corr[i])));
+            candidates.retain(|e| sample_in_front(e, corr, &sample));
         }
         for e in candidates.drain(..) {
-            let bound = best.as_ref().map(|b| b.score);
-            let Some(model) = scorer.verify(&e, bound, &mut sprt) else {
+            // The SPRT alone decides which models are scored in full: one with fewer
+            // inliers than the best minimal model may still score lower.
+            let Some(model) = scorer.verify(&e, None, &mut sprt) else {
                 continue;
             };
-            let Some(model) = select(&scorer, model, bound, opts, 2) else {
+            let promising = best_minimal
+                .is_none_or(|(score, inliers)| model.score < score || model.inliers > inliers);
+            if !promising {
                 continue;
+            }
+            best_minimal = Some(best_minimal.map_or((model.score, model.inliers), |(s, n)| {
+                (s.min(model.score), n.max(model.inliers))
+            }));
+            let mut improved = false;
+            let mut consider = |m: Model| {
+                let m = cheiral(&scorer, m, opts);
+                if best.as_ref().is_none_or(|b| m.score < b.score) {
+                    best = Some(m);
+                    improved = true;
+                }
             };
-            sprt.set_epsilon(model.inliers as f64 / corr.len() as f64);
-            needed = needed.min(iterations_needed_sprt(
+            consider(model);
+            if opts.local_optimisation {
+                consider(local_optimisation(&scorer, model, 1));
+            }
+            if !improved {
+                continue;
+            }
+            let best = best.as_ref().expect("just set");
+            sprt.set_epsilon(best.inliers as f64 / corr.len() as f64);
+            needed = iterations_needed_sprt(
                 opts.confidence,
-                model.inliers,
+                best.inliers,
                 corr.len(),
                 opts.max_iterations,
                 sprt.threshold(),
-            ));
-            best = Some(model);
+            );
         }
     }
     let best = best.ok_or_else(|| GeometryError::Degenerate {
         what: format!("no minimal sample of {iterations} gave an essential matrix"),
     })?;
-    // Final polish on all inliers, kept only where it does not lower the score.
-    let best = local_optimisation(
-        &scorer,
-        scorer.score_below(&best.essential, None).unwrap_or(best),
-        5,
-    );
+    // The winner scored exactly (the search's scores may carry cheirality's penalty),
+    // polished by local optimisation, then refined on all its inliers.
+    let best = scorer.score_below(&best.essential, None).unwrap_or(best);
+    let best = if opts.local_optimisation {
+        let best = local_optimisation(&scorer, best, 5);
+        final_refinement(&scorer, best)
+    } else {
+        best
+    };
     let inlier_mask = scorer.inlier_mask(&best.essential);
     let pose = recover_pose(&best.essential, corr, Some(&inlier_mask))?;
     Ok(RobustEstimate {
