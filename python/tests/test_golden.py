@@ -176,6 +176,16 @@ def test_f64_goldens_are_what_the_reference_computes(model64, set_name):
             assert rel(trace[name], want) < 1e-9, name
 
 
+# The f32 goldens are what PyTorch's f32 CPU kernels computed on the machine that made
+# them; another CPU's kernels (AVX2 against AVX-512 paths) round differently, and the
+# differences grow through the layers: on an AMD EPYC (AVX2) the largest relative
+# difference is 1.1e-3 (`ed`, the epipolar distance to the eight-point E) and 2.3e-4 in
+# the second block, against under 1e-4 where they were made. The bound is therefore
+# 2e-3: a changed or corrupted golden or reference differs by O(1); the computation
+# itself is held to 1e-9 by the f64 goldens above.
+F32_ACROSS_CPUS = 2e-3
+
+
 def test_f32_goldens_are_what_the_reference_computes(model32):
     g = golden("f32", "b2_n256")
     forced = {k: g[k] for k in CHOICES}
@@ -183,7 +193,7 @@ def test_f32_goldens_are_what_the_reference_computes(model32):
     for name, want in g.items():
         if want.dtype == torch.int64 or name == "E":
             continue
-        assert rel(trace[name], want) < 1e-4, name
+        assert rel(trace[name], want) < F32_ACROSS_CPUS, name
 
 
 @pytest.mark.parametrize("precision, tol", [("f64", 1e-10), ("f32", 1e-4)])
