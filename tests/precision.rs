@@ -173,12 +173,19 @@ fn bf16x3_emulation_against_the_float64_reference() {
     check_against_reference(Bf16Kernel::Emulated, Terms::Three, THREE_TERMS);
 }
 
+// The AMX kernel's tests need a CPU with AMX: ignored by default (and so reported), run
+// by `.ci/run` (`cargo test --release amx_kernel -- --ignored`) where the CPU has AMX.
+fn require_amx() {
+    assert!(
+        amx_available(),
+        "no AMX on this machine: these tests need it"
+    );
+}
+
 #[test]
-fn bf16_amx_against_the_float64_reference() {
-    if !amx_available() {
-        eprintln!("bf16_amx_against_the_float64_reference: skipped, no AMX on this machine");
-        return;
-    }
+#[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+fn amx_kernel_bf16_against_the_float64_reference() {
+    require_amx();
     check_against_reference(Bf16Kernel::Amx, Terms::One, ONE_TERM);
     check_against_reference(Bf16Kernel::Amx, Terms::Three, THREE_TERMS);
 }
@@ -191,11 +198,9 @@ fn bf16_amx_against_the_float64_reference() {
 /// average, 1.3 % of the kept set and 3.85 % of inlier decisions differ; one term: 0.025,
 /// 1.6 %, 3.05 % (the inlier limit is the one-term mode's limit against the reference).
 #[test]
-fn amx_agrees_with_the_emulation() {
-    if !amx_available() {
-        eprintln!("amx_agrees_with_the_emulation: skipped, no AMX on this machine");
-        return;
-    }
+#[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+fn amx_kernel_agrees_with_the_emulation() {
+    require_amx();
     let (x, _) = reference();
     for (terms, w0_mean, keep_diff, inlier_flip) in [
         (Terms::Three, 0.04, 0.02, 0.045),

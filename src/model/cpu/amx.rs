@@ -1535,19 +1535,11 @@ mod tests {
     #[test]
     fn affine_is_the_product_onto_the_bias() {
         check_affine(Bf16Kernel::Emulated);
-        if amx_available() {
-            check_affine(Bf16Kernel::Amx);
-        }
     }
 
     #[test]
     fn produced_rows_are_the_stored_product() {
         check_rows(Bf16Kernel::Emulated);
-        if amx_available() {
-            check_rows(Bf16Kernel::Amx);
-        } else {
-            eprintln!("produced_rows_are_the_stored_product: AMX skipped, not on this machine");
-        }
     }
 
     #[test]
@@ -1555,23 +1547,42 @@ mod tests {
         check_all(Bf16Kernel::Emulated);
     }
 
-    /// Runs only where AMX is available, and says so when it skips.
+    // The AMX kernel's tests need a CPU with AMX, so they are ignored by default and
+    // reported as such; `.ci/run` runs them (`cargo test --release amx_kernel --
+    // --ignored`) where /proc/cpuinfo lists `amx_tile`. Run without AMX they fail.
+    fn require_amx() {
+        assert!(
+            amx_available(),
+            "no AMX on this machine: these tests need it"
+        );
+    }
+
     #[test]
-    fn amx_is_the_bf16_product() {
-        if !amx_available() {
-            eprintln!("amx_is_the_bf16_product: skipped, no AMX on this machine");
-            return;
-        }
+    #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+    fn amx_kernel_affine_is_the_product_onto_the_bias() {
+        require_amx();
+        check_affine(Bf16Kernel::Amx);
+    }
+
+    #[test]
+    #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+    fn amx_kernel_produced_rows_are_the_stored_product() {
+        require_amx();
+        check_rows(Bf16Kernel::Amx);
+    }
+
+    #[test]
+    #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+    fn amx_kernel_is_the_bf16_product() {
+        require_amx();
         check_all(Bf16Kernel::Amx);
     }
 
     /// Where AMX runs, it and the emulation agree to the f32 summation-order bound.
     #[test]
-    fn amx_agrees_with_the_emulation() {
-        if !amx_available() {
-            eprintln!("amx_agrees_with_the_emulation: skipped, no AMX on this machine");
-            return;
-        }
+    #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
+    fn amx_kernel_agrees_with_the_emulation() {
+        require_amx();
         let (o, i, l) = (128, 256, 500);
         let (w, xd) = (data(o * i, 4), data(i * l, 6));
         for terms in [Terms::One, Terms::Three] {
