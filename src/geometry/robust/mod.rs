@@ -70,7 +70,7 @@ pub struct RobustOptions {
     pub max_iterations: usize,
     /// Seed of the sampler; the same seed and input give the same result.
     pub seed: u64,
-    /// Refine each new best minimal model on the correspondences near it
+    /// Refine each promising minimal model on the correspondences near it
     /// (Levenberg-Marquardt on the Sampson error, [`local_optimisation`]), and the
     /// winner on all its inliers at the end ([`final_refinement`]).
     pub local_optimisation: bool,
@@ -154,9 +154,9 @@ fn cheiral(scorer: &Scorer<'_>, model: Model, opts: &RobustOptions) -> Model {
 /// (Chum, Matas & Kittler, 2003) on Nistér's five-point solver.
 ///
 /// Each minimal sample's solutions are verified (SPRT) and scored (MSAC) on all
-/// correspondences; every solution that scores better than all earlier minimal
-/// solutions is refined at once by local optimisation, and the better of it and its
-/// refinement replaces the best model where it beats it. The search stops when the
+/// correspondences; every solution with more inliers or a lower score than all earlier
+/// minimal solutions is refined at once by local optimisation, and the better of it and
+/// its refinement replaces the best model where it beats it. The search stops when the
 /// confidence bound on the best model's inlier share is met (after at least
 /// [`RobustOptions::min_iterations`] samples); the winner is refined once more on all its
 /// inliers ([`final_refinement`]).
