@@ -25,7 +25,7 @@ RUNS=${GCTNET_GPU_RUNS:-10}
 WARMUP=${GCTNET_GPU_WARMUP:-3}
 PY=${PYTHON:-python3}
 CARGO_FLAGS=${CARGO_FLAGS:-}
-WEIGHTS=testdata/models/gctnet-default.safetensors
+WEIGHTS=crates/gctnet-weights/gctnet-default.safetensors
 mkdir -p "$OUT"
 
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"

@@ -13,7 +13,7 @@ use gctnet::geometry::robust::five_point_essentials;
 use gctnet::geometry::Correspondence;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 use rand::rngs::StdRng;
-use rand::{RngExt, SeedableRng};
+use rand::{Rng, SeedableRng};
 
 fn random_sample(rng: &mut StdRng) -> ([Correspondence; 5], Matrix3<f64>) {
     let axis = Vector3::new(

@@ -8,8 +8,8 @@
 //! Without an argument it uses the bundled weights.
 
 use gctnet::geometry::{self, Intrinsics, Pose};
+use gctnet::nalgebra::{Matrix3, Point2, Rotation3, Vector3};
 use gctnet::{Pruner, Weights};
-use nalgebra::{Matrix3, Point2, Rotation3, Vector3};
 
 /// A small deterministic generator, so the example needs no extra crate.
 struct Lcg(u64);
@@ -24,20 +24,16 @@ impl Lcg {
     }
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> Result<(), Box<dyn std::error::Error>> {
     let weights = match std::env::args().nth(1) {
         Some(path) => Weights::open(path)?,
         None => Weights::bundled()?,
     };
-    let pruner = Pruner::from_weights(weights, gctnet::Precision::F32)?;
+    // The defaults: the fused engine in f32, the robust pose guided by the network.
+    let pruner = Pruner::builder().weights(weights).build()?;
 
     // Two 1000 px-focal cameras; the second turned by 10 degrees and moved sideways.
-    let k = Intrinsics {
-        fx: 1000.0,
-        fy: 1000.0,
-        cx: 640.0,
-        cy: 480.0,
-    };
+    let k = Intrinsics::new(1000.0, 1000.0, 640.0, 480.0);
     let gt = Pose {
         r: *Rotation3::from_euler_angles(0.02, 0.17, -0.03).matrix(),
         t: Vector3::new(-1.0, 0.1, 0.15).normalize(),
@@ -80,7 +76,7 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let pruned = pruner.prune_pixels(&px, &k, &k)?;
 
-    let prf = geometry::precision_recall_f1(&pruned.inlier_mask, &truth);
+    let prf = geometry::precision_recall_f1(&pruned.inlier_mask(), &truth);
     println!(
         "{} matches, {} true; kept {} as inliers: precision {:.3}, recall {:.3}, F1 {:.3}",
         px.len(),
@@ -91,12 +87,14 @@ fn main() -> anyhow::Result<()> {
         prf.f1
     );
     let e_gt: Matrix3<f64> = gt.essential();
-    println!(
-        "E estimated:\n{:.4}E true (up to scale and sign):\n{:.4}",
-        pruned.essential,
-        e_gt / e_gt.norm()
-    );
-    match &pruned.pose {
+    if let Some(e) = pruned.essential() {
+        println!(
+            "E estimated:\n{:.4}E true (up to scale and sign):\n{:.4}",
+            e,
+            e_gt / e_gt.norm()
+        );
+    }
+    match pruned.pose() {
         Some(rec) => {
             let (err_q, err_t) = geometry::pose_error(&rec.pose, &gt);
             println!(

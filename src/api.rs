@@ -2,30 +2,37 @@
 //! matches. A [`Pruner`] is `Send + Sync`; share it across threads behind an `Arc`.
 //!
 //! ```no_run
-//! use gctnet::{Pruner, Options};
+//! use gctnet::Pruner;
 //! # fn main() -> gctnet::Result<()> {
-//! let pruner = Pruner::open("gctnet.safetensors")?;
+//! let pruner = Pruner::builder().weights_file("gctnet.safetensors").threads(4).build()?;
 //! // (x1, y1, x2, y2) in camera-normalised coordinates, image 1 then image 2.
 //! let matches: Vec<[f64; 4]> = vec![[0.1, 0.2, 0.12, 0.19]; 64];
 //! let pruned = pruner.prune(&matches)?;
-//! println!("{} inliers, E = {}", pruned.num_inliers(), pruned.essential);
+//! println!("{} inliers", pruned.num_inliers());
+//! if let Some(pose) = pruned.pose() {
+//!     println!("R = {}, t = {}", pose.pose.r, pose.pose.t);
+//! }
 //! # Ok(()) }
 //! ```
 
-use std::path::Path;
+use std::path::PathBuf;
+use std::str::FromStr;
+use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{Matrix3, Point2};
 
-use crate::error::{Error, GeometryStage, InputError, Result};
+use crate::error::{Error, GeometryStage, InputError, Result, Unsupported};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
 pub use crate::geometry::{robust_essential, RobustEstimate, RobustOptions};
-use crate::model::{self, Config, ForwardOutput, GctNet, Trace};
+use crate::model::{self, Bf16Kernel, Config, ForwardOutput, GctNet, Trace};
 use crate::weights::Weights;
 
 /// The precision the network computes in. `F32` is what users run; `F64` makes outputs
 /// comparable with a float64 PyTorch run to about 1e-9; `Bf16` trades accuracy for speed.
+/// Parsed from and displayed as `f32`, `f64`, `bf16`, `bf16x3`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
 pub enum Precision {
     /// Single precision (the default).
     #[default]
@@ -45,17 +52,68 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// Every precision, in the order of [`Precision::name`]'s documentation.
+    pub const ALL: [Precision; 4] = [
+        Precision::F32,
+        Precision::F64,
+        Precision::Bf16,
+        Precision::Bf16x3,
+    ];
+
+    /// The name [`FromStr`] reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::F64 => "f64",
+            Precision::Bf16 => "bf16",
+            Precision::Bf16x3 => "bf16x3",
+        }
+    }
+
+    /// The dtype of the network's tensors.
     fn dtype(self) -> DType {
         match self {
             Precision::F32 | Precision::Bf16 | Precision::Bf16x3 => DType::F32,
             Precision::F64 => DType::F64,
         }
     }
+
+    /// How many bf16 products stand for one f32 product (`None`: f32 or f64 products).
+    fn bf16_terms(self) -> Option<model::Terms> {
+        match self {
+            Precision::Bf16 => Some(model::Terms::One),
+            Precision::Bf16x3 => Some(model::Terms::Three),
+            Precision::F32 | Precision::F64 => None,
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Precision {
+    type Err = Error;
+
+    fn from_str(name: &str) -> Result<Self> {
+        Precision::ALL
+            .into_iter()
+            .find(|p| p.name() == name)
+            .ok_or_else(|| Error::UnknownName {
+                what: "precision",
+                name: name.to_string(),
+                expected: "f32, f64, bf16 or bf16x3",
+            })
+    }
 }
 
 /// Which implementation runs the network. Both compute the same function and pass the same
-/// parity tests (docs/backends.md).
+/// parity tests (docs/backends.md). Parsed from `fused`, `candle` (on the CPU) or
+/// `candle:DEVICE` with a [`device`] name (`candle:cuda:1`).
 #[derive(Debug, Clone, Default)]
+#[non_exhaustive]
 pub enum Backend {
     /// The fused CPU engine: hand-written kernels over per-pair matrices, the fastest on a
     /// CPU (the default).
@@ -66,21 +124,24 @@ pub enum Backend {
     Candle(Device),
 }
 
-impl Backend {
-    /// The backend the command line's `--backend fused|candle` and
-    /// `--device cpu|cuda[:N]|metal` name; the fused engine runs on the CPU only.
-    pub fn parse(backend: &str, device_spec: &str) -> Result<Self> {
-        match backend {
-            "fused" if device_spec == "cpu" => Ok(Backend::Fused),
-            "fused" => Err(Error::Device {
-                spec: device_spec.to_string(),
-                reason: "the fused engine runs on the CPU only; use --backend candle".into(),
+impl FromStr for Backend {
+    type Err = Error;
+
+    fn from_str(name: &str) -> Result<Self> {
+        match name.split_once(':') {
+            None if name == "fused" => Ok(Backend::Fused),
+            None if name == "candle" => Ok(Backend::Candle(Device::Cpu)),
+            Some(("candle", spec)) => Ok(Backend::Candle(device(spec)?)),
+            Some(("fused", "cpu")) => Ok(Backend::Fused),
+            Some(("fused", spec)) => Err(Error::Device {
+                spec: spec.to_string(),
+                reason: "the fused engine runs on the CPU only; use the candle backend".into(),
             }),
-            "candle" => Ok(Backend::Candle(device(device_spec)?)),
-            other => Err(InputError::Other(format!(
-                "unknown backend `{other}`: expected fused or candle"
-            ))
-            .into()),
+            _ => Err(Error::UnknownName {
+                what: "backend",
+                name: name.to_string(),
+                expected: "fused, candle or candle:DEVICE (cpu, cuda, cuda:N, metal)",
+            }),
         }
     }
 }
@@ -122,104 +183,198 @@ pub fn device(spec: &str) -> Result<Device> {
 }
 
 /// Which correspondences the relative pose is recovered from, and how.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub enum PoseFrom {
-    /// The authors' evaluation protocol (docs/architecture.md, "Pose, as the authors' evaluation computes it"): the network's E decomposed on
-    /// about the 10 % with the smallest epipolar distance, if at least 5.
-    #[default]
+    /// Robust estimation ([`robust_essential`]) on all correspondences, minimal samples
+    /// drawn in the order of the network's confidence ([`sampling_scores`]); the default
+    /// (docs/geometry.md, "The robust stage").
+    Robust(RobustOptions),
+    /// The authors' evaluation protocol (docs/architecture.md, "Pose, as the authors'
+    /// evaluation computes it"): the network's E decomposed on about the 10 % with the
+    /// smallest epipolar distance, if at least 5. With the bundled demonstration weights
+    /// this pose is far off on real pairs (docs/evaluation.md).
     Evaluation,
     /// The network's E decomposed on every correspondence whose epipolar distance is
     /// below the inlier threshold.
     Inliers,
-    /// Robust estimation ([`robust_essential`]) on all correspondences, minimal samples
-    /// drawn in the order of the network's confidence ([`sampling_scores`]). E, the
-    /// inlier mask and the pose are the robust ones; the network's stay in
-    /// [`Pruned::network_essential`] and [`Pruned::network_inlier_mask`].
-    Robust(RobustOptions),
     /// The authors' "with RANSAC" protocol: robust estimation with uniform sampling on
     /// the correspondences whose epipolar distance to the network's E is below the
     /// inlier threshold; no pose when fewer than five pass or they are degenerate.
     RobustPrefiltered(RobustOptions),
 }
 
-/// How network outputs become decisions.
+impl Default for PoseFrom {
+    fn default() -> Self {
+        PoseFrom::Robust(RobustOptions::default())
+    }
+}
+
+impl PoseFrom {
+    /// Whether the pose is a robust estimate (its E, inliers and pose are in
+    /// [`Pruned::robust`]) rather than the network's own ([`NetworkOutput`]).
+    pub fn is_robust(&self) -> bool {
+        matches!(self, PoseFrom::Robust(_) | PoseFrom::RobustPrefiltered(_))
+    }
+}
+
+/// How network outputs become decisions. Set through [`PrunerBuilder`] or
+/// [`Pruner::with_options`].
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub struct Options {
-    /// A correspondence is an inlier when its symmetric epipolar distance to the estimated
-    /// E is below this (the training labels' threshold, 1e-4, by default).
-    pub threshold: f64,
-    /// Which correspondences the pose is recovered from.
+    /// The network's inlier decision: a correspondence is an inlier when its symmetric
+    /// epipolar distance to the network's E is below this (the training labels'
+    /// threshold, 1e-4, by default). The robust stage has its own threshold, on the
+    /// Sampson error ([`RobustOptions::sampson_threshold`]).
+    pub epipolar_threshold: f64,
+    /// Which correspondences the pose is recovered from (default: robust, guided by the
+    /// network).
     pub pose_from: PoseFrom,
 }
 
 impl Default for Options {
     fn default() -> Self {
         Self {
-            threshold: 1e-4,
-            pose_from: PoseFrom::Evaluation,
+            epipolar_threshold: 1e-4,
+            pose_from: PoseFrom::default(),
         }
     }
 }
 
-/// The outcome for one pair of images. `gct-infer` writes these fields under the same
-/// names (`pose` as `pose.R`, `pose.t`, `pose.points_in_front`, `pose.mask`; `robust` as
-/// `robust.*`): the table in docs/cli.md, "Output fields".
-#[derive(Debug, Clone)]
-pub struct Pruned {
-    /// Per correspondence: inlier. The network's decision ([`Pruned::network_inlier_mask`])
-    /// unless the pose is robust, then the robust one (Sampson error within its threshold).
-    pub inlier_mask: Vec<bool>,
-    /// Per correspondence: the network's decision, symmetric epipolar distance to
-    /// [`Pruned::network_essential`] below the threshold (all `false` without one).
-    pub network_inlier_mask: Vec<bool>,
-    /// Per correspondence: symmetric epipolar distance to [`Pruned::network_essential`]
-    /// (`None` where there is none).
-    pub epipolar_distance: Option<Vec<f64>>,
-    /// Per correspondence: the first stage's logit `w0` (input order).
-    pub w0: Vec<f64>,
-    /// Per correspondence: the first stage's logit `w1` (input order).
-    pub w1: Vec<f64>,
-    /// Per correspondence: `sigmoid(w1)`, the first stage's inlier probability.
-    pub probability: Vec<f64>,
-    /// The essential matrix (unit Frobenius norm, arbitrary sign), `x2^T E x1 = 0`: the
-    /// network's unless the pose is robust, then the robust one.
-    pub essential: Matrix3<f64>,
-    /// The network's essential matrix (weighted eight-point on its last weights);
-    /// `None` where the head gave every correspondence it saw zero weight. Under a robust
-    /// pose the pair is still estimated, guided by the network's scores; under the
-    /// network's own pose such a pair is an error.
-    pub network_essential: Option<Matrix3<f64>>,
-    /// The relative pose, or `None` when too few correspondences support one.
-    pub pose: Option<RecoveredPose>,
-    /// The robust estimate in full (iterations, score, ...) when the pose is robust and
-    /// one was found; its E, mask and pose are the top-level ones.
-    pub robust: Option<RobustEstimate>,
-    /// All four stage logits: `ds_0.w0`, `ds_0.w1` (input order), `ds_1.w0`, `ds_1.w1` (in
-    /// the order of `keep[0]`).
-    pub stage_logits: [Vec<f64>; 4],
-    /// Kept indices of each DS block (`keep[1]` indexes `keep[0]`).
-    pub keep: [Vec<usize>; 2],
+impl Options {
+    fn check(&self) -> Result<()> {
+        let t = self.epipolar_threshold;
+        if !(t.is_finite() && t > 0.0) {
+            return Err(Error::InvalidOption {
+                option: "epipolar_threshold",
+                value: t.to_string(),
+                reason: "must be a positive finite distance",
+            });
+        }
+        if let PoseFrom::Robust(r) | PoseFrom::RobustPrefiltered(r) = &self.pose_from {
+            r.check().map_err(|e| Error::Geometry {
+                pair: 0,
+                stage: GeometryStage::Robust,
+                source: e,
+            })?;
+        }
+        Ok(())
+    }
 }
 
-impl Pruned {
-    /// Indices of the inliers, ascending.
-    pub fn inliers(&self) -> Vec<usize> {
-        self.inlier_mask
-            .iter()
-            .enumerate()
-            .filter_map(|(i, &m)| m.then_some(i))
-            .collect()
+/// What the network computes for one pair, in the input's order unless said otherwise.
+/// `gct-infer` writes these fields (docs/cli.md, "Output fields").
+#[derive(Debug, Clone)]
+#[non_exhaustive]
+pub struct NetworkOutput {
+    /// All four stage logits: `ds_0.w0`, `ds_0.w1` (input order), `ds_1.w0`, `ds_1.w1` (in
+    /// the order of `keep[0]`).
+    pub logits: [Vec<f64>; 4],
+    /// Kept indices of each DS block (`keep[1]` indexes `keep[0]`).
+    pub keep: [Vec<usize>; 2],
+    /// Per correspondence: `sigmoid(ds_0.w1)`, the first stage's inlier probability.
+    pub probability: Vec<f64>,
+    /// The network's essential matrix (weighted eight-point on its last weights, unit
+    /// Frobenius norm, arbitrary sign, `x2^T E x1 = 0`); `None` where the head gave every
+    /// correspondence it saw zero weight.
+    pub essential: Option<Matrix3<f64>>,
+    /// Per correspondence: symmetric epipolar distance to [`NetworkOutput::essential`]
+    /// (`None` where there is none).
+    pub epipolar_distance: Option<Vec<f64>>,
+    /// Per correspondence: the network's decision, epipolar distance below
+    /// [`Options::epipolar_threshold`] (all `false` without an E).
+    pub inlier_mask: Vec<bool>,
+    /// The pose from the network's own E ([`PoseFrom::Evaluation`] or
+    /// [`PoseFrom::Inliers`]); `None` under a robust pose, or where too few
+    /// correspondences support one.
+    pub pose: Option<RecoveredPose>,
+}
+
+impl NetworkOutput {
+    /// The first stage's logit `w0`, per correspondence.
+    pub fn w0(&self) -> &[f64] {
+        &self.logits[0]
     }
 
-    /// How many correspondences are inliers.
-    pub fn num_inliers(&self) -> usize {
-        self.inlier_mask.iter().filter(|&&m| m).count()
+    /// The first stage's logit `w1`, per correspondence.
+    pub fn w1(&self) -> &[f64] {
+        &self.logits[1]
     }
 
     /// `keep[1]` mapped back to input indices: the correspondences that reached the
     /// eight-point step.
     pub fn final_kept(&self) -> Vec<usize> {
         self.keep[1].iter().map(|&i| self.keep[0][i]).collect()
+    }
+
+    /// The order in which the guided robust stage draws samples ([`sampling_scores`]).
+    pub fn sampling_scores(&self) -> Vec<f64> {
+        sampling_scores(&self.logits, &self.keep)
+    }
+}
+
+/// The outcome for one pair: what the network computed, and the robust estimate when the
+/// pose is robust. [`Pruned::pose`], [`Pruned::essential`] and [`Pruned::inlier_mask`]
+/// give the answer of the pose method that ran ([`Pruned::pose_from`]).
+#[derive(Debug, Clone)]
+#[non_exhaustive]
+pub struct Pruned {
+    /// The network's outputs and its own decisions.
+    pub network: NetworkOutput,
+    /// The robust estimate (E, inliers by Sampson error, pose, iterations, score) when
+    /// the pose is robust and one was found.
+    pub robust: Option<RobustEstimate>,
+    /// The pose method that produced this outcome.
+    pub pose_from: PoseFrom,
+}
+
+impl Pruned {
+    /// The relative pose: the robust estimate's under a robust pose method, the
+    /// network's otherwise; `None` when none was found.
+    pub fn pose(&self) -> Option<&RecoveredPose> {
+        if self.pose_from.is_robust() {
+            self.robust.as_ref().map(|r| &r.pose)
+        } else {
+            self.network.pose.as_ref()
+        }
+    }
+
+    /// The essential matrix of [`Pruned::pose`]'s method.
+    pub fn essential(&self) -> Option<Matrix3<f64>> {
+        if self.pose_from.is_robust() {
+            self.robust.as_ref().map(|r| r.essential)
+        } else {
+            self.network.essential
+        }
+    }
+
+    /// Per correspondence, inlier by [`Pruned::pose`]'s method: the robust estimate's
+    /// (Sampson error within its threshold) or the network's (epipolar distance); all
+    /// `false` where a robust method found no estimate.
+    pub fn inlier_mask(&self) -> Vec<bool> {
+        if self.pose_from.is_robust() {
+            match &self.robust {
+                Some(r) => r.inlier_mask.clone(),
+                None => vec![false; self.network.inlier_mask.len()],
+            }
+        } else {
+            self.network.inlier_mask.clone()
+        }
+    }
+
+    /// Indices of the inliers of [`Pruned::inlier_mask`], ascending.
+    pub fn inliers(&self) -> Vec<usize> {
+        self.inlier_mask()
+            .iter()
+            .enumerate()
+            .filter_map(|(i, &m)| m.then_some(i))
+            .collect()
+    }
+
+    /// How many correspondences are inliers by [`Pruned::inlier_mask`].
+    pub fn num_inliers(&self) -> usize {
+        self.inlier_mask().iter().filter(|&&m| m).count()
     }
 }
 
@@ -262,11 +417,10 @@ where
 
 fn zip_points<P>(p1: &[P], p2: &[P], xy: impl Fn(&P) -> [f64; 2]) -> Result<Vec<Correspondence>> {
     if p1.len() != p2.len() {
-        return Err(InputError::Other(format!(
-            "{} points in image 1 but {} in image 2; matches must pair them one to one",
-            p1.len(),
-            p2.len()
-        ))
+        return Err(InputError::UnpairedPoints {
+            image1: p1.len(),
+            image2: p2.len(),
+        }
         .into());
     }
     Ok(p1
@@ -305,6 +459,7 @@ impl Matches for (&[[f32; 2]], &[[f32; 2]]) {
 
 /// The network on one backend, as a [`Pruner`] holds it.
 #[derive(Debug, Clone)]
+#[non_exhaustive]
 pub enum Network {
     /// The fused CPU engine.
     Fused(Box<GctNet>),
@@ -313,19 +468,46 @@ pub enum Network {
 }
 
 impl Network {
-    /// Builds the network from `weights`, computing in `dtype`, on `backend`.
-    pub fn build(weights: &Weights, dtype: DType, backend: &Backend) -> Result<Self> {
+    /// Builds the network from `weights` in `precision` on `backend`; the bf16
+    /// precisions run on the fused engine only, with `bf16_kernel` (default: the best this
+    /// CPU has, [`Bf16Kernel::best`]).
+    pub fn build(
+        weights: &Weights,
+        precision: Precision,
+        backend: &Backend,
+        bf16_kernel: Option<Bf16Kernel>,
+    ) -> Result<Self> {
         let cfg = weights.config().clone();
-        Ok(match backend {
-            Backend::Fused => {
-                Network::Fused(Box::new(weights.build(dtype, |vb| GctNet::new(vb, &cfg))?))
+        match (precision.bf16_terms(), backend) {
+            (Some(terms), Backend::Fused) => {
+                let kernel = match bf16_kernel {
+                    Some(Bf16Kernel::Amx) if !model::amx_available() => {
+                        return Err(Error::Unsupported(Unsupported::AmxUnavailable))
+                    }
+                    Some(kernel) => kernel,
+                    None => Bf16Kernel::best(),
+                };
+                Ok(Network::Fused(Box::new(
+                    weights.build(DType::F32, |vb| {
+                        GctNet::with_bf16_products(vb, &cfg, kernel, terms)
+                    })?,
+                )))
             }
-            Backend::Candle(device) => {
-                Network::Candle(Box::new(
-                    weights.build_on(dtype, device, |vb| model::candle::GctNet::new(vb, &cfg))?,
-                ))
-            }
-        })
+            (Some(_), Backend::Candle(_)) => Err(Error::Unsupported(Unsupported::Bf16OnCandle)),
+            (None, _) if bf16_kernel.is_some() => Err(Error::InvalidOption {
+                option: "bf16_kernel",
+                value: format!("{bf16_kernel:?}"),
+                reason: "applies to the bf16 precisions only",
+            }),
+            (None, Backend::Fused) => Ok(Network::Fused(Box::new(
+                weights.build(precision.dtype(), |vb| GctNet::new(vb, &cfg))?,
+            ))),
+            (None, Backend::Candle(device)) => Ok(Network::Candle(Box::new(weights.build_on(
+                precision.dtype(),
+                device,
+                |vb| model::candle::GctNet::new(vb, &cfg),
+            )?))),
+        }
     }
 
     /// The architecture configuration.
@@ -336,9 +518,14 @@ impl Network {
         }
     }
 
-    /// The forward pass on `x [B, N, 4]`, optionally recording intermediates under the
-    /// golden names.
-    pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
+    /// The forward pass on `x [B, N, 4]`.
+    pub fn forward(&self, x: &Tensor) -> Result<ForwardOutput> {
+        self.forward_traced(x, &Trace::off())
+    }
+
+    /// The forward pass on `x [B, N, 4]`, recording intermediates under the golden names
+    /// or per-block times ([`Trace`]).
+    pub fn forward_traced(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
         match self {
             Network::Fused(n) => n.forward(x, trace),
             Network::Candle(n) => n.forward(x, trace),
@@ -346,76 +533,186 @@ impl Network {
     }
 }
 
-/// GCT-Net, loaded once.
+/// Where a [`PrunerBuilder`] takes its weights from.
+#[derive(Debug, Clone)]
+enum WeightsSource {
+    Bundled,
+    File(PathBuf),
+    Loaded(Weights),
+}
+
+/// Builds a [`Pruner`]: [`Pruner::builder`], the options, then [`PrunerBuilder::build`].
+/// Every option has a default: the bundled weights (feature `bundled-weights`), the fused
+/// engine, f32, the robust pose guided by the network, every thread of rayon's global
+/// pool.
+#[derive(Debug, Clone)]
+#[must_use]
+pub struct PrunerBuilder {
+    weights: WeightsSource,
+    backend: Backend,
+    precision: Precision,
+    bf16_kernel: Option<Bf16Kernel>,
+    options: Options,
+    threads: Option<usize>,
+}
+
+impl PrunerBuilder {
+    /// Validated weights (from [`Weights::open`], [`Weights::from_bytes`], ...).
+    pub fn weights(mut self, weights: Weights) -> Self {
+        self.weights = WeightsSource::Loaded(weights);
+        self
+    }
+
+    /// A converted weights file, opened and validated by [`PrunerBuilder::build`].
+    pub fn weights_file(mut self, path: impl Into<PathBuf>) -> Self {
+        self.weights = WeightsSource::File(path.into());
+        self
+    }
+
+    /// The implementation that runs the network (default: [`Backend::Fused`]).
+    pub fn backend(mut self, backend: Backend) -> Self {
+        self.backend = backend;
+        self
+    }
+
+    /// The precision the network computes in (default: [`Precision::F32`]).
+    pub fn precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    /// The kernel of the bf16 matrix products (default: [`Bf16Kernel::best`]); asking
+    /// for [`Bf16Kernel::Amx`] where the CPU or the operating system lacks AMX is an
+    /// error of [`PrunerBuilder::build`].
+    pub fn bf16_kernel(mut self, kernel: Bf16Kernel) -> Self {
+        self.bf16_kernel = Some(kernel);
+        self
+    }
+
+    /// Which correspondences the pose is recovered from (default: [`PoseFrom::Robust`]
+    /// with [`RobustOptions::default`]).
+    pub fn pose(mut self, pose_from: PoseFrom) -> Self {
+        self.options.pose_from = pose_from;
+        self
+    }
+
+    /// The network's inlier threshold on the symmetric epipolar distance (default 1e-4).
+    pub fn epipolar_threshold(mut self, threshold: f64) -> Self {
+        self.options.epipolar_threshold = threshold;
+        self
+    }
+
+    /// All decision options at once.
+    pub fn options(mut self, options: Options) -> Self {
+        self.options = options;
+        self
+    }
+
+    /// Runs the network and the robust stage on a thread pool of its own with `threads`
+    /// threads (default: rayon's global pool, as many threads as the machine runs).
+    pub fn threads(mut self, threads: usize) -> Self {
+        self.threads = Some(threads);
+        self
+    }
+
+    /// Loads the weights and builds the network. Errors name what is wrong: the weights
+    /// file ([`Error::Weights`]), an option ([`Error::InvalidOption`]), a combination this
+    /// build or CPU does not offer ([`Error::Unsupported`]), a device ([`Error::Device`]).
+    pub fn build(self) -> Result<Pruner> {
+        self.options.check()?;
+        let weights = match self.weights {
+            WeightsSource::Loaded(w) => w,
+            WeightsSource::File(path) => Weights::open(path)?,
+            #[cfg(feature = "bundled-weights")]
+            WeightsSource::Bundled => Weights::bundled()?,
+            #[cfg(not(feature = "bundled-weights"))]
+            WeightsSource::Bundled => {
+                return Err(Error::Unsupported(Unsupported::NoBundledWeights))
+            }
+        };
+        let pool = match self.threads {
+            None => None,
+            Some(0) => {
+                return Err(Error::InvalidOption {
+                    option: "threads",
+                    value: "0".into(),
+                    reason: "must be at least 1",
+                })
+            }
+            Some(n) => Some(Arc::new(
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .build()
+                    .map_err(|_| Error::InvalidOption {
+                        option: "threads",
+                        value: n.to_string(),
+                        reason: "the system refused to start that many threads",
+                    })?,
+            )),
+        };
+        let net = Network::build(&weights, self.precision, &self.backend, self.bf16_kernel)?;
+        Ok(Pruner {
+            net,
+            weights,
+            precision: self.precision,
+            options: self.options,
+            pool,
+        })
+    }
+}
+
+/// GCT-Net, loaded once; built by [`Pruner::builder`].
 #[derive(Debug, Clone)]
 pub struct Pruner {
     net: Network,
     weights: Weights,
+    precision: Precision,
     options: Options,
+    pool: Option<Arc<rayon::ThreadPool>>,
 }
 
 impl Pruner {
-    /// Opens a converted weights file, computing in f32.
-    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_weights(Weights::open(path)?, Precision::F32)
-    }
-
-    /// Builds from validated weights (a file, bytes, or embedded) in the given precision,
-    /// on the fused CPU engine.
-    pub fn from_weights(weights: Weights, precision: Precision) -> Result<Self> {
-        Self::with_backend(weights, precision, Backend::Fused)
-    }
-
-    /// Builds from validated weights in the given precision on the given backend.
-    /// [`Precision::Bf16`] and [`Precision::Bf16x3`] run on the fused engine only
-    /// ([`Error::Unsupported`] on the candle backend).
-    pub fn with_backend(weights: Weights, precision: Precision, backend: Backend) -> Result<Self> {
-        let terms = match precision {
-            Precision::Bf16 => Some(model::Terms::One),
-            Precision::Bf16x3 => Some(model::Terms::Three),
-            Precision::F32 | Precision::F64 => None,
-        };
-        let net = match (terms, &backend) {
-            (Some(terms), Backend::Fused) => {
-                let cfg = weights.config().clone();
-                let kernel = model::Bf16Kernel::best();
-                Network::Fused(Box::new(weights.build(DType::F32, |vb| {
-                    GctNet::with_bf16_products(vb, &cfg, kernel, terms)
-                })?))
-            }
-            (Some(_), Backend::Candle(_)) => {
-                return Err(Error::Unsupported(
-                    "bf16 precision runs on the fused engine only (--backend fused)".into(),
-                ))
-            }
-            _ => Network::build(&weights, precision.dtype(), &backend)?,
-        };
-        Ok(Self {
-            net,
-            weights,
+    /// A builder with every default ([`PrunerBuilder`]).
+    pub fn builder() -> PrunerBuilder {
+        PrunerBuilder {
+            weights: WeightsSource::Bundled,
+            backend: Backend::default(),
+            precision: Precision::default(),
+            bf16_kernel: None,
             options: Options::default(),
-        })
+            threads: None,
+        }
+    }
+
+    /// The same loaded network with other decision options (nothing is reloaded).
+    pub fn with_options(self, options: Options) -> Result<Self> {
+        options.check()?;
+        Ok(Self { options, ..self })
     }
 
     /// The kernel of the bf16 matrix products ([`Precision::Bf16`] and
     /// [`Precision::Bf16x3`] only): AMX tiles, or the portable emulation where the CPU or
     /// the operating system lacks them.
-    pub fn bf16_kernel(&self) -> Option<model::Bf16Kernel> {
+    pub fn bf16_kernel(&self) -> Option<Bf16Kernel> {
         match &self.net {
             Network::Fused(n) => n.bf16_products().map(|(k, _)| k),
             Network::Candle(_) => None,
         }
     }
 
-    /// The same network with other decision options.
-    pub fn with_options(mut self, options: Options) -> Self {
-        self.options = options;
-        self
+    /// The precision the network computes in.
+    pub fn precision(&self) -> Precision {
+        self.precision
     }
 
     /// The decision options in use.
     pub fn options(&self) -> &Options {
         &self.options
+    }
+
+    /// The threads of this pruner's own pool (`None`: rayon's global pool).
+    pub fn threads(&self) -> Option<usize> {
+        self.pool.as_ref().map(|p| p.current_num_threads())
     }
 
     /// The weights this pruner was built from (metadata, configuration).
@@ -431,6 +728,14 @@ impl Pruner {
     /// The smallest number of correspondences the network accepts.
     pub fn min_points(&self) -> usize {
         self.net.config().min_points()
+    }
+
+    /// Runs `f` on this pruner's thread pool, or where it is called without one.
+    fn on_pool<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+        match &self.pool {
+            Some(pool) => pool.install(f),
+            None => f(),
+        }
     }
 
     /// Prunes one set of matches (camera-normalised coordinates).
@@ -464,7 +769,7 @@ impl Pruner {
         k2: &Intrinsics,
         options: &crate::matching::MatchOptions,
     ) -> Result<(crate::matching::ImageMatches, Pruned)> {
-        let matches = crate::matching::detect_and_match(img1, img2, options)?;
+        let matches = self.on_pool(|| crate::matching::detect_and_match(img1, img2, options))?;
         let pruned = self.prune_pixels(&matches.pixels(), k1, k2)?;
         Ok((matches, pruned))
     }
@@ -476,11 +781,12 @@ impl Pruner {
             return Err(InputError::EmptyBatch.into());
         };
         let n = first.len();
-        if let Some((i, p)) = pairs.iter().enumerate().find(|(_, p)| p.len() != n) {
-            return Err(InputError::Other(format!(
-                "pair {i} has {} matches but pair 0 has {n}; a batch needs equal sizes",
-                p.len()
-            ))
+        if let Some((pair, p)) = pairs.iter().enumerate().find(|(_, p)| p.len() != n) {
+            return Err(InputError::UnequalPairs {
+                pair,
+                matches: p.len(),
+                first: n,
+            }
             .into());
         }
         let flat: Vec<f64> = pairs
@@ -490,15 +796,24 @@ impl Pruner {
         // Built on the host: the network moves it to its device, and the verification reads
         // the host copy.
         let x = Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?;
-        let out = self.forward(&x, &Trace::off())?;
-        (0..pairs.len())
-            .map(|b| self.decide(&out, b, &pairs[b]))
-            .collect()
+        self.on_pool(|| {
+            let out = self.net.forward(&x)?;
+            (0..pairs.len())
+                .map(|b| self.decide(&out, b, &pairs[b]))
+                .collect()
+        })
     }
 
-    /// The raw forward pass on `x [B, N, 4]`, optionally recording intermediates.
-    pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
-        self.net.forward(x, trace)
+    /// The raw forward pass on `x [B, N, 4]` (camera-normalised, f32 or f64).
+    pub fn forward(&self, x: &Tensor) -> Result<ForwardOutput> {
+        self.on_pool(|| self.net.forward(x))
+    }
+
+    /// [`Pruner::forward`], recording intermediates under the golden names or per-block
+    /// times ([`Trace`]). The trace is not shared between threads, so a traced pass runs
+    /// on the calling thread's rayon pool, not on [`PrunerBuilder::threads`]' own.
+    pub fn forward_traced(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
+        self.net.forward_traced(x, trace)
     }
 
     /// Turns pair `b` of a forward pass into decisions and a pose.
@@ -513,40 +828,30 @@ impl Pruner {
                 .map(|i| i as usize)
                 .collect())
         };
-        let stage_logits = [
+        let logits = [
             row(&out.logits[0])?,
             row(&out.logits[1])?,
             row(&out.logits[2])?,
             row(&out.logits[3])?,
         ];
-        let network_essential = out.essential[b];
-        let ed = out.epipolar_distance[b].clone();
+        let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
+        let essential = out.essential[b];
+        let epipolar_distance = out.epipolar_distance[b].clone();
         // Without a network E (the head gave every survivor zero weight) the network
         // decides no inliers; a robust pose is still estimated from its scores.
-        let network_inlier_mask: Vec<bool> = match &ed {
-            Some(ed) => ed.iter().map(|&d| d < self.options.threshold).collect(),
+        let inlier_mask: Vec<bool> = match &epipolar_distance {
+            Some(ed) => ed
+                .iter()
+                .map(|&d| d < self.options.epipolar_threshold)
+                .collect(),
             None => vec![false; corr.len()],
         };
-        let inlier_mask = network_inlier_mask.clone();
-        let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
         let geometry_err = |stage| {
             move |source| Error::Geometry {
                 pair: b,
                 stage,
                 source,
             }
-        };
-        let robust = match self.options.pose_from {
-            PoseFrom::Robust(opts) => {
-                let scores = sampling_scores(&stage_logits, &keep);
-                Some(
-                    robust_essential(corr, Some(&scores), &opts)
-                        .map_err(geometry_err(GeometryStage::Robust))?,
-                )
-            }
-            PoseFrom::RobustPrefiltered(opts) => prefiltered(corr, &network_inlier_mask, &opts)
-                .map_err(geometry_err(GeometryStage::Robust))?,
-            _ => None,
         };
         let no_network_e = || Error::Geometry {
             pair: b,
@@ -555,50 +860,56 @@ impl Pruner {
                 count: keep[1].len(),
             },
         };
-        let pose = match self.options.pose_from {
+        let pose_from = self.options.pose_from;
+        let (pose, robust) = match pose_from {
             PoseFrom::Evaluation => {
-                let (e, ed) = network_essential
-                    .zip(ed.as_ref())
+                let (e, ed) = essential
+                    .zip(epipolar_distance.as_ref())
                     .ok_or_else(no_network_e)?;
-                geometry::evaluation_pose(&e, corr, ed)
-                    .map_err(geometry_err(GeometryStage::Pose))?
+                let pose = geometry::evaluation_pose(&e, corr, ed)
+                    .map_err(geometry_err(GeometryStage::Pose))?;
+                (pose, None)
             }
             PoseFrom::Inliers => {
-                let e = network_essential.ok_or_else(no_network_e)?;
-                if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
+                let e = essential.ok_or_else(no_network_e)?;
+                let pose = if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
                     Some(
                         geometry::recover_pose(&e, corr, Some(&inlier_mask))
                             .map_err(geometry_err(GeometryStage::Pose))?,
                     )
                 } else {
                     None
-                }
+                };
+                (pose, None)
             }
-            PoseFrom::Robust(_) | PoseFrom::RobustPrefiltered(_) => {
-                robust.as_ref().map(|r| r.pose.clone())
+            PoseFrom::Robust(opts) => {
+                let scores = sampling_scores(&logits, &keep);
+                let est = robust_essential(corr, Some(&scores), &opts)
+                    .map_err(geometry_err(GeometryStage::Robust))?;
+                (None, Some(est))
+            }
+            PoseFrom::RobustPrefiltered(opts) => {
+                let est = prefiltered(corr, &inlier_mask, &opts)
+                    .map_err(geometry_err(GeometryStage::Robust))?;
+                (None, est)
             }
         };
-        let (essential, inlier_mask) = match &robust {
-            Some(r) => (r.essential, r.inlier_mask.clone()),
-            None => (network_essential.ok_or_else(no_network_e)?, inlier_mask),
-        };
-        let probability = stage_logits[1]
+        let probability = logits[1]
             .iter()
             .map(|&w| 1.0 / (1.0 + (-w).exp()))
             .collect();
         Ok(Pruned {
-            inlier_mask,
-            network_inlier_mask,
-            epipolar_distance: ed,
-            w0: stage_logits[0].clone(),
-            w1: stage_logits[1].clone(),
-            probability,
-            essential,
-            network_essential,
-            pose,
+            network: NetworkOutput {
+                logits,
+                keep,
+                probability,
+                essential,
+                epipolar_distance,
+                inlier_mask,
+                pose,
+            },
             robust,
-            keep,
-            stage_logits,
+            pose_from,
         })
     }
 }

@@ -7,6 +7,7 @@ use crate::geometry::GeometryError;
 /// Everything that can go wrong while opening a weights file. Each variant names the file
 /// (`file`) and, where there is one, the tensor at fault (`key`).
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum WeightsError {
     /// The file cannot be opened or read.
     #[error("{file}: cannot read the file: {source}")]
@@ -104,6 +105,7 @@ pub enum WeightsError {
 /// A [`crate::Config`] value outside the range the network can run with.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("`{key}` = {value}: {reason}")]
+#[non_exhaustive]
 pub struct ConfigError {
     /// The configuration key, e.g. `keep_rate`.
     pub key: &'static str,
@@ -115,6 +117,7 @@ pub struct ConfigError {
 
 /// Problems with the correspondences handed to the network.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum InputError {
     /// Not `[B, N, 4]` (the shape that was given).
     #[error("expected correspondences of shape [B, N, 4] (x1, y1, x2, y2), got {0:?}")]
@@ -173,9 +176,26 @@ pub enum InputError {
         /// What is degenerate about it.
         reason: String,
     },
-    /// Any other malformed input (the message says what).
-    #[error("{0}")]
-    Other(String),
+    /// Two point lists of different lengths given as matches.
+    #[error(
+        "{image1} points in image 1 but {image2} in image 2; matches must pair them one to one"
+    )]
+    UnpairedPoints {
+        /// Points of image 1.
+        image1: usize,
+        /// Points of image 2.
+        image2: usize,
+    },
+    /// A batch whose pairs hold different numbers of matches.
+    #[error("pair {pair} has {matches} matches but pair 0 has {first}; a batch needs equal sizes")]
+    UnequalPairs {
+        /// The first pair of another size.
+        pair: usize,
+        /// Its number of matches.
+        matches: usize,
+        /// The number of matches of pair 0.
+        first: usize,
+    },
 }
 
 /// A value as written, or in exponent form beyond a million.
@@ -200,6 +220,7 @@ fn not_normalised_hint(value: f64) -> &'static str {
 /// A data file (`.npy` / `.npz`) that cannot be read or written as asked.
 #[derive(Debug, thiserror::Error)]
 #[error("{file}: {reason}")]
+#[non_exhaustive]
 pub struct DataError {
     /// The file.
     pub file: PathBuf,
@@ -210,6 +231,7 @@ pub struct DataError {
 /// What kind of defect a [`DatasetError`] reports, so that a caller can skip bad pairs
 /// and still stop on a file it cannot read at all.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum DatasetErrorKind {
     /// The file cannot be opened, listed or decoded (truncated, not HDF5 or `.npz`).
     Unreadable,
@@ -229,6 +251,7 @@ pub enum DatasetErrorKind {
 /// `.npz` pairs), naming the file, the group or array, and the pair.
 #[derive(Debug, Clone, thiserror::Error)]
 #[error("{}{}{}: {reason}", file.display(), group.as_ref().map(|g| format!(", group `{g}`")).unwrap_or_default(), pair.as_ref().map(|p| format!(", pair {p}")).unwrap_or_default())]
+#[non_exhaustive]
 pub struct DatasetError {
     /// The file at fault (the HDF5 file, or the pair's `.npz`).
     pub file: PathBuf,
@@ -268,6 +291,7 @@ impl DatasetError {
 
 /// The library's top-level error.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// The weights file is unusable.
     #[error(transparent)]
@@ -302,10 +326,30 @@ pub enum Error {
         /// Why it cannot be used.
         reason: String,
     },
-    /// A combination of options this build or backend does not offer (e.g. bf16
-    /// precision on the candle backend).
+    /// A combination of options this build, backend or CPU does not offer.
     #[error("unsupported: {0}")]
-    Unsupported(String),
+    Unsupported(Unsupported),
+    /// An option outside its range (`option` as the builder names it).
+    #[error("`{option}` = {value}: {reason}")]
+    InvalidOption {
+        /// The option.
+        option: &'static str,
+        /// Its value, as given.
+        value: String,
+        /// The range it must lie in.
+        reason: &'static str,
+    },
+    /// A name that denotes no choice of an option ([`crate::Backend`] and
+    /// [`crate::Precision`] from strings).
+    #[error("unknown {what} `{name}`: expected {expected}")]
+    UnknownName {
+        /// What was being named (`backend`, `precision`).
+        what: &'static str,
+        /// The name given.
+        name: String,
+        /// The names there are.
+        expected: &'static str,
+    },
     /// An image cannot be read or matched (feature `images`).
     #[cfg(feature = "images")]
     #[error(transparent)]
@@ -315,11 +359,27 @@ pub enum Error {
     Candle(#[from] candle_core::Error),
 }
 
+/// What [`Error::Unsupported`] reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[non_exhaustive]
+pub enum Unsupported {
+    /// bf16 precision asked for on the candle backend.
+    #[error("bf16 precision runs on the fused engine only (backend fused)")]
+    Bf16OnCandle,
+    /// The AMX bf16 kernel asked for where the CPU or the operating system lacks AMX.
+    #[error("the AMX bf16 kernel needs a CPU with AMX-BF16 and AMX-TILE and an OS that grants the tile state; this machine has none (use the emulated kernel, or leave the kernel unset)")]
+    AmxUnavailable,
+    /// No weights given, in a build without the bundled ones.
+    #[error("no weights given, and this build has no bundled weights (feature `bundled-weights`)")]
+    NoBundledWeights,
+}
+
 /// `Result` with the library's [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 /// The geometric step at which a pair failed ([`Error::Geometry`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum GeometryStage {
     /// The weighted eight-point step inside the forward pass, on the correspondences the
     /// second DS block kept (docs/architecture.md, "Weighted eight-point").

@@ -7,7 +7,8 @@
 //! use gctnet::eval::{Evaluator, Method};
 //! use gctnet::Pruner;
 //! # fn main() -> gctnet::Result<()> {
-//! let evaluator = Evaluator::new(Pruner::open("gctnet.safetensors")?, &[Method::Network], 1)?;
+//! let pruner = Pruner::builder().weights_file("gctnet.safetensors").build()?;
+//! let evaluator = Evaluator::new(pruner, &Method::ALL, 10)?;
 //! let mut data = Dataset::open("testdata/stereo_pairs")?;
 //! let mut records = Vec::new();
 //! for i in 0..data.len() {
@@ -20,7 +21,7 @@
 
 use std::time::Instant;
 
-use crate::api::{sampling_scores, Options, PoseFrom, Pruner};
+use crate::api::{Options, PoseFrom, Pruner};
 use crate::dataset::Pair;
 use crate::error::{DatasetErrorKind, Result};
 use crate::geometry::{
@@ -30,6 +31,7 @@ use crate::geometry::{
 
 /// How a pose and an inlier decision are obtained from a pair's correspondences.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[non_exhaustive]
 pub enum Method {
     /// The network's own estimate: the authors' evaluation pose ([`PoseFrom::Evaluation`])
     /// and its inliers `ed < 1e-4`.
@@ -41,8 +43,8 @@ pub enum Method {
 }
 
 impl Method {
-    /// Every method, in the order of reports.
-    pub const ALL: [Method; 3] = [Method::Network, Method::NetworkRobust, Method::Robust];
+    /// Every method, in the order of reports: the default pose first.
+    pub const ALL: [Method; 3] = [Method::NetworkRobust, Method::Network, Method::Robust];
 
     /// The name used on the command line and as the JSON key.
     pub fn name(self) -> &'static str {
@@ -87,7 +89,8 @@ pub fn estimate(
     robust: &RobustOptions,
     seed: u64,
 ) -> Result<Estimate> {
-    let opts = RobustOptions { seed, ..*robust };
+    let mut opts = *robust;
+    opts.seed = seed;
     // A robust search that finds no model (too few distinct points, a degenerate sample
     // set) is a failed pair, as a missing evaluation pose is, not an error of the run.
     let robust =
@@ -105,15 +108,15 @@ pub fn estimate(
         Method::Network => {
             let pruned = pruner.prune(&pair.correspondences)?;
             Ok(Estimate {
-                pose: pruned.pose.map(|p| p.pose),
-                inlier_mask: pruned.inlier_mask,
+                pose: pruned.pose().map(|p| p.pose),
+                inlier_mask: pruned.inlier_mask(),
             })
         }
         // What `PoseFrom::Robust` computes: samples ordered by the network's scores,
         // consensus on every correspondence.
         Method::NetworkRobust => {
             let pruned = pruner.prune(&pair.correspondences)?;
-            let scores = sampling_scores(&pruned.stage_logits, &pruned.keep);
+            let scores = pruned.network.sampling_scores();
             Ok(robust(Some(&scores)))
         }
         Method::Robust => Ok(robust(None)),
@@ -296,7 +299,7 @@ impl Evaluator {
         let pruner = pruner.with_options(Options {
             pose_from: PoseFrom::Evaluation,
             ..Options::default()
-        });
+        })?;
         Ok(Self {
             pruner,
             methods: methods.to_vec(),

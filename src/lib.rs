@@ -22,20 +22,35 @@
 //! ```
 #![warn(missing_docs)]
 pub mod api;
+#[cfg(feature = "eval")]
 pub mod dataset;
 pub mod error;
+#[cfg(feature = "eval")]
 pub mod eval;
-pub mod geometry;
 pub mod io;
 #[cfg(feature = "images")]
 pub mod matching;
 pub mod model;
 pub mod weights;
 
-pub use api::{Backend, Matches, Network, Options, PoseFrom, Precision, Pruned, Pruner};
+/// Two-view geometry (the `gctnet-geometry` crate): eight-point, five-point, the robust
+/// stage, pose and metrics; f64, no candle.
+pub use gctnet_geometry as geometry;
+
+/// The tensor crate of the API's tensor-level entry points, re-exported so that callers
+/// use the same version.
+pub use candle_core;
+/// The linear-algebra crate of the geometry's matrices, re-exported likewise.
+pub use nalgebra;
+
+pub use api::{
+    device, Backend, Matches, Network, NetworkOutput, Options, PoseFrom, Precision, Pruned, Pruner,
+    PrunerBuilder,
+};
 pub use error::{
     ConfigError, DataError, DatasetError, DatasetErrorKind, Error, GeometryStage, InputError,
-    Result, WeightsError,
+    Result, Unsupported, WeightsError,
 };
+pub use geometry::{robust_essential, Intrinsics, RobustEstimate, RobustOptions};
 pub use model::{keep_freed_memory, Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -84,8 +84,7 @@ impl Weights {
     /// The default weights compiled into this crate (docs/data.md, "The bundled weights").
     #[cfg(feature = "bundled-weights")]
     pub fn bundled() -> Result<Self, WeightsError> {
-        static BUNDLED: &[u8] = include_bytes!("../testdata/models/gctnet-default.safetensors");
-        Self::from_static(BUNDLED, "<bundled weights>")
+        Self::from_static(gctnet_weights::GCTNET_DEFAULT, "<bundled weights>")
     }
 
     /// Validates weights held in memory; `name` is used in error messages.

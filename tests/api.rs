@@ -6,12 +6,22 @@ mod common;
 use std::sync::Arc;
 
 use gctnet::geometry::Intrinsics;
-use gctnet::{Error, InputError, Precision, Pruner, Weights};
-use nalgebra::Point2;
+use gctnet::nalgebra::Point2;
+use gctnet::{Error, InputError, PoseFrom, Precision, Pruner, Weights};
 
+fn fixture() -> Weights {
+    Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture")
+}
+
+/// The random-weight fixture with the network's own pose: these tests are about the
+/// network's outputs, which the robust stage would only slow down.
 fn pruner(precision: Precision) -> Pruner {
-    let w = Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture");
-    Pruner::from_weights(w, precision).expect("builds")
+    Pruner::builder()
+        .weights(fixture())
+        .precision(precision)
+        .pose(PoseFrom::Evaluation)
+        .build()
+        .expect("builds")
 }
 
 /// Correspondences from the f64 golden input (a synthetic two-view scene), pair `b`.
@@ -41,15 +51,27 @@ fn pairs_in_a_batch_do_not_mix() {
     let batch = p.prune_batch(&pairs).expect("batch");
     for (i, pair) in pairs.iter().enumerate() {
         let alone = p.prune(pair).expect("alone");
-        let err = common::rel_err(&batch[i].stage_logits[3], &alone.stage_logits[3]);
+        let err = common::rel_err(&batch[i].network.logits[3], &alone.network.logits[3]);
         assert!(
             err < 1e-12,
             "pair {i}: batched differs from alone by {err:e}"
         );
-        assert_eq!(batch[i].keep, alone.keep);
-        assert!((batch[i].essential - alone.essential).norm() < 1e-12);
+        assert_eq!(batch[i].network.keep, alone.network.keep);
+        let (e_batch, e_alone) = (batch[i].essential().unwrap(), alone.essential().unwrap());
+        assert!((e_batch - e_alone).norm() < 1e-12);
     }
     let err = p.prune_batch(&[scene(0, 100), scene(0, 99)]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            Error::Input(InputError::UnequalPairs {
+                pair: 1,
+                matches: 99,
+                first: 100
+            })
+        ),
+        "{err:?}"
+    );
     assert!(
         err.to_string()
             .contains("pair 1 has 99 matches but pair 0 has 100"),
@@ -65,25 +87,15 @@ fn every_input_form_gives_the_same_result() {
     let p1: Vec<Point2<f64>> = corr.iter().map(|c| Point2::new(c[0], c[1])).collect();
     let p2: Vec<Point2<f64>> = corr.iter().map(|c| Point2::new(c[2], c[3])).collect();
     let from_points = p.prune(&(p1.as_slice(), p2.as_slice())).expect("points");
-    assert_eq!(from_points.stage_logits, base.stage_logits);
+    assert_eq!(from_points.network.logits, base.network.logits);
     let a1: Vec<[f64; 2]> = corr.iter().map(|c| [c[0], c[1]]).collect();
     let a2: Vec<[f64; 2]> = corr.iter().map(|c| [c[2], c[3]]).collect();
     let from_arrays = p.prune(&(a1.as_slice(), a2.as_slice())).expect("arrays");
-    assert_eq!(from_arrays.stage_logits, base.stage_logits);
+    assert_eq!(from_arrays.network.logits, base.network.logits);
 
     // Pixels: map through K and back.
-    let k1 = Intrinsics {
-        fx: 800.0,
-        fy: 810.0,
-        cx: 320.0,
-        cy: 240.0,
-    };
-    let k2 = Intrinsics {
-        fx: 900.0,
-        fy: 905.0,
-        cx: 330.0,
-        cy: 250.0,
-    };
+    let k1 = Intrinsics::new(800.0, 810.0, 320.0, 240.0);
+    let k2 = Intrinsics::new(900.0, 905.0, 330.0, 250.0);
     let px: Vec<[f64; 4]> = corr
         .iter()
         .map(|c| {
@@ -92,10 +104,19 @@ fn every_input_form_gives_the_same_result() {
         })
         .collect();
     let from_px = p.prune_pixels(&px, &k1, &k2).expect("pixels");
-    assert!(common::rel_err(&from_px.stage_logits[0], &base.stage_logits[0]) < 1e-9);
+    assert!(common::rel_err(from_px.network.w0(), base.network.w0()) < 1e-9);
 
     let mismatched = p.prune(&(p1.as_slice(), &p2[..100]));
-    assert!(matches!(mismatched, Err(Error::Input(_))), "{mismatched:?}");
+    assert!(
+        matches!(
+            mismatched,
+            Err(Error::Input(InputError::UnpairedPoints {
+                image1: 128,
+                image2: 100
+            }))
+        ),
+        "{mismatched:?}"
+    );
     let f32_rows: Vec<[f32; 4]> = corr.iter().map(|c| c.map(|v| v as f32)).collect();
     pruner(Precision::F32).prune(&f32_rows).expect("f32 rows");
 }
@@ -104,11 +125,11 @@ fn every_input_form_gives_the_same_result() {
 fn one_pruner_serves_many_threads() {
     let p = Arc::new(pruner(Precision::F32));
     let corr = scene(1, 256);
-    let want = p.prune(&corr).expect("runs").essential;
+    let want = p.prune(&corr).expect("runs").essential();
     let handles: Vec<_> = (0..3)
         .map(|_| {
             let (p, corr) = (p.clone(), corr.clone());
-            std::thread::spawn(move || p.prune(&corr).expect("runs").essential)
+            std::thread::spawn(move || p.prune(&corr).expect("runs").essential())
         })
         .collect();
     for h in handles {
@@ -135,13 +156,9 @@ fn an_empty_batch_is_an_error() {
         p.prune_batch(&[]),
         Err(Error::Input(InputError::EmptyBatch))
     ));
-    let x = candle_core::Tensor::zeros(
-        (0, 64, 4),
-        candle_core::DType::F32,
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    let err = p.forward(&x, &gctnet::Trace::off()).unwrap_err();
+    use gctnet::candle_core::{DType, Device, Tensor};
+    let x = Tensor::zeros((0, 64, 4), DType::F32, &Device::Cpu).unwrap();
+    let err = p.forward(&x).unwrap_err();
     assert_eq!(err.to_string(), "the batch holds no pairs (B = 0)");
 }
 
@@ -172,12 +189,7 @@ fn values_beyond_f32_are_named_in_f32_only() {
 #[test]
 fn pixel_coordinates_are_refused_and_normalised_ones_at_the_limit_pass() {
     let p = pruner(Precision::F64);
-    let k = Intrinsics {
-        fx: 700.0,
-        fy: 700.0,
-        cx: 320.0,
-        cy: 240.0,
-    };
+    let k = Intrinsics::new(700.0, 700.0, 320.0, 240.0);
     let corr = scene(0, 128);
     let px: Vec<[f64; 4]> = corr
         .iter()
@@ -242,40 +254,56 @@ fn degenerate_pairs_are_named() {
 #[test]
 fn backends_are_selected_by_name_and_agree() {
     use gctnet::Backend;
-    let weights = Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture");
-    let candle = Backend::parse("candle", "cpu").expect("candle on the CPU");
-    assert!(matches!(candle, Backend::Candle(_)));
-    assert!(matches!(Backend::parse("fused", "cpu"), Ok(Backend::Fused)));
-    let fused = Pruner::from_weights(weights.clone(), Precision::F64).expect("fused");
-    let graph = Pruner::with_backend(weights, Precision::F64, candle).expect("candle");
+    for name in ["candle", "candle:cpu"] {
+        let b: Backend = name.parse().expect("candle on the CPU");
+        assert!(matches!(b, Backend::Candle(_)), "{name}");
+    }
+    for name in ["fused", "fused:cpu"] {
+        assert!(matches!(name.parse(), Ok(Backend::Fused)), "{name}");
+    }
+    let build = |backend: Backend| {
+        Pruner::builder()
+            .weights(fixture())
+            .precision(Precision::F64)
+            .backend(backend)
+            .pose(PoseFrom::Evaluation)
+            .build()
+    };
+    let fused = build(Backend::Fused).expect("fused");
+    let graph = build("candle".parse().unwrap()).expect("candle");
     let corr = scene(0, 200);
     let (a, b) = (
         fused.prune(&corr).expect("fused"),
         graph.prune(&corr).expect("candle"),
     );
-    assert_eq!(a.keep, b.keep);
-    assert!(common::rel_err(&b.stage_logits[3], &a.stage_logits[3]) < 1e-9);
+    assert_eq!(a.network.keep, b.network.keep);
+    assert!(common::rel_err(&b.network.logits[3], &a.network.logits[3]) < 1e-9);
 
-    let message = |r: gctnet::Result<Backend>| r.expect_err("must fail").to_string();
-    assert!(message(Backend::parse("fused", "cuda")).contains("CPU only"));
-    assert!(message(Backend::parse("candle", "tpu")).contains("unknown device"));
-    assert!(message(Backend::parse("candle", "cuda:x")).contains("cuda:N"));
-    assert!(message(Backend::parse("other", "cpu")).contains("unknown backend"));
+    let message = |name: &str| name.parse::<Backend>().expect_err("must fail").to_string();
+    assert!(message("fused:cuda").contains("CPU only"));
+    assert!(message("candle:tpu").contains("unknown device"));
+    assert!(message("candle:cuda:x").contains("cuda:N"));
+    assert!(matches!(
+        "other".parse::<Backend>(),
+        Err(Error::UnknownName {
+            what: "backend",
+            ..
+        })
+    ));
     if !cfg!(feature = "cuda") {
-        let m = message(Backend::parse("candle", "cuda:0"));
+        let m = message("candle:cuda:0");
         assert!(m.contains("--features cuda"), "{m}");
     }
     if !cfg!(feature = "metal") {
-        let m = message(Backend::parse("candle", "metal"));
+        let m = message("candle:metal");
         assert!(m.contains("--features metal"), "{m}");
     }
 }
 
 #[test]
 fn a_pair_without_a_network_e_still_gets_the_robust_pose() {
-    use gctnet::api::sampling_scores;
     use gctnet::geometry::{robust_essential, GeometryError, RobustOptions};
-    use gctnet::{GeometryStage, Options, PoseFrom};
+    use gctnet::GeometryStage;
     // The head's weight logit biased to -1e4: exp(-1e4) is 0, so every eight-point
     // weight is zero and the network has no E, while its stage logits are unchanged.
     let bytes = common::rewrite_fixture(|tensors, _| {
@@ -296,26 +324,32 @@ fn a_pair_without_a_network_e_still_gets_the_robust_pose() {
     let weights = || Weights::from_bytes(bytes.clone(), "head-rejects-all.safetensors").unwrap();
     let corr = scene(0, 256);
     let opts = RobustOptions::default();
-    let robust = Pruner::from_weights(weights(), Precision::F64)
-        .expect("builds")
-        .with_options(Options {
-            pose_from: PoseFrom::Robust(opts),
-            ..Options::default()
-        });
+    // The library's default pose is the robust one.
+    let robust = Pruner::builder()
+        .weights(weights())
+        .precision(Precision::F64)
+        .build()
+        .expect("builds");
+    assert_eq!(robust.options().pose_from, PoseFrom::Robust(opts));
     let pruned = robust
         .prune(&corr)
         .expect("a robust pose without a network E");
-    assert!(pruned.network_essential.is_none() && pruned.epipolar_distance.is_none());
-    assert!(pruned.network_inlier_mask.iter().all(|&m| !m));
+    let net = &pruned.network;
+    assert!(net.essential.is_none() && net.epipolar_distance.is_none() && net.pose.is_none());
+    assert!(net.inlier_mask.iter().all(|&m| !m));
     let est = pruned.robust.as_ref().expect("the robust estimate");
-    let scores = sampling_scores(&pruned.stage_logits, &pruned.keep);
-    let want = robust_essential(&corr, Some(&scores), &opts).expect("robust");
+    let want = robust_essential(&corr, Some(&net.sampling_scores()), &opts).expect("robust");
     assert_eq!(est.essential, want.essential);
-    assert_eq!(pruned.essential, est.essential);
-    assert_eq!(pruned.inlier_mask, want.inlier_mask);
-    assert_eq!(pruned.pose.as_ref().map(|p| p.pose), Some(want.pose.pose));
+    assert_eq!(pruned.essential(), Some(est.essential));
+    assert_eq!(pruned.inlier_mask(), want.inlier_mask);
+    assert_eq!(pruned.pose().map(|p| p.pose), Some(want.pose.pose));
     // The network's own pose has nothing to start from: an error naming the step.
-    let own = Pruner::from_weights(weights(), Precision::F64).expect("builds");
+    let own = Pruner::builder()
+        .weights(weights())
+        .precision(Precision::F64)
+        .pose(PoseFrom::Evaluation)
+        .build()
+        .expect("builds");
     match own.prune(&corr) {
         Err(Error::Geometry {
             stage: GeometryStage::EightPoint,
@@ -324,4 +358,104 @@ fn a_pair_without_a_network_e_still_gets_the_robust_pose() {
         }) => {}
         other => panic!("expected the eight-point step's error, got {other:?}"),
     }
+}
+
+#[test]
+fn the_builder_checks_its_options() {
+    use gctnet::{Options, Unsupported};
+    let build = |b: gctnet::PrunerBuilder| b.weights(fixture()).build().map(|_| ()).unwrap_err();
+    for (bad, option) in [
+        (Pruner::builder().threads(0), "threads"),
+        (
+            Pruner::builder().epipolar_threshold(-1.0),
+            "epipolar_threshold",
+        ),
+        (
+            Pruner::builder().epipolar_threshold(f64::NAN),
+            "epipolar_threshold",
+        ),
+        (
+            Pruner::builder().bf16_kernel(gctnet::model::Bf16Kernel::Emulated),
+            "bf16_kernel",
+        ),
+    ] {
+        match build(bad) {
+            Error::InvalidOption { option: o, .. } => assert_eq!(o, option),
+            other => panic!("{option}: expected InvalidOption, got {other:?}"),
+        }
+    }
+    let mut robust = gctnet::RobustOptions::default();
+    robust.sampson_threshold = 0.0;
+    let err = build(Pruner::builder().pose(PoseFrom::Robust(robust)));
+    assert!(err.to_string().contains("sampson_threshold"), "{err}");
+    let err = build(
+        Pruner::builder()
+            .precision(Precision::Bf16)
+            .backend(gctnet::Backend::Candle(gctnet::candle_core::Device::Cpu)),
+    );
+    assert!(
+        matches!(err, Error::Unsupported(Unsupported::Bf16OnCandle)),
+        "{err:?}"
+    );
+    // AMX asked for where the CPU lacks it: an error at build time, not at the first
+    // forward pass.
+    let amx = Pruner::builder()
+        .weights(fixture())
+        .precision(Precision::Bf16)
+        .bf16_kernel(gctnet::model::Bf16Kernel::Amx)
+        .build();
+    if gctnet::model::amx_available() {
+        let p = amx.expect("AMX where the CPU has it");
+        assert_eq!(p.bf16_kernel(), Some(gctnet::model::Bf16Kernel::Amx));
+    } else {
+        assert!(
+            matches!(amx, Err(Error::Unsupported(Unsupported::AmxUnavailable))),
+            "{amx:?}"
+        );
+    }
+    // A missing file is named at build().
+    let err = Pruner::builder()
+        .weights_file("no/such/weights.safetensors")
+        .build()
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("no/such/weights.safetensors"),
+        "{err}"
+    );
+    // Options::default() is the robust pose at the training labels' threshold.
+    let d = Options::default();
+    assert_eq!(d.epipolar_threshold, 1e-4);
+    assert!(d.pose_from.is_robust());
+}
+
+#[test]
+fn precisions_parse_and_print_by_name() {
+    for p in Precision::ALL {
+        assert_eq!(p.name().parse::<Precision>().unwrap(), p);
+        assert_eq!(p.to_string(), p.name());
+    }
+    assert!(matches!(
+        "f16".parse::<Precision>(),
+        Err(Error::UnknownName {
+            what: "precision",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn an_own_thread_pool_gives_the_same_result() {
+    let corr = scene(1, 256);
+    let global = pruner(Precision::F32);
+    let own = Pruner::builder()
+        .weights(fixture())
+        .pose(PoseFrom::Evaluation)
+        .threads(1)
+        .build()
+        .expect("builds");
+    assert_eq!(own.threads(), Some(1));
+    assert_eq!(global.threads(), None);
+    let (a, b) = (global.prune(&corr).unwrap(), own.prune(&corr).unwrap());
+    assert_eq!(a.network.logits, b.network.logits);
+    assert_eq!(a.essential(), b.essential());
 }

@@ -245,6 +245,7 @@ fn every_block_fed_its_golden_input(precision: &'static str, tol: f64) {
         let report = match load_network("gctnet-random.safetensors", golden.dtype(), &backend) {
             Network::Fused(net) => fused::run(&net, &golden, tol, Device::Cpu),
             Network::Candle(net) => candle::run(&net, &golden, tol, net.device().clone()),
+            other => panic!("no block checks for {other:?}"),
         };
         report.finish(&format!(
             "{precision} b2_n256 on {}: every block fed its golden input",

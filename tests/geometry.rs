@@ -286,22 +286,12 @@ fn metrics_closed_form() {
 
 #[test]
 fn intrinsics_round_trip() {
-    let k = Intrinsics {
-        fx: 500.0,
-        fy: 480.0,
-        cx: 320.0,
-        cy: 240.0,
-    };
+    let k = Intrinsics::new(500.0, 480.0, 320.0, 240.0);
     assert_eq!(Intrinsics::from_matrix(&k.to_matrix()).unwrap(), k);
     let p = k.normalize([820.0, 0.0]);
     assert_eq!(p, [1.0, -0.5]);
     assert_eq!(k.denormalize(p), [820.0, 0.0]);
-    let k2 = Intrinsics {
-        fx: 1.0,
-        fy: 1.0,
-        cx: 0.0,
-        cy: 0.0,
-    };
+    let k2 = Intrinsics::new(1.0, 1.0, 0.0, 0.0);
     let n = normalize_correspondences(&[[820.0, 0.0, 3.0, 4.0]], &k, &k2);
     assert_eq!(n, vec![[1.0, -0.5, 3.0, 4.0]]);
     let mut skewed = k.to_matrix();

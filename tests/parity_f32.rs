@@ -144,7 +144,7 @@ fn end_to_end_on(backend: &gctnet::Backend) {
             .and_then(|t| t.to_dtype(DType::F32))
             .expect("input");
         let trace = Trace::recording();
-        net.forward(&input, &trace)
+        net.forward_traced(&input, &trace)
             .unwrap_or_else(|e| panic!("seed {s}: {e}"));
         let got = trace.tensors();
         let ours = Run {

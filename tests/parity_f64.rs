@@ -24,7 +24,7 @@ fn every_recorded_layer_matches_on(set: &'static str, backend: &gctnet::Backend)
     let golden = Golden::new("f64", set);
     let net = load_network("gctnet-random.safetensors", DType::F64, backend);
     let trace = Trace::recording();
-    net.forward(&golden.input(), &trace)
+    net.forward_traced(&golden.input(), &trace)
         .unwrap_or_else(|e| panic!("{e}"));
     let got = trace.tensors();
     let mut report = Report::default();

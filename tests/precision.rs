@@ -240,8 +240,16 @@ fn bf16x3_on_real_pairs_against_f32() {
 /// or more apart.
 fn real_pairs(precision: Precision, max_rate: f64, max_median_deg: f64, max_over_1deg: usize) {
     let weights = Weights::bundled().expect("bundled weights");
-    let f32 = Pruner::from_weights(weights.clone(), Precision::F32).expect("f32");
-    let bf16 = Pruner::from_weights(weights, precision).expect("bf16");
+    // The network's own pose: the comparison is of the network's outputs.
+    let build = |weights: Weights, precision: Precision| {
+        Pruner::builder()
+            .weights(weights)
+            .precision(precision)
+            .pose(gctnet::PoseFrom::Evaluation)
+            .build()
+    };
+    let f32 = build(weights.clone(), Precision::F32).expect("f32");
+    let bf16 = build(weights, precision).expect("bf16");
     let kernel = bf16.bf16_kernel().expect("a bf16 network");
     let mut data = Dataset::open(common::testdata().join("stereo_pairs")).expect("pairs");
     let (mut flips, mut total) = (0usize, 0usize);
@@ -253,25 +261,23 @@ fn real_pairs(precision: Precision, max_rate: f64, max_median_deg: f64, max_over
         let a = f32.prune(&pair.correspondences).expect("f32 prune");
         let b = bf16.prune(&pair.correspondences).expect("bf16 prune");
         let differ = a
-            .network_inlier_mask
+            .network
+            .inlier_mask
             .iter()
-            .zip(&b.network_inlier_mask)
+            .zip(&b.network.inlier_mask)
             .filter(|(x, y)| x != y)
             .count();
         flips += differ;
-        total += a.network_inlier_mask.len();
-        let (pa, pb) = (
-            a.pose.as_ref().expect("f32 pose"),
-            b.pose.as_ref().expect("bf16 pose"),
-        );
+        total += a.network.inlier_mask.len();
+        let (pa, pb) = (a.pose().expect("f32 pose"), b.pose().expect("bf16 pose"));
         let (eq, et) = pose_error(&pb.pose, &pa.pose);
         let deg = eq.max(et).to_degrees();
         degrees.push(deg);
         println!(
             "  {:<16} inliers {:>4} / {:>4}, {differ:>3} decisions differ, pose {deg:.3} deg apart",
             pair.name,
-            count(&a.network_inlier_mask),
-            count(&b.network_inlier_mask)
+            count(&a.network.inlier_mask),
+            count(&b.network.inlier_mask)
         );
     }
     let rate = flips as f64 / total as f64;
@@ -298,8 +304,19 @@ fn real_pairs(precision: Precision, max_rate: f64, max_median_deg: f64, max_over
 #[test]
 fn bf16_on_the_candle_backend_is_refused() {
     let weights = Weights::open(fixture("gctnet-random.safetensors")).expect("fixture");
-    let candle = gctnet::Backend::Candle(candle_core::Device::Cpu);
-    let err = Pruner::with_backend(weights, Precision::Bf16, candle).unwrap_err();
-    assert!(matches!(err, gctnet::Error::Unsupported(_)), "{err}");
+    let candle = gctnet::Backend::Candle(gctnet::candle_core::Device::Cpu);
+    let err = Pruner::builder()
+        .weights(weights)
+        .precision(Precision::Bf16)
+        .backend(candle)
+        .build()
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            gctnet::Error::Unsupported(gctnet::Unsupported::Bf16OnCandle)
+        ),
+        "{err}"
+    );
     assert!(err.to_string().contains("fused"), "{err}");
 }

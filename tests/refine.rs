@@ -7,7 +7,7 @@ use gctnet::geometry::{
 };
 use nalgebra::{Rotation3, Vector3};
 use rand::rngs::StdRng;
-use rand::{RngExt, SeedableRng};
+use rand::{Rng, SeedableRng};
 
 /// `n` points 2-10 units in front of camera 1, seen by both cameras of `pose`, with
 /// Gaussian-like noise of `noise` (normalised units) on each coordinate.

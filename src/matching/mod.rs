@@ -26,6 +26,10 @@ pub mod draw;
 use std::path::{Path, PathBuf};
 
 use image::DynamicImage;
+
+/// The image crate of [`GrayImage::from_image`], re-exported so that callers use the same
+/// version.
+pub use image;
 use kornia_imgproc::features::{
     sift_detect_and_compute, FirstOctave, SiftConfig, SiftWorkspace, DESCR_LEN,
 };
@@ -531,10 +535,5 @@ pub fn detect_and_match(
 /// square pixels, principal point at the image centre.
 pub fn guess_intrinsics(width: usize, height: usize) -> crate::geometry::Intrinsics {
     let f = 1.2 * width.max(height) as f64;
-    crate::geometry::Intrinsics {
-        fx: f,
-        fy: f,
-        cx: width as f64 / 2.0,
-        cy: height as f64 / 2.0,
-    }
+    crate::geometry::Intrinsics::new(f, f, width as f64 / 2.0, height as f64 / 2.0)
 }

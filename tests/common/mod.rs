@@ -6,12 +6,23 @@
 
 use std::path::PathBuf;
 
-use candle_core::{DType, Device, Tensor};
+use gctnet::candle_core::{DType, Device, Tensor};
 use gctnet::io::{read_npy, Array};
-use gctnet::{Backend, GctNet, Network, Weights};
+use gctnet::{Backend, GctNet, Network, Precision, Weights};
+
+/// The repository's root: the tests of every crate of the workspace share its
+/// `testdata/` and `docs/`.
+pub fn repository() -> PathBuf {
+    let manifest = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    manifest
+        .ancestors()
+        .find(|dir| dir.join("testdata").is_dir())
+        .unwrap_or_else(|| panic!("no testdata/ above {}", manifest.display()))
+        .to_path_buf()
+}
 
 pub fn testdata() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata")
+    repository().join("testdata")
 }
 
 pub fn manifest() -> serde_json::Value {
@@ -118,13 +129,19 @@ pub fn backend_name(b: &Backend) -> String {
     match b {
         Backend::Fused => "fused".into(),
         Backend::Candle(d) => format!("candle({:?})", d.location()),
+        other => format!("{other:?}"),
     }
 }
 
 /// A fixture network on `backend`.
 pub fn load_network(file: &str, dtype: DType, backend: &Backend) -> Network {
     let weights = Weights::open(fixture(file)).unwrap_or_else(|e| panic!("{e}"));
-    Network::build(&weights, dtype, backend).unwrap_or_else(|e| panic!("{e}"))
+    let precision = match dtype {
+        DType::F32 => Precision::F32,
+        DType::F64 => Precision::F64,
+        other => panic!("no precision computes in {other:?}"),
+    };
+    Network::build(&weights, precision, backend, None).unwrap_or_else(|e| panic!("{e}"))
 }
 
 pub fn values(t: &Tensor) -> Vec<f64> {
@@ -322,9 +339,7 @@ pub struct DocField {
 
 /// The rows of docs/cli.md's table between `<!-- NAME:begin -->` and `<!-- NAME:end -->`.
 pub fn documented_fields(name: &str) -> Vec<DocField> {
-    let page =
-        std::fs::read_to_string(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("docs/cli.md"))
-            .expect("docs/cli.md");
+    let page = std::fs::read_to_string(repository().join("docs/cli.md")).expect("docs/cli.md");
     let (_, rest) = page
         .split_once(&format!("<!-- {name}:begin -->"))
         .unwrap_or_else(|| panic!("docs/cli.md has no table {name}"));

@@ -47,7 +47,7 @@ GRID_B = [1, 8]
 SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
 # The agreement columns are measured on the benchmark's own N = 2000, B = 1 input with
 # --weights, and on a real pair (camera-normalised, 36 % inliers) with the bundled
-# demonstration weights, trained on synthetic pairs (testdata/models/README.md).
+# demonstration weights, trained on synthetic pairs (crates/gctnet-weights/README.md).
 AGREEMENT_N = 2000
 MOTORCYCLE = REPO / "testdata" / "motorcycle" / "pairs.npy"
 DEMO_WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"

@@ -4,25 +4,25 @@
 //!
 //! | part | here |
 //! |---|---|
-//! | sampler | [`UniformSampler`], or [`OrderedSampler`] (PROSAC, Chum & Matas 2005) when per-match scores are given |
-//! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; [`five_point`] on a sample of indices) |
-//! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds ([`Scorer`]) |
-//! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences ([`Sprt`], Chum & Matas 2008) |
-//! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers ([`sample_in_front`], [`in_front`], [`RobustOptions::cheirality`]) |
-//! | degeneracy | input guards ([`check_input`]); degenerate samples yield no model |
-//! | local optimisation | Levenberg-Marquardt on the truncated Sampson cost of the correspondences near each new best minimal model, and on the Cauchy cost of the winner's inliers at the end ([`local_optimisation`], [`final_refinement`], on [`refine_pose`](super::refine_pose)) |
-//! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models ([`iterations_needed_sprt`]) |
+//! | sampler | `UniformSampler`, or `OrderedSampler` (PROSAC, Chum & Matas 2005) when per-match scores are given |
+//! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; `five_point` on a sample of indices) |
+//! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds (`Scorer`) |
+//! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences (`Sprt`, Chum & Matas 2008) |
+//! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers (`sample_in_front`, [`in_front`], [`RobustOptions::cheirality`]) |
+//! | degeneracy | input guards (`check_input`); degenerate samples yield no model |
+//! | local optimisation | Levenberg-Marquardt on the truncated Sampson cost of the correspondences near each new best minimal model, and on the Cauchy cost of the winner's inliers at the end (`local_optimisation`, `final_refinement`, on [`refine_pose`](super::refine_pose)) |
+//! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models (`iterations_needed_sprt`) |
 //!
 //! The semantics are OpenCV's `findEssentialMat` + `recoverPose` with identity
 //! intrinsics: camera-normalised coordinates, a correspondence is an inlier when its
-//! squared Sampson error is at most `threshold^2` (threshold 1e-3 by default), and the
+//! squared Sampson error is at most `sampson_threshold^2` (threshold 1e-3 by default), and the
 //! pose is the decomposition of the final E that puts most inliers in front of both
 //! cameras ([`recover_pose`]). The search's budget is PoseLib's (confidence 0.9999,
 //! 1 000 to 100 000 samples).
 //!
 //! ```
-//! use gctnet::geometry::{robust_essential, RobustOptions};
-//! # fn demo(corr: &[[f64; 4]], scores: &[f64]) -> Result<(), gctnet::geometry::GeometryError> {
+//! use gctnet_geometry::{robust_essential, RobustOptions};
+//! # fn demo(corr: &[[f64; 4]], scores: &[f64]) -> Result<(), gctnet_geometry::GeometryError> {
 //! let est = robust_essential(corr, Some(scores), &RobustOptions::default())?;
 //! println!("{} inliers after {} iterations, t = {}", est.num_inliers, est.iterations, est.pose.pose.t);
 //! # Ok(()) }
@@ -38,15 +38,24 @@ mod solver;
 mod sprt;
 mod termination;
 
-pub use cheirality::{in_front, oriented_epipolar, sample_in_front};
-pub use degeneracy::check_input;
+#[cfg(test)]
+mod tests;
+
+pub use cheirality::{in_front, oriented_epipolar};
 pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
-pub use local_optimisation::{final_refinement, local_optimisation};
-pub use sampler::{OrderedSampler, Sampler, UniformSampler, SAMPLE_SIZE};
-pub use scorer::{Model, Scorer};
-pub use solver::five_point;
-pub use sprt::{Sprt, Step};
-pub use termination::{iterations_needed, iterations_needed_sprt};
+pub use sampler::SAMPLE_SIZE;
+
+// The search's parts: tested here, not offered as API.
+pub(crate) use cheirality::sample_in_front;
+pub(crate) use degeneracy::check_input;
+pub(crate) use local_optimisation::{final_refinement, local_optimisation};
+pub(crate) use sampler::{OrderedSampler, Sampler, UniformSampler};
+pub(crate) use scorer::{Model, Scorer};
+pub(crate) use solver::five_point;
+pub(crate) use sprt::Sprt;
+#[cfg(test)]
+pub(crate) use termination::iterations_needed;
+pub(crate) use termination::iterations_needed_sprt;
 
 use nalgebra::Matrix3;
 
@@ -57,9 +66,10 @@ use super::{recover_pose, Correspondence, GeometryError, RecoveredPose};
 /// 100 000 samples), with the inlier threshold of OpenCV's `findEssentialMat` on
 /// camera-normalised coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub struct RobustOptions {
     /// Inlier threshold on the Sampson error (not squared), in normalised image units.
-    pub threshold: f64,
+    pub sampson_threshold: f64,
     /// Probability that the search has drawn at least one all-inlier sample when it stops.
     pub confidence: f64,
     /// The fewest minimal samples drawn, whatever the confidence bound says: the bound
@@ -71,26 +81,26 @@ pub struct RobustOptions {
     /// Seed of the sampler; the same seed and input give the same result.
     pub seed: u64,
     /// Refine each promising minimal model on the correspondences near it
-    /// (Levenberg-Marquardt on the Sampson error, [`local_optimisation`]), and the
-    /// winner on all its inliers at the end ([`final_refinement`]).
+    /// (Levenberg-Marquardt on the Sampson error, `local_optimisation`), and the
+    /// winner on all its inliers at the end (`final_refinement`).
     pub local_optimisation: bool,
     /// The search keeps the model of lowest MSAC score truncated at this many
     /// thresholds (at least 1): a looser truncation than the inlier test's, so that
     /// true inliers a little beyond the threshold still favour the model they fit
     /// (the idea of MAGSAC's marginalisation over the noise scale). The inlier mask,
-    /// the stopping rule and [`RobustEstimate::score`] use `threshold` itself.
+    /// the stopping rule and [`RobustEstimate::score`] use `sampson_threshold` itself.
     pub selection_factor: f64,
     /// Use cheirality in the search ([`oriented_epipolar`], [`in_front`]; on by default): drop minimal-sample solutions that
     /// violate the oriented epipolar constraint on their five points, and choose the
     /// best model with its inliers behind either camera counted as outliers
-    /// ([`Scorer::cheiral_score`]).
+    /// (`Scorer::cheiral_score`).
     pub cheirality: bool,
 }
 
 impl Default for RobustOptions {
     fn default() -> Self {
         Self {
-            threshold: 1e-3,
+            sampson_threshold: 1e-3,
             confidence: 0.9999,
             min_iterations: 1_000,
             max_iterations: 100_000,
@@ -104,10 +114,11 @@ impl Default for RobustOptions {
 
 /// The outcome of [`robust_essential`].
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct RobustEstimate {
     /// The essential matrix, unit Frobenius norm, `x2^T E x1 = 0`.
     pub essential: Matrix3<f64>,
-    /// Per correspondence: squared Sampson error to `essential` at most `threshold^2`.
+    /// Per correspondence: squared Sampson error to `essential` at most `sampson_threshold^2`.
     pub inlier_mask: Vec<bool>,
     /// How many correspondences are inliers.
     pub num_inliers: usize,
@@ -116,15 +127,23 @@ pub struct RobustEstimate {
     pub pose: RecoveredPose,
     /// How many minimal samples were drawn.
     pub iterations: usize,
-    /// The MSAC score of `essential`: `sum_i min(d_i, threshold^2)` over all
+    /// The MSAC score of `essential`: `sum_i min(d_i, sampson_threshold^2)` over all
     /// correspondences, `d_i` the squared Sampson error (lower is better).
     pub score: f64,
 }
 
+impl RobustOptions {
+    /// Whether every setting lies in its range: [`GeometryError::InvalidOption`] names
+    /// the first that does not ([`robust_essential`] checks this first).
+    pub fn check(&self) -> Result<(), GeometryError> {
+        check_options(self)
+    }
+}
+
 fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
     let bad = |what: &'static str, value: f64| Err(GeometryError::InvalidOption { what, value });
-    if !(opts.threshold > 0.0 && opts.threshold.is_finite()) {
-        return bad("threshold", opts.threshold);
+    if !(opts.sampson_threshold > 0.0 && opts.sampson_threshold.is_finite()) {
+        return bad("sampson_threshold", opts.sampson_threshold);
     }
     if !(opts.confidence > 0.0 && opts.confidence < 1.0) {
         return bad("confidence", opts.confidence);
@@ -159,11 +178,11 @@ fn cheiral(scorer: &Scorer<'_>, model: Model, opts: &RobustOptions) -> Model {
 /// its refinement replaces the best model where it beats it. The search stops when the
 /// confidence bound on the best model's inlier share is met (after at least
 /// [`RobustOptions::min_iterations`] samples); the winner is refined once more on all its
-/// inliers ([`final_refinement`]).
+/// inliers (`final_refinement`).
 ///
 /// With `scores` (one per correspondence, higher = more likely an inlier, e.g. a
 /// matcher's confidence or the network's weights) minimal samples are drawn most
-/// confident first ([`OrderedSampler`]); without, uniformly. Either way every candidate
+/// confident first (`OrderedSampler`); without, uniformly. Either way every candidate
 /// is scored on all correspondences and the search stops by the same confidence bound,
 /// so poor scores can slow the search down but do not change what counts as best.
 ///
@@ -181,7 +200,12 @@ pub fn robust_essential(
         Some(s) => Box::new(OrderedSampler::new(s, opts.max_iterations, opts.seed)),
         None => Box::new(UniformSampler::new(corr.len(), opts.seed)),
     };
-    let scorer = Scorer::shuffled(corr, opts.threshold, opts.selection_factor, opts.seed);
+    let scorer = Scorer::shuffled(
+        corr,
+        opts.sampson_threshold,
+        opts.selection_factor,
+        opts.seed,
+    );
     let mut sprt = Sprt::default();
     let mut best: Option<Model> = None;
     // Local optimisation runs on a minimal model with more inliers than every earlier
@@ -262,6 +286,6 @@ pub fn robust_essential(
         inlier_mask,
         pose,
         iterations,
-        score: Scorer::new(corr, opts.threshold).msac(&best.essential),
+        score: Scorer::new(corr, opts.sampson_threshold).msac(&best.essential),
     })
 }

@@ -6,6 +6,7 @@
 //! `gct-infer eval`: its JSON keys, per-pair output, and a clear error naming file,
 //! group and pair for every kind of malformed input (or a count with `--skip-bad`).
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::path::PathBuf;
@@ -189,7 +190,7 @@ fn npz_directory_reads_the_bundled_real_set() {
             assert_eq!(pair.labels, from_ys, "{}", pair.name);
         }
         let rtr = pair.gt.r.transpose() * pair.gt.r;
-        assert!((rtr - nalgebra::Matrix3::identity()).norm() < 1e-9);
+        assert!((rtr - gctnet::nalgebra::Matrix3::identity()).norm() < 1e-9);
         assert!((pair.gt.t.norm() - 1.0).abs() < 1e-9);
         labelled += pair.labels.iter().filter(|&&l| l).count();
     }
@@ -344,6 +345,17 @@ fn cli_per_pair_output_matches_the_summary() {
     assert_eq!(summary["pairs"], 3);
     let rows: Value = serde_json::from_str(&std::fs::read_to_string(&rows_json).unwrap()).unwrap();
     let rows = rows.as_array().unwrap();
+    // With no --methods: all three, the default pose first, one seed each.
+    assert_eq!(rows.len(), 9);
+    let mut methods: Vec<&str> = Vec::new();
+    for r in rows {
+        let m = r["method"].as_str().unwrap();
+        if !methods.contains(&m) {
+            methods.push(m);
+        }
+    }
+    assert_eq!(methods, ["network+robust", "network", "robust"]);
+    let rows: Vec<&Value> = rows.iter().filter(|r| r["method"] == "network").collect();
     assert_eq!(rows.len(), 3);
     let mean_p = rows
         .iter()
@@ -360,6 +372,8 @@ fn cli_per_pair_output_matches_the_summary() {
             data,
             "--limit",
             "2",
+            "--methods",
+            "network",
             "--output",
             rows_csv.to_str().unwrap(),
         ])

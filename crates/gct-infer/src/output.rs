@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use gctnet::geometry::{RecoveredPose, RobustEstimate, RobustOptions};
 use gctnet::io::{write_npz, Array, ArrayData};
+use gctnet::nalgebra::Matrix3;
 use gctnet::{Pruned, Weights};
-use nalgebra::Matrix3;
 use serde_json::{json, Value};
 
 /// What was computed for one pair.
@@ -64,7 +64,7 @@ fn pose_json(pose: &RecoveredPose) -> Value {
 /// The robust search's own fields (`robust` in JSON).
 fn robust_json(opts: &RobustOptions, est: Option<&RobustEstimate>) -> Value {
     json!({
-        "threshold": opts.threshold,
+        "threshold": opts.sampson_threshold,
         "confidence": opts.confidence,
         "min_iterations": opts.min_iterations,
         "max_iterations": opts.max_iterations,
@@ -95,22 +95,23 @@ pub fn pair_json(p: &PairOutput) -> Value {
             });
         }
     };
-    let pose = r.pose.as_ref().map(pose_json);
+    let net = &r.network;
+    let inlier_mask = r.inlier_mask();
     let mut v = json!({
         "file": p.file.display().to_string(),
         "pair": p.pair,
-        "n": r.inlier_mask.len(),
-        "num_inliers": r.num_inliers(),
-        "inlier_mask": r.inlier_mask,
-        "epipolar_distance": r.epipolar_distance,
-        "w0": r.w0,
-        "w1": r.w1,
-        "probability": r.probability,
-        "essential": rows(&r.essential),
+        "n": inlier_mask.len(),
+        "num_inliers": inlier_mask.iter().filter(|&&b| b).count(),
+        "inlier_mask": inlier_mask,
+        "epipolar_distance": net.epipolar_distance,
+        "w0": net.w0(),
+        "w1": net.w1(),
+        "probability": net.probability,
+        "essential": essential(r).as_ref().map_or(Value::Null, rows),
         "pose_from": p.pose_from,
-        "pose": pose,
-        "stage_logits": r.stage_logits,
-        "keep": r.keep,
+        "pose": r.pose().map(pose_json),
+        "stage_logits": net.logits,
+        "keep": net.keep,
         "time_ms": p.time_ms,
     });
     // Fields that exist only under a robust pose, so that the other pose modes print
@@ -118,16 +119,22 @@ pub fn pair_json(p: &PairOutput) -> Value {
     if let (Some(opts), Value::Object(m)) = (&p.robust, &mut v) {
         m.insert(
             "network_essential".into(),
-            r.network_essential.as_ref().map_or(Value::Null, rows),
+            net.essential.as_ref().map_or(Value::Null, rows),
         );
-        m.insert("network_inlier_mask".into(), json!(r.network_inlier_mask));
+        m.insert("network_inlier_mask".into(), json!(net.inlier_mask));
         m.insert(
             "network_num_inliers".into(),
-            json!(r.network_inlier_mask.iter().filter(|&&b| b).count()),
+            json!(net.inlier_mask.iter().filter(|&&b| b).count()),
         );
         m.insert("robust".into(), robust_json(opts, r.robust.as_ref()));
     }
     v
+}
+
+/// The `essential` field: the pose method's E, or the network's where a prefiltered
+/// robust search found none (docs/cli.md, "Output fields").
+fn essential(r: &Pruned) -> Option<Matrix3<f64>> {
+    r.essential().or(r.network.essential)
 }
 
 /// `results` for the inputs that succeeded, `failed` (file and error) for the others.
@@ -196,30 +203,34 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
             return;
         }
     };
+    let net = &r.network;
     if p.robust.is_some() {
         // Absent where the network has no E (its head gave every survivor zero weight).
-        if let Some(e) = &r.network_essential {
+        if let Some(e) = &net.essential {
             put("network_essential", f64s(vec![3, 3], flat(e)));
         }
-        put("network_inlier_mask", bools(&r.network_inlier_mask));
+        put("network_inlier_mask", bools(&net.inlier_mask));
     }
-    let n = r.inlier_mask.len();
-    put("inlier_mask", bools(&r.inlier_mask));
-    if let Some(ed) = &r.epipolar_distance {
+    let inlier_mask = r.inlier_mask();
+    let n = inlier_mask.len();
+    put("inlier_mask", bools(&inlier_mask));
+    if let Some(ed) = &net.epipolar_distance {
         put("epipolar_distance", f64s(vec![n], ed.clone()));
     }
-    put("w0", f64s(vec![n], r.w0.clone()));
-    put("w1", f64s(vec![n], r.w1.clone()));
-    put("probability", f64s(vec![n], r.probability.clone()));
-    put("essential", f64s(vec![3, 3], flat(&r.essential)));
-    for (i, l) in r.stage_logits.iter().enumerate() {
+    put("w0", f64s(vec![n], net.w0().to_vec()));
+    put("w1", f64s(vec![n], net.w1().to_vec()));
+    put("probability", f64s(vec![n], net.probability.clone()));
+    if let Some(e) = essential(r) {
+        put("essential", f64s(vec![3, 3], flat(&e)));
+    }
+    for (i, l) in net.logits.iter().enumerate() {
         put(&format!("stage_logits_{i}"), f64s(vec![l.len()], l.clone()));
     }
-    put("keep_0", i64s(&r.keep[0]));
-    put("keep_1", i64s(&r.keep[1]));
+    put("keep_0", i64s(&net.keep[0]));
+    put("keep_1", i64s(&net.keep[1]));
     put("num_inliers", i64s(&[r.num_inliers()]));
     put("time_ms", f64s(vec![1], vec![p.time_ms]));
-    if let Some(pose) = &r.pose {
+    if let Some(pose) = r.pose() {
         pose_arrays(pose, &mut put);
     }
 }
@@ -265,7 +276,7 @@ fn essential_lines(s: &mut String, label: &str, e: &Matrix3<f64>) {
 fn pose_line(s: &mut String, pose_from: &str, pose: Option<&RecoveredPose>) {
     match pose {
         Some(pose) => {
-            let rot = nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
+            let rot = gctnet::nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
             let t = pose.pose.t;
             let _ = writeln!(
                 s,
@@ -303,8 +314,8 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
     }
     for p in results {
         let (mask, essential, pose) = match &p.result {
-            Outcome::Network(r) => (&r.inlier_mask, &r.essential, r.pose.as_ref()),
-            Outcome::RobustOnly(e) => (&e.inlier_mask, &e.essential, Some(&e.pose)),
+            Outcome::Network(r) => (r.inlier_mask(), essential(r), r.pose()),
+            Outcome::RobustOnly(e) => (e.inlier_mask.clone(), Some(e.essential), Some(&e.pose)),
         };
         let n = mask.len();
         let inliers = mask.iter().filter(|&&m| m).count();
@@ -318,7 +329,12 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
             100.0 * inliers as f64 / n.max(1) as f64,
             p.time_ms
         );
-        essential_lines(&mut s, "  E =", essential);
+        match &essential {
+            Some(e) => essential_lines(&mut s, "  E =", e),
+            None => {
+                let _ = writeln!(s, "  E: none");
+            }
+        }
         pose_line(&mut s, p.pose_from, pose);
         if p.robust.is_some() {
             match p.robust_estimate() {
@@ -340,9 +356,9 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
                 let _ = writeln!(
                     s,
                     "  network: {} inliers (epipolar distance below the threshold)",
-                    r.network_inlier_mask.iter().filter(|&&b| b).count()
+                    r.network.inlier_mask.iter().filter(|&&b| b).count()
                 );
-                match &r.network_essential {
+                match &r.network.essential {
                     Some(e) => essential_lines(&mut s, "  network E =", e),
                     None => {
                         let _ = writeln!(

@@ -7,8 +7,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Result;
-use candle_core::{Device, Tensor};
 use clap::Args;
+use gctnet::candle_core::{Device, Tensor};
 use gctnet::io::read_correspondences;
 use gctnet::Trace;
 use serde_json::json;
@@ -80,7 +80,7 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let pruner = load(&args.model)?;
+    let pruner = load(&args.model)?.build()?;
     let (b, n, values) = match &args.input {
         Some(path) => {
             // At least one pair: an empty batch is refused when read.
@@ -99,13 +99,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let ticker = |what: String| terminal.then(|| Ticker::on_stderr(format!("B={b} N={n} {what}")));
     for i in 0..args.warmup {
         let _t = ticker(format!("warm-up {} of {}", i + 1, args.warmup));
-        pruner.forward(&x, &Trace::off())?;
+        pruner.forward(&x)?;
     }
     let mut times = Vec::with_capacity(args.runs);
     for i in 0..args.runs {
         let _t = ticker(format!("run {} of {}", i + 1, args.runs));
         let start = Instant::now();
-        pruner.forward(&x, &Trace::off())?;
+        pruner.forward(&x)?;
         times.push(start.elapsed().as_secs_f64() * 1e3);
     }
     times.sort_by(f64::total_cmp);
@@ -167,7 +167,7 @@ fn block_profile(pruner: &gctnet::Pruner, x: &Tensor, runs: usize) -> Result<Vec
     let mut samples: std::collections::HashMap<String, Vec<f64>> = Default::default();
     for _ in 0..runs {
         let trace = Trace::timing();
-        pruner.forward(x, &trace)?;
+        pruner.forward_traced(x, &trace)?;
         for (name, d) in trace.timings() {
             if !samples.contains_key(&name) {
                 order.push(name.clone());

@@ -31,9 +31,13 @@ pub struct EvalArgs {
     model: ModelArgs,
     #[command(flatten)]
     robust: RobustArgs,
-    /// Comma-separated methods: network (the authors' evaluation pose),
-    /// network+robust, robust.
-    #[arg(long, value_delimiter = ',', default_value = "network")]
+    /// Comma-separated methods, reported in this order: network+robust (the default
+    /// pose of `gct-infer`), network (the authors' evaluation pose), robust (no network).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "network+robust,network,robust"
+    )]
     methods: Vec<String>,
     /// Print the summary as one JSON object instead of a table.
     #[arg(long)]
@@ -256,7 +260,7 @@ pub fn run(args: &EvalArgs) -> Result<()> {
     for path in &args.data {
         datasets.push(Dataset::open(path)?);
     }
-    let evaluator = Evaluator::new(load(&args.model)?, &methods, args.seeds)?
+    let evaluator = Evaluator::new(load(&args.model)?.build()?, &methods, args.seeds)?
         .with_robust_options(args.robust.options(0)?);
     let counts: Vec<usize> = datasets
         .iter()

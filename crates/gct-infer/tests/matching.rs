@@ -1,8 +1,8 @@
 //! Images in, matches and pose out (feature `images`): the matches follow the known
 //! motion of a rendered pair, kornia's SIFT reproduces OpenCV's on the bundled
 //! Motorcycle pair, and bad images give errors that name the file, never a panic.
-#![cfg(feature = "images")]
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};
@@ -12,8 +12,8 @@ use std::sync::OnceLock;
 use gctnet::geometry::{sampson_distance, Intrinsics, Pose};
 use gctnet::io::read_npy;
 use gctnet::matching::{self, Features, GrayImage, ImageError, MatchOptions};
-use gctnet::{Error, Pruner, Weights};
-use nalgebra::{Matrix3, Vector3};
+use gctnet::nalgebra::{Matrix3, Vector3};
+use gctnet::{Error, Pruner};
 
 fn data(dir: &str, name: &str) -> PathBuf {
     common::testdata().join(dir).join(name)
@@ -123,7 +123,7 @@ fn rendered_pair_pose_through_the_network() {
     let img2 = GrayImage::open(data("rendered", "right.png")).unwrap();
     let (k1, k2) = intrinsics("rendered");
     // The default options: the authors' evaluation pose, as `gct-infer match` prints.
-    let pruner = Pruner::from_weights(Weights::bundled().unwrap(), gctnet::Precision::F32).unwrap();
+    let pruner = Pruner::builder().build().unwrap();
     let (m, pruned) = pruner
         .prune_images(&img1, &img2, &k1, &k2, &MatchOptions::default())
         .unwrap();
@@ -134,9 +134,9 @@ fn rendered_pair_pose_through_the_network() {
         same.pixels(),
         "prune_images matches as the steps do"
     );
-    assert_eq!(pruned.inlier_mask.len(), m.len());
+    assert_eq!(pruned.inlier_mask().len(), m.len());
     let gt = gt_pose("rendered");
-    let pose = pruned.pose.expect("a pose").pose;
+    let pose = pruned.pose().expect("a pose").pose;
     let (er, et) = (
         rotation_error_deg(&pose.r, &gt.r),
         angle_deg(&pose.t, &gt.t),
@@ -246,25 +246,28 @@ fn grey_conversion_is_opencvs() {
     let rgb: Vec<u8> = vec![
         255, 0, 0, 0, 255, 0, 10, 200, 37, 1, 2, 3, 250, 251, 252, 128, 64, 32, 7, 77, 177,
     ];
-    let rgb = image::RgbImage::from_raw(7, 1, rgb).unwrap();
-    let g = GrayImage::from_image("rgb", &image::DynamicImage::ImageRgb8(rgb));
+    let rgb = gctnet::matching::image::RgbImage::from_raw(7, 1, rgb).unwrap();
+    let g = GrayImage::from_image(
+        "rgb",
+        &gctnet::matching::image::DynamicImage::ImageRgb8(rgb),
+    );
     assert_eq!(g.pixels(), &[76.0, 150.0, 125.0, 2.0, 251.0, 79.0, 67.0]);
 }
 
-fn save(img: &image::DynamicImage, name: &str) -> PathBuf {
+fn save(img: &gctnet::matching::image::DynamicImage, name: &str) -> PathBuf {
     let path = tmp(name);
     img.save(&path).expect("save test image");
     path
 }
 
 /// A corner of each rendered view (small, so that detection is quick).
-fn left() -> image::DynamicImage {
+fn left() -> gctnet::matching::image::DynamicImage {
     matching::open_image(data("rendered", "left.png"))
         .unwrap()
         .crop_imm(0, 0, 200, 160)
 }
 
-fn right() -> image::DynamicImage {
+fn right() -> gctnet::matching::image::DynamicImage {
     matching::open_image(data("rendered", "right.png"))
         .unwrap()
         .crop_imm(0, 0, 200, 160)
@@ -301,11 +304,20 @@ fn bad_images_are_clear_errors() {
     std::fs::write(&text, "these are not pixels\n").unwrap();
     assert_fails_naming(&run_match(&good, &text, &[]), &text, "cannot read");
 
-    let tiny = save(&image::DynamicImage::new_luma8(1, 1), "one-pixel.png");
+    let tiny = save(
+        &gctnet::matching::image::DynamicImage::new_luma8(1, 1),
+        "one-pixel.png",
+    );
     assert_fails_naming(&run_match(&tiny, &good, &[]), &tiny, "too small");
 
     let blank = save(
-        &image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(96, 64, image::Luma([128]))),
+        &gctnet::matching::image::DynamicImage::ImageLuma8(
+            gctnet::matching::image::GrayImage::from_pixel(
+                96,
+                64,
+                gctnet::matching::image::Luma([128]),
+            ),
+        ),
         "blank.png",
     );
     assert_fails_naming(&run_match(&blank, &good, &[]), &blank, "no SIFT keypoints");
@@ -326,9 +338,9 @@ fn other_sizes_depths_and_channels_run() {
     let base = matching::detect(&GrayImage::from_image("left", &left()), &opts).unwrap();
 
     // 16-bit grey and RGBA give the same keypoints as the 8-bit grey image.
-    let deep = image::DynamicImage::ImageLuma16(left().to_luma16());
+    let deep = gctnet::matching::image::DynamicImage::ImageLuma16(left().to_luma16());
     let deep = GrayImage::open(save(&deep, "left16.png")).unwrap();
-    let rgba = image::DynamicImage::ImageRgba8(left().to_rgba8());
+    let rgba = gctnet::matching::image::DynamicImage::ImageRgba8(left().to_rgba8());
     let rgba = GrayImage::open(save(&rgba, "left-rgba.png")).unwrap();
     for g in [&deep, &rgba] {
         let f = matching::detect(g, &opts).unwrap();
@@ -386,7 +398,7 @@ fn other_sizes_depths_and_channels_run() {
     let (match_json, _) = common::expected_fields("match-fields", &["always"], &stages);
     want_json.extend(match_json);
     assert_eq!(common::json_field_names(r), want_json, "match JSON fields");
-    let drawn = image::open(&png).unwrap();
+    let drawn = gctnet::matching::image::open(&png).unwrap();
     assert_eq!(drawn.width(), 200 + 180);
     assert!(drawn.height() > 160);
 

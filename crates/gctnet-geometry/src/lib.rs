@@ -8,8 +8,8 @@
 //! correspondences ([`robust`], built on Nistér's five-point solver).
 //!
 //! ```
-//! use gctnet::geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
-//! # fn demo(corr: &[[f64; 4]], w: &[f64]) -> Result<(), gctnet::geometry::GeometryError> {
+//! use gctnet_geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
+//! # fn demo(corr: &[[f64; 4]], w: &[f64]) -> Result<(), gctnet_geometry::GeometryError> {
 //! let e = weighted_eight_point(corr, w)?;
 //! let inlier: Vec<bool> = symmetric_epipolar_distance(corr, &e).iter().map(|&d| d < 1e-4).collect();
 //! let pose = recover_pose(&e, corr, Some(&inlier))?;
@@ -51,6 +51,7 @@ pub type Correspondence = [f64; 4];
 
 /// Why a geometric computation could not produce a result.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum GeometryError {
     /// Fewer usable points than the method needs (for the eight-point solve, points
     /// with a non-zero weight).

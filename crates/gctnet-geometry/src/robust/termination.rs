@@ -6,6 +6,7 @@ use super::SAMPLE_SIZE;
 /// Samples needed so that, with probability `confidence`, at least one was all inliers,
 /// when `inliers` of `n` correspondences are: `log(1 - p) / log(1 - w^5)` rounded,
 /// capped at `max_iterations`.
+#[cfg(test)]
 pub fn iterations_needed(
     confidence: f64,
     inliers: usize,

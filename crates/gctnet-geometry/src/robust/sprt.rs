@@ -84,6 +84,7 @@ impl Sprt {
     }
 
     /// How many correspondences the rejected models were tested on, in all.
+    #[cfg(test)]
     pub fn rejected_points(&self) -> usize {
         self.rejected_tested as usize
     }

@@ -26,6 +26,7 @@ pub const MAX_SOLUTIONS: usize = 10;
 
 /// The essential matrices of one minimal sample, unit Frobenius norm, on the stack.
 #[derive(Debug, Clone, Copy)]
+#[non_exhaustive]
 pub struct FivePointSolutions {
     essentials: [Matrix3<f64>; MAX_SOLUTIONS],
     len: usize,

@@ -7,6 +7,7 @@ use super::{Correspondence, GeometryError};
 
 /// Pinhole intrinsics without skew: `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
 pub struct Intrinsics {
     /// Focal length along x, pixels.
     pub fx: f64,
@@ -19,6 +20,11 @@ pub struct Intrinsics {
 }
 
 impl Intrinsics {
+    /// From the focal lengths and the principal point, in pixels.
+    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Self {
+        Self { fx, fy, cx, cy }
+    }
+
     /// From a 3x3 `K`. Rejects non-finite entries, a zero or negative focal length, a
     /// non-zero skew or lower part, and a last row other than `[0, 0, 1]`: those are
     /// not representable here, and silently dropping them would shift every point.

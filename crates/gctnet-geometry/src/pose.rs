@@ -39,6 +39,7 @@ impl Pose {
 
 /// The outcome of [`recover_pose`].
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub struct RecoveredPose {
     /// The winning candidate, `t` of unit length.
     pub pose: Pose,

@@ -4,6 +4,7 @@
 //! `gct-infer` binary. Every case must end in a result or a typed error: never a panic,
 //! an abort or a hang. The counts are printed (`--nocapture`).
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::collections::BTreeMap;
@@ -366,7 +367,9 @@ fn load_weights(bytes: Vec<u8>) -> Outcome {
         return Outcome::Refused;
     };
     let cfg = w.config().clone();
-    match w.build(candle_core::DType::F32, |vb| gctnet::GctNet::new(vb, &cfg)) {
+    match w.build(gctnet::candle_core::DType::F32, |vb| {
+        gctnet::GctNet::new(vb, &cfg)
+    }) {
         Ok(_) => Outcome::Accepted,
         Err(_) => Outcome::RefusedLater,
     }

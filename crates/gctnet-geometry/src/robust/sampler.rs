@@ -2,7 +2,7 @@
 //! Chum & Matas, CVPR 2005).
 
 use rand::rngs::StdRng;
-use rand::{RngExt, SeedableRng};
+use rand::{Rng, SeedableRng};
 
 /// Correspondences per minimal sample (the five-point solver's).
 pub const SAMPLE_SIZE: usize = 5;
@@ -108,6 +108,7 @@ impl OrderedSampler {
     }
 
     /// The current pool size (for tests and diagnostics).
+    #[cfg(test)]
     pub fn pool(&self) -> usize {
         self.n
     }

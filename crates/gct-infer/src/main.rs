@@ -4,7 +4,6 @@
 mod bench;
 mod eval;
 mod fields;
-#[cfg(feature = "images")]
 mod matching;
 mod output;
 mod progress;
@@ -18,7 +17,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use gctnet::geometry::{robust_essential, Intrinsics, RobustOptions};
 use gctnet::io::{read_correspondences, read_npy};
-use gctnet::{Backend, InputError, Options, PoseFrom, Precision, Pruner, Weights};
+use gctnet::{Backend, InputError, PoseFrom, Precision, Pruner, PrunerBuilder, Weights};
 
 const EXAMPLE: &str = "Examples:
   gct-infer testdata/motorcycle/pairs.npy
@@ -72,7 +71,6 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Two images in: SIFT keypoints, nearest-neighbour matches, pruning, the pose, and
     /// optionally a drawing of the accepted and rejected matches.
-    #[cfg(feature = "images")]
     #[command(after_long_help = format!(
         "{}\n{}",
         fields::help(fields::OUTPUT, OUTPUT_TITLE),
@@ -89,7 +87,7 @@ enum Command {
 struct RobustArgs {
     /// Robust estimation's inlier threshold on the Sampson error (camera-normalised
     /// units, compared squared, as OpenCV's findEssentialMat threshold).
-    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().threshold)]
+    #[arg(long, value_name = "T", default_value_t = RobustOptions::default().sampson_threshold)]
     robust_threshold: f64,
     /// Robust estimation's confidence (stops sampling once reached).
     #[arg(long, value_name = "P", default_value_t = RobustOptions::default().confidence)]
@@ -109,19 +107,17 @@ struct RobustArgs {
 impl RobustArgs {
     /// The robust options with `seed`, or a usage error naming the flag at fault.
     fn options(&self, seed: u64) -> Result<RobustOptions> {
-        let robust = RobustOptions {
-            threshold: self.robust_threshold,
-            confidence: self.robust_confidence,
-            min_iterations: self.robust_min_iterations,
-            max_iterations: self.robust_max_iterations,
-            local_optimisation: !self.no_local_optimisation,
-            seed,
-            ..RobustOptions::default()
-        };
-        if !(robust.threshold > 0.0 && robust.threshold.is_finite()) {
+        let mut robust = RobustOptions::default();
+        robust.sampson_threshold = self.robust_threshold;
+        robust.confidence = self.robust_confidence;
+        robust.min_iterations = self.robust_min_iterations;
+        robust.max_iterations = self.robust_max_iterations;
+        robust.local_optimisation = !self.no_local_optimisation;
+        robust.seed = seed;
+        if !(robust.sampson_threshold > 0.0 && robust.sampson_threshold.is_finite()) {
             usage!(
                 "--robust-threshold must be a positive number, got {}",
-                robust.threshold
+                robust.sampson_threshold
             );
         }
         if !(robust.confidence > 0.0 && robust.confidence < 1.0) {
@@ -288,7 +284,6 @@ fn main() -> ExitCode {
     };
     let result = match cli.command {
         Some(Command::Bench(args)) => bench::run(&args),
-        #[cfg(feature = "images")]
         Some(Command::Match(args)) => matching::run(&args),
         Some(Command::Eval(args)) => eval::run(&args),
         None => infer(&cli.infer),
@@ -343,16 +338,12 @@ fn set_threads(threads: Option<usize>) -> Result<()> {
     Ok(())
 }
 
-fn load(model: &ModelArgs) -> Result<Pruner> {
+/// The network the flags name, as a builder for the caller's decision options.
+fn load(model: &ModelArgs) -> Result<PrunerBuilder> {
     set_threads(model.threads)?;
     let weights = match &model.weights {
         Some(path) => Weights::open(path)?,
-        #[cfg(feature = "bundled-weights")]
         None => Weights::bundled()?,
-        #[cfg(not(feature = "bundled-weights"))]
-        None => bail!(
-            "no --weights given, and this build has no bundled weights (feature `bundled-weights`)"
-        ),
     };
     let precision = match (model.dtype, model.precision) {
         (DtypeArg::F32, PrecisionArg::F32) => Precision::F32,
@@ -372,11 +363,14 @@ fn load(model: &ModelArgs) -> Result<Pruner> {
             "--precision bf16 and bf16x3 run on the fused engine only: not with --backend candle"
         )
     }
-    let backend = match Backend::parse(backend, &model.device) {
+    let backend = match format!("{backend}:{}", model.device).parse::<Backend>() {
         Ok(b) => b,
         Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
     };
-    Ok(Pruner::with_backend(weights, precision, backend)?)
+    Ok(Pruner::builder()
+        .weights(weights)
+        .precision(precision)
+        .backend(backend))
 }
 
 fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
@@ -398,7 +392,7 @@ fn parse_intrinsics(flag: &str, s: &str) -> Result<Intrinsics> {
     {
         usage!("--{flag} `{s}`: focal lengths must be positive and all values finite");
     }
-    Ok(Intrinsics { fx, fy, cx, cy })
+    Ok(Intrinsics::new(fx, fy, cx, cy))
 }
 
 /// K1 and K2 from a `.npy` of shape [2, 3, 3].
@@ -414,8 +408,10 @@ fn read_intrinsics(path: &Path) -> Result<(Intrinsics, Intrinsics)> {
     }
     let v = a.to_f64();
     let k = |i: usize| {
-        Intrinsics::from_matrix(&nalgebra::Matrix3::from_row_slice(&v[i * 9..i * 9 + 9]))
-            .with_context(|| format!("{}: K{}", path.display(), i + 1))
+        Intrinsics::from_matrix(&gctnet::nalgebra::Matrix3::from_row_slice(
+            &v[i * 9..i * 9 + 9],
+        ))
+        .with_context(|| format!("{}: K{}", path.display(), i + 1))
     };
     Ok((k(0)?, k(1)?))
 }
@@ -636,15 +632,17 @@ fn infer(args: &InferArgs) -> Result<()> {
     let pruner = if args.no_network {
         None
     } else {
-        Some(load(&args.model)?.with_options(Options {
-            threshold: args.threshold,
-            pose_from: match args.pose {
-                PoseArg::Robust => PoseFrom::Robust(robust),
-                PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(robust),
-                PoseArg::Evaluation => PoseFrom::Evaluation,
-                PoseArg::Inliers => PoseFrom::Inliers,
-            },
-        }))
+        Some(
+            load(&args.model)?
+                .epipolar_threshold(args.threshold)
+                .pose(match args.pose {
+                    PoseArg::Robust => PoseFrom::Robust(robust),
+                    PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(robust),
+                    PoseArg::Evaluation => PoseFrom::Evaluation,
+                    PoseArg::Inliers => PoseFrom::Inliers,
+                })
+                .build()?,
+        )
     };
     let (results, failures) = infer_all(args, k.as_ref(), pruner.as_ref(), &robust);
     if !results.is_empty() || failures.is_empty() {

@@ -14,8 +14,8 @@
 //! costs more than the one given.
 //!
 //! ```
-//! use gctnet::geometry::{refine_pose, Loss, Pose, RefineOptions};
-//! # fn demo(corr: &[[f64; 4]], pose: &Pose) -> Result<(), gctnet::geometry::GeometryError> {
+//! use gctnet_geometry::{refine_pose, Loss, Pose, RefineOptions};
+//! # fn demo(corr: &[[f64; 4]], pose: &Pose) -> Result<(), gctnet_geometry::GeometryError> {
 //! let refined = refine_pose(corr, None, pose, &RefineOptions::new(Loss::Cauchy { scale: 1e-3 }))?;
 //! println!("cost {} -> {}, t = {}", refined.initial_cost, refined.cost, refined.pose.t);
 //! # Ok(()) }

@@ -2,6 +2,7 @@
 //! goldens, and every kind of bad input gives a one-line error and the documented exit
 //! code (0 success, 1 runtime error, 2 usage error), never a panic.
 
+#[path = "../../../tests/common/mod.rs"]
 mod common;
 
 use std::path::{Path, PathBuf};

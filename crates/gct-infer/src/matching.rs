@@ -7,12 +7,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, Result};
-use candle_core::{Device, Tensor};
 use clap::Args;
+use gctnet::candle_core::{Device, Tensor};
 use gctnet::geometry::{normalize_correspondences, Intrinsics, RobustOptions};
 use gctnet::io::{write_npz, Array, ArrayData};
 use gctnet::matching::{self, draw, GrayImage, ImageMatches, Keypoint, MatchOptions};
-use gctnet::{Options, PoseFrom, Pruned, Trace};
+use gctnet::{PoseFrom, Pruned};
 use serde_json::{json, Value};
 
 use crate::output::{self, PairOutput};
@@ -287,9 +287,9 @@ fn write_result(path: &Path, p: &PairOutput, x: &MatchExtras) -> Result<()> {
 }
 
 fn pose_caption(p: &PairOutput, pruned: &Pruned) -> String {
-    match &pruned.pose {
+    match pruned.pose() {
         Some(pose) => {
-            let rot = nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
+            let rot = gctnet::nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
             let t = pose.pose.t;
             format!(
                 "pose ({}): rotation {:.2} deg, t = [{:+.3} {:+.3} {:+.3}]",
@@ -309,10 +309,10 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     let options = check_flags(args)?;
     let given = given_intrinsics(args)?;
     let (pose_from, pose_name) = pose_from();
-    let pruner = load(&args.model)?.with_options(Options {
-        threshold: args.threshold,
-        pose_from,
-    });
+    let pruner = load(&args.model)?
+        .epipolar_threshold(args.threshold)
+        .pose(pose_from)
+        .build()?;
     let mut timing = Timing { stages: Vec::new() };
     let (img1, img2, grey1, grey2) = timing.time("decode", || {
         let img1 = matching::open_image(&args.image1)?;
@@ -358,7 +358,7 @@ pub fn run(args: &MatchArgs) -> Result<()> {
             (1, corr.len(), 4),
             &Device::Cpu,
         )?;
-        Ok(pruner.forward(&x, &Trace::off())?)
+        Ok(pruner.forward(&x)?)
     })?;
     let result = timing
         .time("pose", || Ok(pruner.decide(&out, 0, &corr)?))
@@ -370,12 +370,12 @@ pub fn run(args: &MatchArgs) -> Result<()> {
         pose_from: pose_name,
         robust: match pose_from {
             PoseFrom::Robust(o) | PoseFrom::RobustPrefiltered(o) => Some(o),
-            PoseFrom::Evaluation | PoseFrom::Inliers => None,
+            _ => None,
         },
         result: output::Outcome::Network(Box::new(result.clone())),
     };
     if let Some(path) = &args.draw {
-        let mask = &result.inlier_mask;
+        let mask = &result.inlier_mask();
         let density = draw::DrawOptions::for_images(&img1, &img2);
         let shown = |want: bool, max: usize| {
             let all = mask.iter().filter(|&&m| m == want).count();
@@ -401,7 +401,7 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                 &img1,
                 &img2,
                 &pixels,
-                &result.inlier_mask,
+                &result.inlier_mask(),
                 &caption,
                 &density,
             );

@@ -1,21 +1,36 @@
 //! Robust essential matrix and pose against closed-form truth and OpenCV.
 //!
 //! The synthetic cases come from `convert/make_robust_cases.py` (see
-//! `testdata/robust/manifest.json`): `cargo test --release --test robust -- --nocapture`
-//! prints the accuracy table next to OpenCV's on the same correspondences.
+//! `testdata/robust/manifest.json`): `cargo test --release -p gctnet-geometry robust --
+//! --nocapture` prints the accuracy table next to OpenCV's on the same correspondences.
+//! Unit tests, so that the search's parts (samplers, scorer, SPRT, local optimisation)
+//! are tested without being public.
 
 use std::path::PathBuf;
 
-use gctnet::geometry::robust::{
+use nalgebra::{Matrix3, Vector3};
+
+use super::{
     five_point, five_point_essentials, in_front, iterations_needed, iterations_needed_sprt,
     local_optimisation, oriented_epipolar, Model, OrderedSampler, Sampler, Scorer, Sprt,
     UniformSampler, MAX_SOLUTIONS, SAMPLE_SIZE,
 };
-mod common;
+use crate::*;
 
-use common::{npz_read as read, Npz};
-use gctnet::geometry::*;
-use nalgebra::{Matrix3, Vector3};
+type Npz = npyz::npz::NpzArchive<std::io::BufReader<std::fs::File>>;
+
+/// The repository's `testdata/`, shared by the crates of the workspace.
+fn testdata() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../testdata")
+}
+
+fn read<T: npyz::Deserialize>(npz: &mut Npz, name: &str) -> Vec<T> {
+    npz.by_name(name)
+        .unwrap_or_else(|e| panic!("{name}: {e}"))
+        .unwrap_or_else(|| panic!("no array {name}"))
+        .into_vec::<T>()
+        .unwrap_or_else(|e| panic!("{name}: {e}"))
+}
 
 struct Cases {
     npz: Npz,
@@ -23,7 +38,7 @@ struct Cases {
 
 impl Cases {
     fn open() -> Self {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata/robust/cases.npz");
+        let path = testdata().join("robust/cases.npz");
         let npz = npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
             panic!("{}: {e} (run convert/make_robust_cases.py)", path.display())
         });
@@ -71,7 +86,7 @@ fn robust_cases() -> Vec<RobustCase> {
     let t = c.f64s("t_gt");
     let ransac = c.f64s("ransac_err_deg");
     let accurate = c.f64s("usac_accurate_err_deg");
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata/robust/poselib.npz");
+    let path = testdata().join("robust/poselib.npz");
     let mut poselib = npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
         panic!(
             "{}: {e} (run convert/make_robust_poselib.py)",
@@ -420,7 +435,7 @@ fn short_and_degenerate_input_is_an_error() {
     ));
     for bad in [
         RobustOptions {
-            threshold: 0.0,
+            sampson_threshold: 0.0,
             ..opts
         },
         RobustOptions {
@@ -454,7 +469,7 @@ fn local_optimisation_improves_minimal_models() {
     // construction) and the pose error (what it is for).
     let (mut before, mut after) = (Vec::new(), Vec::new());
     for c in robust_cases() {
-        let scorer = Scorer::new(&c.corr, RobustOptions::default().threshold);
+        let scorer = Scorer::new(&c.corr, RobustOptions::default().sampson_threshold);
         let inl: Vec<usize> = (0..c.corr.len()).filter(|&k| c.is_inlier[k]).collect();
         let sample = [inl[0], inl[1], inl[2], inl[3], inl[4]];
         let mut cands = Vec::new();
@@ -493,7 +508,7 @@ fn local_optimisation_improves_minimal_models() {
 /// first camera and in front of the second, a rotation up to ~30 degrees about a random axis, a unit baseline) and
 /// the true E, unit norm.
 fn random_minimal_sample(rng: &mut rand::rngs::StdRng) -> ([Correspondence; 5], Matrix3<f64>) {
-    use rand::RngExt;
+    use rand::Rng;
     let mut unit = || rng.random_range(-1.0..1.0);
     let r = nalgebra::Rotation3::new(Vector3::new(unit(), unit(), unit()) * 0.5).into_inner();
     let t = Vector3::new(unit(), unit(), unit()).normalize();
