@@ -155,7 +155,7 @@ pub enum InputError {
     },
     /// A coordinate far outside the camera-normalised range
     /// ([`crate::model::PIXEL_LIKE_MAGNITUDE`]): pixel coordinates, most likely.
-    #[error("correspondence {index} of pair {pair} has coordinate {shown}, far outside the camera-normalised range (|x| <= {limit}, a 179 degree field of view): {hint}", limit = crate::model::PIXEL_LIKE_MAGNITUDE, shown = short(*.value), hint = not_normalised_hint(*.value))]
+    #[error("correspondence {index} of pair {pair} has coordinate {shown}, far outside the camera-normalised range (|x| <= {limit}, a 179 degree field of view): {hint}", limit = crate::model::constants::PIXEL_LIKE_MAGNITUDE, shown = short(*.value), hint = not_normalised_hint(*.value))]
     NotNormalised {
         /// The pair within the batch.
         pair: usize,

@@ -6,9 +6,9 @@
 //! with no Python at run time.
 //!
 //! - [`Pruner`] (in [`api`]): load once, prune many; what a matcher calls.
-//! - [`model`]: the network, one module per block family of the architecture spec: the
-//!   fused CPU engine, and [`model::candle`], the same graph in candle ops for any candle
-//!   device (select with [`Backend`]).
+//! - [`model`]: the network, one module per block family of the architecture spec, in two
+//!   backends: [`model::fused`], the fused CPU engine, and [`model::candle`], the same
+//!   graph in candle ops for any candle device (select with [`Backend`]).
 //! - [`geometry`]: eight-point, epipolar distances, pose with OpenCV `recoverPose`
 //!   semantics, pose-error metrics; f64, no candle.
 //! - [`weights`]: checked safetensors loading; [`io`]: `.npy`/`.npz`.

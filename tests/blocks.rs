@@ -61,7 +61,7 @@ impl Fed<'_> {
     }
 }
 
-/// The checks of every block, for the modules under `$model` (`gctnet::model` for the
+/// The checks of every block, for the modules under `$model` (`gctnet::model::fused` for the
 /// fused engine, `gctnet::model::candle` for the candle graph).
 macro_rules! block_checks {
     ($name:ident, $model:path) => {
@@ -236,7 +236,7 @@ macro_rules! block_checks {
     };
 }
 
-block_checks!(fused, gctnet::model);
+block_checks!(fused, gctnet::model::fused);
 block_checks!(candle, gctnet::model::candle);
 
 fn every_block_fed_its_golden_input(precision: &'static str, tol: f64) {

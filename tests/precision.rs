@@ -191,7 +191,7 @@ fn amx_kernel_bf16_against_the_float64_reference() {
 }
 
 /// AMX and the emulation compute the same exact products and differ only in the order of
-/// f32 additions (the kernel tests in `model::cpu::amx` hold both to the exact sum).
+/// f32 additions (the kernel tests in `model::fused::kernels::bf16` hold both to the exact sum).
 /// Through the whole network those differences move discrete choices (kNN neighbours,
 /// kept sets) as the f32-vs-bf16 differences do, so the two kernels agree here as closely
 /// as either agrees with the reference. Measured, three terms: `w0` 0.026 apart on

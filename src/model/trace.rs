@@ -10,8 +10,6 @@ use std::time::{Duration, Instant};
 
 use candle_core::{Result, Tensor};
 
-use super::cpu::{Mat, Real};
-
 /// The times at which named steps were ready, in order.
 type Marks = Rc<RefCell<Vec<(String, Instant)>>>;
 
@@ -117,11 +115,6 @@ impl Trace {
             self.mark(name);
         }
         Ok(())
-    }
-
-    /// Records one pair's matrix as `[1, R, C]`.
-    pub(crate) fn record_mat<T: Real>(&self, name: &str, m: &Mat<T>) -> Result<()> {
-        self.record_with(name, || m.to_tensor())
     }
 
     /// Runs `f` for each of `b` pairs. When recording, each pair records into its own

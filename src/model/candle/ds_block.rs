@@ -7,8 +7,10 @@ use super::gcet::Gcet;
 use super::gcgt::Gcgt;
 use super::layers::ResNetStack;
 use super::nn::{gather_columns, gather_rows, top_k, Conv1x1, ConvBn};
-use crate::model::ds_block::DsOutput;
-use crate::model::{Config, Trace};
+use crate::model::config::Config;
+use crate::model::keys;
+use crate::model::output::DsOutput;
+use crate::model::trace::Trace;
 
 /// One DS block (`ds_0` or `ds_1`).
 #[derive(Debug, Clone)]
@@ -35,14 +37,15 @@ impl DsBlock {
     /// `in_channels` is 4 for `ds_0` and 6 for `ds_1` (`Config::input_channels`).
     pub fn new(vb: VarBuilder, cfg: &Config, in_channels: usize) -> Result<Self> {
         let c = cfg.channels;
+        let k = keys::DsBlock::new(&vb);
         Ok(Self {
-            conv: ConvBn::new(vb.pp("conv").pp(0), vb.pp("conv").pp(1), in_channels, c)?,
-            res_module1: ResNetStack::new(vb.pp("res_module1"), c, cfg.res_blocks)?,
-            gc: Gcet::new(vb.pp("gc"), cfg)?,
-            res_module2: ResNetStack::new(vb.pp("res_module2"), c, cfg.res_blocks)?,
-            gsg: Gcgt::new(vb.pp("gsg"), cfg)?,
-            linear_0: Conv1x1::new(vb.pp("linear_0"), c, 1)?,
-            linear_1: Conv1x1::new(vb.pp("linear_1"), c, 1)?,
+            conv: ConvBn::new(k.conv.conv, k.conv.bn, in_channels, c)?,
+            res_module1: ResNetStack::new(k.res_module1, c, cfg.res_blocks)?,
+            gc: Gcet::new(k.gc, cfg)?,
+            res_module2: ResNetStack::new(k.res_module2, c, cfg.res_blocks)?,
+            gsg: Gcgt::new(k.gsg, cfg)?,
+            linear_0: Conv1x1::new(k.linear_0, c, 1)?,
+            linear_1: Conv1x1::new(k.linear_1, c, 1)?,
             keep_rate: cfg.keep_rate,
             sample_rate: cfg.sample_rate,
         })

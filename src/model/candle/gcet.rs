@@ -9,7 +9,9 @@ use candle_nn::VarBuilder;
 
 use super::layers::{Aff, ConvGroup, Interaction, ResNetBlock};
 use super::nn::{top_k, Conv1x1};
-use crate::model::{Config, Trace};
+use crate::model::config::Config;
+use crate::model::keys;
+use crate::model::trace::Trace;
 
 /// The `k` nearest neighbours of each point of `f [B, C, N]` in feature space, nearest
 /// first, `u32 [B, N, k]`, from one matrix product and a top-k per row. Each distance is
@@ -96,28 +98,29 @@ impl Gcet {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let (c, m) = (cfg.channels, cfg.gcet_clusters);
-        let conv = vb.pp("conv");
-        let inter = |name: &str| Interaction::new(vb.pp(name), c, cfg.attention_reduction);
-        let aff = |name: &str| Aff::new(vb.pp(name), c, cfg.aff_reduction);
-        let group = |name: &str| ConvGroup::new(vb.pp(name), c, m);
+        let keys = keys::Gcet::new(&vb);
+        let inter = |vb| Interaction::new(vb, c, cfg.attention_reduction);
+        let aff = |vb| Aff::new(vb, c, cfg.aff_reduction);
+        let group = |vb| ConvGroup::new(vb, c, m);
+        let (conv0, conv3) = (&keys.conv0, &keys.conv3);
         Ok(Self {
             k: cfg.k,
-            conv0: Conv1x1::load(&conv.pp(0), Some(&conv.pp(1)), 2 * c, 2 * c, 3)?,
-            conv3: Conv1x1::load(&conv.pp(3), Some(&conv.pp(4)), 2 * c, 2 * c, 3)?,
-            change1: ResNetBlock::new(vb.pp("change1"), 2 * c, c, true)?,
-            mlp1: ResNetBlock::new(vb.pp("mlp1"), 2 * c, 2 * c, true)?,
-            change2: ResNetBlock::new(vb.pp("change2"), 2 * c, c, true)?,
-            conv_group1: group("conv_group1")?,
-            conv_group2: group("conv_group2")?,
-            conv_group3: group("conv_group3")?,
-            conv_group4: group("conv_group4")?,
-            inter1: inter("inter1")?,
-            inter2: inter("inter2")?,
-            intra1: inter("intra1")?,
-            intra2: inter("intra2")?,
-            aff1: aff("aff1")?,
-            aff2: aff("aff2")?,
-            aff3: aff("aff3")?,
+            conv0: Conv1x1::load(&conv0.conv, Some(&conv0.bn), 2 * c, 2 * c, 3)?,
+            conv3: Conv1x1::load(&conv3.conv, Some(&conv3.bn), 2 * c, 2 * c, 3)?,
+            change1: ResNetBlock::new(keys.change1, 2 * c, c, true)?,
+            mlp1: ResNetBlock::new(keys.mlp1, 2 * c, 2 * c, true)?,
+            change2: ResNetBlock::new(keys.change2, 2 * c, c, true)?,
+            conv_group1: group(keys.conv_group1)?,
+            conv_group2: group(keys.conv_group2)?,
+            conv_group3: group(keys.conv_group3)?,
+            conv_group4: group(keys.conv_group4)?,
+            inter1: inter(keys.inter1)?,
+            inter2: inter(keys.inter2)?,
+            intra1: inter(keys.intra1)?,
+            intra2: inter(keys.intra2)?,
+            aff1: aff(keys.aff1)?,
+            aff2: aff(keys.aff2)?,
+            aff3: aff(keys.aff3)?,
         })
     }
 

@@ -7,8 +7,10 @@ use candle_nn::{Linear, VarBuilder};
 
 use super::layers::{Aff, ConvGroup};
 use super::nn::{instance_norm, linear, BatchNorm, Conv1x1, LayerNorm};
-use crate::model::layers::IN_EPS_GROUP;
-use crate::model::{Config, Trace};
+use crate::model::config::Config;
+use crate::model::constants::IN_EPS_GROUP;
+use crate::model::keys;
+use crate::model::trace::Trace;
 
 /// One transformer layer (4 heads in the released model), no dropout (key prefix
 /// `gsg.transformer`): queries from `x`, keys and values from `y`, post-norm residuals.
@@ -28,19 +30,17 @@ pub struct TransformerLayer {
 impl TransformerLayer {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, d: usize, heads: usize) -> Result<Self> {
-        let att = vb.pp("attention");
-        let proj = att.pp("attention");
-        let out = vb.pp("output");
+        let k = keys::TransformerLayer::new(&vb);
         Ok(Self {
             heads,
-            proj_q: linear(proj.pp("proj_q"), d, d)?,
-            proj_k: linear(proj.pp("proj_k"), d, d)?,
-            proj_v: linear(proj.pp("proj_v"), d, d)?,
-            linear: linear(att.pp("linear"), d, d)?,
-            norm: LayerNorm::new(att.pp("norm"), d)?,
-            expand: linear(out.pp("expand"), d, 2 * d)?,
-            squeeze: linear(out.pp("squeeze"), 2 * d, d)?,
-            out_norm: LayerNorm::new(out.pp("norm"), d)?,
+            proj_q: linear(k.proj_q, d, d)?,
+            proj_k: linear(k.proj_k, d, d)?,
+            proj_v: linear(k.proj_v, d, d)?,
+            linear: linear(k.linear, d, d)?,
+            norm: LayerNorm::new(k.norm, d)?,
+            expand: linear(k.expand, d, 2 * d)?,
+            squeeze: linear(k.squeeze, 2 * d, d)?,
+            out_norm: LayerNorm::new(k.out_norm, d)?,
         })
     }
 
@@ -98,21 +98,21 @@ impl Gcgt {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
         let (c, m) = (cfg.channels, cfg.gcgt_clusters);
-        let group = |name: &str| ConvGroup::new(vb.pp(name), c, m);
-        let (conv1, conv2, conv3) = (vb.pp("conv1"), vb.pp("conv2"), vb.pp("conv3"));
+        let k = keys::Gcgt::new(&vb);
+        let group = |vb| ConvGroup::new(vb, c, m);
         Ok(Self {
-            transformer: TransformerLayer::new(vb.pp("transformer"), c, cfg.heads)?,
-            conv_group1: group("conv_group1")?,
-            conv_group2: group("conv_group2")?,
-            conv_group3: group("conv_group3")?,
-            conv1_bn: BatchNorm::new(conv1.pp(1), c)?,
-            conv1_conv: Conv1x1::new(conv1.pp(3), c, c)?,
-            conv2_bn: BatchNorm::new(conv2.pp(0), m)?,
-            conv2_conv: Conv1x1::new(conv2.pp(2), m, m)?,
-            conv3_bn: BatchNorm::new(conv3.pp(2), c)?,
-            conv3_conv: Conv1x1::new(conv3.pp(4), c, c)?,
-            aff1: Aff::new(vb.pp("aff1"), c, cfg.aff_reduction)?,
-            aff2: Aff::new(vb.pp("aff2"), c, cfg.aff_reduction)?,
+            transformer: TransformerLayer::new(k.transformer, c, cfg.heads)?,
+            conv_group1: group(k.conv_group1)?,
+            conv_group2: group(k.conv_group2)?,
+            conv_group3: group(k.conv_group3)?,
+            conv1_bn: BatchNorm::new(k.conv1_bn, c)?,
+            conv1_conv: Conv1x1::new(k.conv1_conv, c, c)?,
+            conv2_bn: BatchNorm::new(k.conv2_bn, m)?,
+            conv2_conv: Conv1x1::new(k.conv2_conv, m, m)?,
+            conv3_bn: BatchNorm::new(k.conv3_bn, c)?,
+            conv3_conv: Conv1x1::new(k.conv3_conv, c, c)?,
+            aff1: Aff::new(k.aff1, c, cfg.aff_reduction)?,
+            aff2: Aff::new(k.aff2, c, cfg.aff_reduction)?,
         })
     }
 

@@ -8,8 +8,12 @@ use candle_nn::VarBuilder;
 use super::ds_block::DsBlock;
 use super::nn::Conv1x1;
 use crate::error::Result;
-use crate::model::gctnet::{geometric_step, validate_input};
-use crate::model::{Config, ForwardOutput, Trace};
+use crate::model::config::Config;
+use crate::model::geometric_step::geometric_step;
+use crate::model::input::validate_input;
+use crate::model::keys;
+use crate::model::output::ForwardOutput;
+use crate::model::trace::Trace;
 
 /// The whole network on one candle device.
 #[derive(Debug, Clone)]
@@ -29,10 +33,11 @@ impl GctNet {
     /// Builds the network from a [`VarBuilder`] rooted at the checkpoint's top level; it
     /// computes in the builder's dtype on the builder's device.
     pub fn new(vb: VarBuilder, config: &Config) -> CandleResult<Self> {
+        let k = keys::GctNet::new(&vb);
         Ok(Self {
-            ds_0: DsBlock::new(vb.pp("ds_0"), config, config.input_channels[0])?,
-            ds_1: DsBlock::new(vb.pp("ds_1"), config, config.input_channels[1])?,
-            linear: Conv1x1::new(vb.pp("linear"), config.channels, 2)?,
+            ds_0: DsBlock::new(k.ds_0, config, config.input_channels[0])?,
+            ds_1: DsBlock::new(k.ds_1, config, config.input_channels[1])?,
+            linear: Conv1x1::new(k.linear, config.channels, 2)?,
             config: config.clone(),
             dtype: vb.dtype(),
             device: vb.device().clone(),

@@ -8,7 +8,8 @@ use candle_nn::ops::{sigmoid, softmax_last_dim};
 use candle_nn::VarBuilder;
 
 use super::nn::{instance_norm, BatchNorm, Conv1x1, ConvBn};
-use crate::model::layers::{IN_EPS, IN_EPS_GROUP};
+use crate::model::constants::{IN_EPS, IN_EPS_GROUP};
+use crate::model::keys;
 
 /// ResNetBlock(in, out, pre): keys `right.0`, `left.0` conv, `left.1` IN, `left.2` BN,
 /// `left.3` ReLU, `left.4` conv, `left.5` IN, `left.6` BN. The instance norms run over all
@@ -25,24 +26,23 @@ pub struct ResNetBlock {
 impl ResNetBlock {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize, pre: bool) -> Result<Self> {
-        let r = vb.pp("right").pp(0);
+        let k = keys::ResNetBlock::new(&vb);
         let right = if pre {
-            Some(Conv1x1::new(r, in_channels, out_channels)?)
+            Some(Conv1x1::new(k.right, in_channels, out_channels)?)
         } else {
             // Present in the checkpoint even when the shortcut is the identity: read (so
             // its shape is checked) and dropped.
-            if r.contains_tensor("weight") || r.contains_tensor("bias") {
-                Conv1x1::new(r, in_channels, out_channels)?;
+            if k.right.contains_tensor("weight") || k.right.contains_tensor("bias") {
+                Conv1x1::new(k.right, in_channels, out_channels)?;
             }
             None
         };
-        let left = vb.pp("left");
         Ok(Self {
             right,
-            conv0: Conv1x1::new(left.pp(0), in_channels, out_channels)?,
-            bn2: BatchNorm::new(left.pp(2), out_channels)?,
-            conv4: Conv1x1::new(left.pp(4), out_channels, out_channels)?,
-            bn6: BatchNorm::new(left.pp(6), out_channels)?,
+            conv0: Conv1x1::new(k.conv0, in_channels, out_channels)?,
+            bn2: BatchNorm::new(k.bn2, out_channels)?,
+            conv4: Conv1x1::new(k.conv4, out_channels, out_channels)?,
+            bn6: BatchNorm::new(k.bn6, out_channels)?,
         })
     }
 }
@@ -71,7 +71,7 @@ impl ResNetStack {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, blocks: usize) -> Result<Self> {
         let blocks = (0..blocks)
-            .map(|i| ResNetBlock::new(vb.pp(i), channels, channels, false))
+            .map(|i| ResNetBlock::new(keys::resnet_stack_block(&vb, i), channels, channels, false))
             .collect::<Result<_>>()?;
         Ok(Self { blocks })
     }
@@ -98,12 +98,12 @@ impl Aff {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
-        let (l, g) = (vb.pp("local_att"), vb.pp("global_att"));
+        let k = keys::Aff::new(&vb);
         Ok(Self {
-            local0: ConvBn::new(l.pp(0), l.pp(1), channels, inner)?,
-            local3: ConvBn::new(l.pp(3), l.pp(4), inner, channels)?,
-            global1: ConvBn::new(g.pp(1), g.pp(2), channels, inner)?,
-            global4: ConvBn::new(g.pp(4), g.pp(5), inner, channels)?,
+            local0: ConvBn::new(k.local0.conv, k.local0.bn, channels, inner)?,
+            local3: ConvBn::new(k.local3.conv, k.local3.bn, inner, channels)?,
+            global1: ConvBn::new(k.global1.conv, k.global1.bn, channels, inner)?,
+            global4: ConvBn::new(k.global4.conv, k.global4.bn, inner, channels)?,
         })
     }
 
@@ -137,15 +137,14 @@ impl Interaction {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
-        let seq = |name: &str, out: usize| {
-            ConvBn::new(vb.pp(name).pp(0), vb.pp(name).pp(1), channels, out)
-        };
+        let k = keys::Interaction::new(&vb);
+        let seq = |s: keys::ConvBn, out: usize| ConvBn::new(s.conv, s.bn, channels, out);
         Ok(Self {
-            attq: seq("attq", inner)?,
-            attk: seq("attk", inner)?,
-            attv: seq("attv", channels)?,
-            conv: seq("conv", channels)?,
-            gamma: vb.get(1, "gamma")?,
+            attq: seq(k.attq, inner)?,
+            attk: seq(k.attk, inner)?,
+            attv: seq(k.attv, channels)?,
+            conv: seq(k.conv, channels)?,
+            gamma: k.gamma.get(1)?,
         })
     }
 
@@ -174,9 +173,10 @@ pub struct ConvGroup {
 impl ConvGroup {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
+        let k = keys::ConvGroup::new(&vb);
         Ok(Self {
-            bn: BatchNorm::new(vb.pp(1), channels)?,
-            conv: Conv1x1::new(vb.pp(3), channels, clusters)?,
+            bn: BatchNorm::new(k.bn, channels)?,
+            conv: Conv1x1::new(k.conv, channels, clusters)?,
         })
     }
 

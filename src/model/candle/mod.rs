@@ -3,7 +3,7 @@
 //! `docs/architecture.md` describes it, on any candle device: the CPU, and CUDA or Metal with
 //! the `cuda` or `metal` feature.
 //!
-//! This is the readable, architecture-shaped path; the fused CPU engine ([`super::GctNet`]) is the
+//! This is the readable, architecture-shaped path; the fused CPU engine ([`super::fused`]) is the
 //! fast one behind the same names (`Gcet`, `ResNetBlock`, ...), and both pass the same
 //! parity tests. Each module is built with `new(vb, ..)` from a [`candle_nn::VarBuilder`]
 //! rooted at its checkpoint prefix (the checkpoint's own key names, no mapping) and applied

@@ -10,8 +10,8 @@
 use candle_core::{Module, Result, Shape, Tensor, D};
 use candle_nn::VarBuilder;
 
-use crate::model::cpu::values;
-use crate::model::nn::{bn_affine, fold_rows};
+use crate::model::batch_norm::{bn_affine, fold_rows};
+use crate::model::host::values;
 
 /// `values` (computed in f64 on the host) as a tensor of `shape` in the builder's dtype, on
 /// its device.

@@ -8,7 +8,8 @@
 //! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
 //! than the arithmetic (bench/README.md, "Profile").
 
-mod amx;
+mod affine;
+mod bf16;
 mod edges;
 mod elementwise;
 mod exp;
@@ -21,15 +22,16 @@ mod simd;
 mod softmax;
 mod topk;
 
-pub use amx::{
+pub use affine::{affine, affine_rows_into, affine_t};
+pub use bf16::{
     amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
 };
 pub use edges::{edge_differences, max_over_neighbours, relu_centre_minus_taps, Neighbours};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
-pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
+pub use matmul::{matmul, matmul_into_with};
 pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
-pub use param::{values, Buf, Real};
+pub use param::{Buf, Real};
 pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
 pub use softmax::softmax_rows;

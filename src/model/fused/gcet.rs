@@ -16,10 +16,14 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::cpu::{self, matmul_into_with, simd, top_k_of, Mat, Real, Scratch, View};
+use super::kernels::{self, matmul_into_with, simd, top_k_of, Mat, Real, Scratch, View};
 use super::layers::{expect_channels, Aff, ConvGroup, Edges, Interaction, ResNetBlock};
-use super::nn::{dispatch, fold_rows, Conv1x1, EdgeConv};
-use super::{Config, Trace};
+use super::nn::{dispatch, Conv1x1, EdgeConv, RecordMat};
+use crate::model::batch_norm::{bn_affine, fold_rows};
+use crate::model::config::Config;
+use crate::model::host::values;
+use crate::model::keys;
+use crate::model::trace::Trace;
 
 /// kNN of the columns of one pair's `f [C, N]`, `N * k` indices. Rows of the distance
 /// matrix are computed in blocks and reduced to their top k at once, so memory stays
@@ -125,10 +129,9 @@ pub fn graph(f: &Tensor, idx: &Tensor) -> Result<Graph> {
 /// stored `[(I, g), N]`, i.e. row `i * 3 + g`, so that the checkpoint's `[O, I, 1, 3]`
 /// weight is already the `[O, I * 3]` left operand of one matrix product.
 fn conv1x3(vb: &VarBuilder, bn: &VarBuilder, channels: usize) -> Result<Conv1x1> {
-    let w = cpu::values(&vb.get((channels, channels, 1, 3), "weight")?)?;
-    let mut b = cpu::values(&vb.get(channels, "bias")?)?;
-    let mut w = w;
-    let (s, t) = super::nn::bn_affine(bn, channels)?;
+    let mut w = values(&vb.get((channels, channels, 1, 3), "weight")?)?;
+    let mut b = values(&vb.get(channels, "bias")?)?;
+    let (s, t) = bn_affine(bn, channels)?;
     fold_rows(&mut w, &mut b, channels * 3, &s, &t);
     Conv1x1::from_f64(&w, &b, channels * 3, vb.dtype())
 }
@@ -177,29 +180,32 @@ impl Gcet {
         let c = cfg.channels;
         let m = cfg.gcet_clusters;
         let dtype = vb.dtype();
-        let conv = vb.pp("conv");
-        let c0 = conv.pp(0);
-        let w0 = cpu::values(&c0.get((2 * c, 2 * c, 1, 3), "weight")?)?;
-        let b0 = cpu::values(&c0.get(2 * c, "bias")?)?;
-        let bn1 = super::nn::bn_affine(&conv.pp(1), 2 * c)?;
+        let keys = keys::Gcet::new(&vb);
+        let c0 = &keys.conv0.conv;
+        let w0 = values(&c0.get((2 * c, 2 * c, 1, 3), "weight")?)?;
+        let b0 = values(&c0.get(2 * c, "bias")?)?;
+        let bn1 = bn_affine(&keys.conv0.bn, 2 * c)?;
+        let inter = |vb| Interaction::new(vb, c, cfg.attention_reduction);
+        let aff = |vb| Aff::new(vb, c, cfg.aff_reduction);
+        let group = |vb| ConvGroup::new(vb, c, m);
         Ok(Self {
             k: cfg.k,
             conv0: EdgeConv::new(&w0, &b0, c, 3, Some(bn1), dtype)?,
-            conv3: conv1x3(&conv.pp(3), &conv.pp(4), 2 * c)?,
-            change1: ResNetBlock::new(vb.pp("change1"), 2 * c, c, true)?,
-            mlp1: ResNetBlock::on_edges(vb.pp("mlp1"), c)?,
-            change2: ResNetBlock::new(vb.pp("change2"), 2 * c, c, true)?,
-            conv_group1: ConvGroup::new(vb.pp("conv_group1"), c, m)?,
-            conv_group2: ConvGroup::new(vb.pp("conv_group2"), c, m)?,
-            conv_group3: ConvGroup::new(vb.pp("conv_group3"), c, m)?,
-            conv_group4: ConvGroup::new(vb.pp("conv_group4"), c, m)?,
-            inter1: Interaction::new(vb.pp("inter1"), c, cfg.attention_reduction)?,
-            inter2: Interaction::new(vb.pp("inter2"), c, cfg.attention_reduction)?,
-            intra1: Interaction::new(vb.pp("intra1"), c, cfg.attention_reduction)?,
-            intra2: Interaction::new(vb.pp("intra2"), c, cfg.attention_reduction)?,
-            aff1: Aff::new(vb.pp("aff1"), c, cfg.aff_reduction)?,
-            aff2: Aff::new(vb.pp("aff2"), c, cfg.aff_reduction)?,
-            aff3: Aff::new(vb.pp("aff3"), c, cfg.aff_reduction)?,
+            conv3: conv1x3(&keys.conv3.conv, &keys.conv3.bn, 2 * c)?,
+            change1: ResNetBlock::new(keys.change1, 2 * c, c, true)?,
+            mlp1: ResNetBlock::on_edges(keys.mlp1, c)?,
+            change2: ResNetBlock::new(keys.change2, 2 * c, c, true)?,
+            conv_group1: group(keys.conv_group1)?,
+            conv_group2: group(keys.conv_group2)?,
+            conv_group3: group(keys.conv_group3)?,
+            conv_group4: group(keys.conv_group4)?,
+            inter1: inter(keys.inter1)?,
+            inter2: inter(keys.inter2)?,
+            intra1: inter(keys.intra1)?,
+            intra2: inter(keys.intra2)?,
+            aff1: aff(keys.aff1)?,
+            aff2: aff(keys.aff2)?,
+            aff3: aff(keys.aff3)?,
         })
     }
 
@@ -227,7 +233,7 @@ impl Gcet {
                 let (f, idx) = g.pair::<T>(p)?;
                 self.run(&f, &idx, tr)
             })?;
-            cpu::stack(&out)
+            kernels::stack(&out)
         })
     }
 
@@ -263,7 +269,7 @@ impl Gcet {
                     Ok(self.structure_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            cpu::stack(&out)
+            kernels::stack(&out)
         })
     }
 
@@ -278,7 +284,7 @@ impl Gcet {
                     Ok(self.credible_pair(&f, &idx, &Trace::off()))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            cpu::stack(&out)
+            kernels::stack(&out)
         })
     }
 
@@ -289,7 +295,7 @@ impl Gcet {
         trace.mark("conv.0");
         let o = centre.rows;
         // y[o * 3 + g, i] = relu(centre[o, i] - sum_t nb[t * O + o, idx[i, 3g + t]]).
-        let lists = cpu::Neighbours::new(idx, n, k);
+        let lists = kernels::Neighbours::new(idx, n, k);
         let mut y = Scratch::<T>::new(o * 3 * n);
         y.par_chunks_mut(3 * n).enumerate().for_each(|(oc, rows)| {
             let p = centre.row(oc);
@@ -298,14 +304,14 @@ impl Gcet {
                 #[inline(always)]
                 || {
                     for (g, row) in rows.chunks_mut(n).enumerate() {
-                        cpu::relu_centre_minus_taps(row, &lists, p, q, 3 * g);
+                        kernels::relu_centre_minus_taps(row, &lists, p, q, 3 * g);
                     }
                 },
             )
         });
         trace.mark("conv.0.edges");
         let mut an = self.conv3.run(View::dense(&y, o * 3, n));
-        cpu::relu(&mut an);
+        kernels::relu(&mut an);
         trace.mark("conv.3");
         self.change1.run(&an)
     }

@@ -3,7 +3,7 @@
 
 use std::cmp::Ordering;
 
-use candle_core::{DType, Result, Tensor, WithDType};
+use candle_core::{DType, Result, WithDType};
 
 use super::exp::exp_f32;
 
@@ -115,9 +115,4 @@ impl Buf {
             Buf::F64(_) => DType::F64,
         }
     }
-}
-
-/// Reads a parameter tensor as f64 values (its shape is checked by the builder).
-pub fn values(t: &Tensor) -> Result<Vec<f64>> {
-    t.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()
 }

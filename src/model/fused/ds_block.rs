@@ -6,33 +6,15 @@
 use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cpu::{self, Mat, Real, Terms};
 use super::gcet::{knn_pair, Gcet};
 use super::gcgt::Gcgt;
+use super::kernels::{self, Mat, Real, Terms};
 use super::layers::ResNetStack;
-use super::nn::{dispatch, top_k_row, Conv1x1, ConvBn};
-use super::{Config, Trace};
-
-/// What a DS block hands on.
-#[derive(Debug, Clone)]
-pub struct DsOutput {
-    /// First score, `[B, N]`, in input order.
-    pub w0: Tensor,
-    /// Second score, `[B, N]`, in input order.
-    pub w1: Tensor,
-    /// Indices of the guiding sample, `u32 [B, floor(sample_rate N)]`, by descending `w0`.
-    pub sample: Tensor,
-    /// Indices kept, `u32 [B, floor(keep_rate N)]`, by descending `w1`.
-    pub keep: Tensor,
-    /// The kept rows of the input's coordinates, `[B, N', 4]`.
-    pub x_kept: Tensor,
-    /// `w0` and `w1` of the kept points, in `keep` order, `[B, N']`.
-    pub w0_kept: Tensor,
-    /// `w1` of the kept points, in `keep` order (the sorted top values), `[B, N']`.
-    pub w1_kept: Tensor,
-    /// GCGT's output features of the kept points, `[B, C, N']`.
-    pub features_kept: Tensor,
-}
+use super::nn::{dispatch, top_k_row, Conv1x1, ConvBn, RecordMat};
+use crate::model::config::Config;
+use crate::model::keys;
+use crate::model::output::DsOutput;
+use crate::model::trace::Trace;
 
 #[derive(Debug, Clone)]
 /// One DS block (`ds_0` or `ds_1`).
@@ -59,28 +41,29 @@ impl DsBlock {
     /// `in_channels` is 4 for `ds_0` and 6 for `ds_1` (`Config::input_channels`).
     pub fn new(vb: VarBuilder, cfg: &Config, in_channels: usize) -> Result<Self> {
         let c = cfg.channels;
+        let k = keys::DsBlock::new(&vb);
         // With one-term bf16 products, the embedding and the first ResNet stack (the layers
         // from the coordinates to the first kNN graph) stay f32: their bf16 rounding moved
         // the first block's kept set by 30 %, and they cost a few percent of the pass
         // (measured: docs/performance.md, "bf16 matrix products").
-        let input_layers = match cpu::bf16_weights_kernel() {
+        let input_layers = match kernels::bf16_weights_kernel() {
             Some((_, Terms::One)) => None,
             other => other,
         };
-        let (conv, res_module1) = cpu::with_bf16_weights(input_layers, || -> Result<_> {
+        let (conv, res_module1) = kernels::with_bf16_weights(input_layers, || -> Result<_> {
             Ok((
-                ConvBn::new(vb.pp("conv").pp(0), vb.pp("conv").pp(1), in_channels, c)?,
-                ResNetStack::new(vb.pp("res_module1"), c, cfg.res_blocks)?,
+                ConvBn::new(k.conv.conv, k.conv.bn, in_channels, c)?,
+                ResNetStack::new(k.res_module1, c, cfg.res_blocks)?,
             ))
         })?;
         Ok(Self {
             conv,
             res_module1,
-            gc: Gcet::new(vb.pp("gc"), cfg)?,
-            res_module2: ResNetStack::new(vb.pp("res_module2"), c, cfg.res_blocks)?,
-            gsg: Gcgt::new(vb.pp("gsg"), cfg)?,
-            linear_0: Conv1x1::new(vb.pp("linear_0"), c, 1)?,
-            linear_1: Conv1x1::new(vb.pp("linear_1"), c, 1)?,
+            gc: Gcet::new(k.gc, cfg)?,
+            res_module2: ResNetStack::new(k.res_module2, c, cfg.res_blocks)?,
+            gsg: Gcgt::new(k.gsg, cfg)?,
+            linear_0: Conv1x1::new(k.linear_0, c, 1)?,
+            linear_1: Conv1x1::new(k.linear_1, c, 1)?,
             keep_rate: cfg.keep_rate,
             sample_rate: cfg.sample_rate,
         })
@@ -107,7 +90,7 @@ impl DsBlock {
             );
         }
         dispatch!(self.conv.dtype(), T => {
-            let x = cpu::mats::<T>(x)?;
+            let x = kernels::mats::<T>(x)?;
             let out = trace.per_pair(b, |p, tr| self.run(&x[p], tr))?;
             DsPair::stack(&out)
         })
@@ -117,7 +100,7 @@ impl DsBlock {
     pub(crate) fn run<T: Real>(&self, x: &Mat<T>, trace: &Trace) -> Result<DsPair<T>> {
         let n = x.rows;
         let mut h = self.conv.run(x.view().t());
-        cpu::relu(&mut h);
+        kernels::relu(&mut h);
         trace.record_mat("conv", &h)?;
         let h = self.res_module1.run(h);
         trace.record_mat("res_module1", &h)?;
@@ -192,10 +175,10 @@ impl<T: Real> DsPair<T> {
             w1: Self::rows(pairs.iter().map(|p| p.w1.clone()))?,
             sample: Self::rows(pairs.iter().map(|p| p.sample.clone()))?,
             keep: Self::rows(pairs.iter().map(|p| p.keep.clone()))?,
-            x_kept: cpu::stack(&pairs.iter().map(|p| p.x_kept.clone()).collect::<Vec<_>>())?,
+            x_kept: kernels::stack(&pairs.iter().map(|p| p.x_kept.clone()).collect::<Vec<_>>())?,
             w0_kept: Self::rows(pairs.iter().map(|p| p.w0_kept.clone()))?,
             w1_kept: Self::rows(pairs.iter().map(|p| p.w1_kept.clone()))?,
-            features_kept: cpu::stack(
+            features_kept: kernels::stack(
                 &pairs
                     .iter()
                     .map(|p| p.features_kept.clone())

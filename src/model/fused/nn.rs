@@ -3,7 +3,7 @@
 //! linear layers, and the discrete selections (top-k, point gathers).
 //!
 //! Each layer keeps its parameters in the network's dtype and runs on one pair at a time
-//! through the kernels of `cpu`; the tensor-level `forward`s loop over the batch. Eval-mode
+//! through `super::kernels`; the tensor-level `forward`s loop over the batch. Eval-mode
 //! batch norms that follow a convolution are folded into it at load (`W' = s W`,
 //! `b' = s b + t`), computed in f64 and rounded once.
 //!
@@ -14,7 +14,10 @@
 use candle_core::{DType, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::cpu::{self, mats, stack, top_k_of, Bf16Weight, Buf, Mat, Real, View};
+use super::kernels::{self, mats, stack, top_k_of, Bf16Weight, Buf, Mat, Real, View};
+use crate::model::batch_norm::{bn_affine, fold_rows};
+use crate::model::host::values;
+use crate::model::trace::Trace;
 
 /// Runs `$body` with `$t` the Rust type of `$dtype` (f32 or f64).
 macro_rules! dispatch {
@@ -56,6 +59,18 @@ pub(crate) fn per_pair2<T: Real>(
     stack(&out)
 }
 
+/// Recording one pair's matrix into a [`Trace`], as `[1, R, C]`.
+pub(crate) trait RecordMat {
+    /// Records `m` under `scope.name`, building the tensor only when recording.
+    fn record_mat<T: Real>(&self, name: &str, m: &Mat<T>) -> Result<()>;
+}
+
+impl RecordMat for Trace {
+    fn record_mat<T: Real>(&self, name: &str, m: &Mat<T>) -> Result<()> {
+        self.record_with(name, || m.to_tensor())
+    }
+}
+
 /// Checks that axis `axis` of the rank-3 `x` has length `want`.
 pub(crate) fn expect_dim(what: &str, x: &Tensor, axis: usize, want: usize) -> Result<()> {
     let dims = x.dims3()?;
@@ -74,27 +89,6 @@ fn buf_len(b: &Buf) -> usize {
         Buf::F32(v) => v.len(),
         Buf::F64(v) => v.len(),
     }
-}
-
-/// Eval batch norm as one scale and one shift per channel, in f64:
-/// `(x - running_mean) / sqrt(running_var + 1e-5) * weight + bias`.
-pub(crate) fn bn_affine(vb: &VarBuilder, channels: usize) -> Result<(Vec<f64>, Vec<f64>)> {
-    const EPS: f64 = 1e-5;
-    let get = |name: &str| cpu::values(&vb.get(channels, name)?);
-    let (w, b) = (get("weight")?, get("bias")?);
-    let (mean, var) = (get("running_mean")?, get("running_var")?);
-    let scale: Vec<f64> = w
-        .iter()
-        .zip(&var)
-        .map(|(w, v)| w / (v + EPS).sqrt())
-        .collect();
-    let shift = b
-        .iter()
-        .zip(&mean)
-        .zip(&scale)
-        .map(|((b, m), s)| b - m * s)
-        .collect();
-    Ok((scale, shift))
 }
 
 /// 1x1 convolution over `[B, C_in, L]`: `y[o, l] = b[o] + sum_i W[o, i] x[i, l]`.
@@ -121,14 +115,14 @@ impl Conv1x1 {
         in_channels: usize,
         out_channels: usize,
     ) -> Result<(Vec<f64>, Vec<f64>)> {
-        let w = cpu::values(&vb.get((out_channels, in_channels, 1, 1), "weight")?)?;
-        let b = cpu::values(&vb.get(out_channels, "bias")?)?;
+        let w = values(&vb.get((out_channels, in_channels, 1, 1), "weight")?)?;
+        let b = values(&vb.get(out_channels, "bias")?)?;
         Ok((w, b))
     }
 
     pub(crate) fn from_f64(w: &[f64], b: &[f64], in_channels: usize, dtype: DType) -> Result<Self> {
         let weight = Buf::new(w, dtype)?;
-        let bf16 = match (&weight, cpu::bf16_weights_kernel()) {
+        let bf16 = match (&weight, kernels::bf16_weights_kernel()) {
             (Buf::F32(w32), Some((kernel, terms))) => {
                 Some(Bf16Weight::new(w32, b.len(), in_channels, kernel, terms))
             }
@@ -162,7 +156,7 @@ impl Conv1x1 {
     }
 
     pub(crate) fn run<T: Real>(&self, x: View<T>) -> Mat<T> {
-        cpu::affine(
+        kernels::affine(
             T::slice(&self.weight),
             self.bf16.as_ref(),
             T::slice(&self.bias),
@@ -172,14 +166,14 @@ impl Conv1x1 {
 
     /// [`Conv1x1::run`] into `dst` (a dense `[out, L]` slice) of the `x [in, L]` whose row `r` `row(r, buf)` writes into
     /// `buf` (`L` long, every element): with bf16 products the rows go straight into the
-    /// product's bf16 operand, `x` never stored (`cpu::affine_rows_into`).
+    /// product's bf16 operand, `x` never stored (`kernels::affine_rows_into`).
     pub(crate) fn run_rows_into<T: Real>(
         &self,
         cols: usize,
         row: impl Fn(usize, &mut [T]) + Sync,
         dst: &mut [T],
     ) {
-        cpu::affine_rows_into(
+        kernels::affine_rows_into(
             dst,
             T::slice(&self.weight),
             self.bf16.as_ref(),
@@ -203,20 +197,12 @@ impl Conv1x1 {
 
     /// `(W x + b)^T`, `[L, out]`.
     pub(crate) fn run_t<T: Real>(&self, x: View<T>) -> Mat<T> {
-        cpu::affine_t(
+        kernels::affine_t(
             T::slice(&self.weight),
             self.bf16.as_ref(),
             T::slice(&self.bias),
             x,
         )
-    }
-}
-
-/// `W <- diag(s) W`, `b <- s b + t` for `W [O, I]` row-major.
-pub(crate) fn fold_rows(w: &mut [f64], b: &mut [f64], inp: usize, s: &[f64], t: &[f64]) {
-    for (o, row) in w.chunks_mut(inp).enumerate() {
-        row.iter_mut().for_each(|v| *v *= s[o]);
-        b[o] = b[o] * s[o] + t[o];
     }
 }
 
@@ -299,12 +285,12 @@ impl BatchNorm {
 
     /// In place on `[C, L]`, optionally followed by ReLU.
     pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>, relu: bool) {
-        cpu::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
+        kernels::scale_rows(x, T::slice(&self.scale), T::slice(&self.shift), relu);
     }
 
     /// Instance norm (eps) of each row, then this batch norm, optionally ReLU.
     pub(crate) fn after_instance_norm<T: Real>(&self, x: &mut Mat<T>, eps: f64, relu: bool) {
-        cpu::norm_rows(x, eps, T::slice(&self.scale), T::slice(&self.shift), relu);
+        kernels::norm_rows(x, eps, T::slice(&self.scale), T::slice(&self.shift), relu);
     }
 
     pub(crate) fn scale<T: Real>(&self) -> &[T] {
@@ -368,14 +354,14 @@ impl LayerNorm {
     pub fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
         let dtype = vb.dtype();
         Ok(Self {
-            weight: Buf::new(&cpu::values(&vb.get(dim, "weight")?)?, dtype)?,
-            bias: Buf::new(&cpu::values(&vb.get(dim, "bias")?)?, dtype)?,
+            weight: Buf::new(&values(&vb.get(dim, "weight")?)?, dtype)?,
+            bias: Buf::new(&values(&vb.get(dim, "bias")?)?, dtype)?,
         })
     }
 
     /// In place on the rows of `[L, d]`.
     pub(crate) fn apply<T: Real>(&self, x: &mut Mat<T>) {
-        cpu::layer_norm_rows(x, Self::EPS, T::slice(&self.weight), T::slice(&self.bias));
+        kernels::layer_norm_rows(x, Self::EPS, T::slice(&self.weight), T::slice(&self.bias));
     }
 }
 
@@ -388,8 +374,8 @@ pub struct Linear {
 impl Linear {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize) -> Result<Self> {
-        let w = cpu::values(&vb.get((out_dim, in_dim), "weight")?)?;
-        let b = cpu::values(&vb.get(out_dim, "bias")?)?;
+        let w = values(&vb.get((out_dim, in_dim), "weight")?)?;
+        let b = values(&vb.get(out_dim, "bias")?)?;
         Ok(Self {
             conv: Conv1x1::from_f64(&w, &b, in_dim, vb.dtype())?,
         })

@@ -9,10 +9,13 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::cpu::{self, matmul_into_with, Mat, Real, View};
-use super::layers::{expect_channels, Aff, ConvGroup, IN_EPS_GROUP};
-use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, LayerNorm, Linear};
-use super::{Config, Trace};
+use super::kernels::{self, matmul_into_with, Mat, Real, View};
+use super::layers::{expect_channels, Aff, ConvGroup};
+use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, LayerNorm, Linear, RecordMat};
+use crate::model::config::Config;
+use crate::model::constants::IN_EPS_GROUP;
+use crate::model::keys;
+use crate::model::trace::Trace;
 
 /// One transformer layer (4 heads in the released model), no dropout (key prefix `gsg.transformer`): queries from
 /// `x`, keys and values from `y`, post-norm residuals.
@@ -33,20 +36,18 @@ pub struct TransformerLayer {
 impl TransformerLayer {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, d: usize, heads: usize) -> Result<Self> {
-        let att = vb.pp("attention");
-        let proj = att.pp("attention");
-        let out = vb.pp("output");
+        let k = keys::TransformerLayer::new(&vb);
         Ok(Self {
             heads,
             dim: d,
-            proj_q: Linear::new(proj.pp("proj_q"), d, d)?,
-            proj_k: Linear::new(proj.pp("proj_k"), d, d)?,
-            proj_v: Linear::new(proj.pp("proj_v"), d, d)?,
-            linear: Linear::new(att.pp("linear"), d, d)?,
-            norm: LayerNorm::new(att.pp("norm"), d)?,
-            expand: Linear::new(out.pp("expand"), d, 2 * d)?,
-            squeeze: Linear::new(out.pp("squeeze"), 2 * d, d)?,
-            out_norm: LayerNorm::new(out.pp("norm"), d)?,
+            proj_q: Linear::new(k.proj_q, d, d)?,
+            proj_k: Linear::new(k.proj_k, d, d)?,
+            proj_v: Linear::new(k.proj_v, d, d)?,
+            linear: Linear::new(k.linear, d, d)?,
+            norm: LayerNorm::new(k.norm, d)?,
+            expand: Linear::new(k.expand, d, 2 * d)?,
+            squeeze: Linear::new(k.squeeze, 2 * d, d)?,
+            out_norm: LayerNorm::new(k.out_norm, d)?,
         })
     }
 
@@ -90,12 +91,12 @@ impl TransformerLayer {
                 false,
                 false,
             );
-            cpu::simd(
+            kernels::simd(
                 #[inline(always)]
                 || s.iter_mut().for_each(|v| *v /= scale),
             );
             let mut s = Mat::from_vec(l, lk, s);
-            cpu::softmax_rows(&mut s);
+            kernels::softmax_rows(&mut s);
             let mut o = vec![T::zero(); l * dh];
             matmul_into_with(&mut o, s.view(), cols(&v, lk, at, dh, d), false, false);
             o
@@ -108,12 +109,12 @@ impl TransformerLayer {
             }
         }
         let mut s = self.linear.run(&h);
-        cpu::add_assign(&mut s, x);
+        kernels::add_assign(&mut s, x);
         self.norm.apply(&mut s);
         let mut e = self.expand.run(&s);
-        cpu::relu(&mut e);
+        kernels::relu(&mut e);
         let mut ff = self.squeeze.run(&e);
-        cpu::add_assign(&mut ff, &s);
+        kernels::add_assign(&mut ff, &s);
         self.out_norm.apply(&mut ff);
         ff
     }
@@ -145,21 +146,22 @@ pub struct Gcgt {
 impl Gcgt {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, cfg: &Config) -> Result<Self> {
-        let c = cfg.channels;
-        let m = cfg.gcgt_clusters;
+        let (c, m) = (cfg.channels, cfg.gcgt_clusters);
+        let k = keys::Gcgt::new(&vb);
+        let group = |vb| ConvGroup::new(vb, c, m);
         Ok(Self {
-            transformer: TransformerLayer::new(vb.pp("transformer"), c, cfg.heads)?,
-            conv_group1: ConvGroup::new(vb.pp("conv_group1"), c, m)?,
-            conv_group2: ConvGroup::new(vb.pp("conv_group2"), c, m)?,
-            conv_group3: ConvGroup::new(vb.pp("conv_group3"), c, m)?,
-            conv1_bn: BatchNorm::new(vb.pp("conv1").pp(1), c)?,
-            conv1_conv: Conv1x1::new(vb.pp("conv1").pp(3), c, c)?,
-            conv2_bn: BatchNorm::new(vb.pp("conv2").pp(0), m)?,
-            conv2_conv: Conv1x1::new(vb.pp("conv2").pp(2), m, m)?,
-            conv3_bn: BatchNorm::new(vb.pp("conv3").pp(2), c)?,
-            conv3_conv: Conv1x1::new(vb.pp("conv3").pp(4), c, c)?,
-            aff1: Aff::new(vb.pp("aff1"), c, cfg.aff_reduction)?,
-            aff2: Aff::new(vb.pp("aff2"), c, cfg.aff_reduction)?,
+            transformer: TransformerLayer::new(k.transformer, c, cfg.heads)?,
+            conv_group1: group(k.conv_group1)?,
+            conv_group2: group(k.conv_group2)?,
+            conv_group3: group(k.conv_group3)?,
+            conv1_bn: BatchNorm::new(k.conv1_bn, c)?,
+            conv1_conv: Conv1x1::new(k.conv1_conv, c, c)?,
+            conv2_bn: BatchNorm::new(k.conv2_bn, m)?,
+            conv2_conv: Conv1x1::new(k.conv2_conv, m, m)?,
+            conv3_bn: BatchNorm::new(k.conv3_bn, c)?,
+            conv3_conv: Conv1x1::new(k.conv3_conv, c, c)?,
+            aff1: Aff::new(k.aff1, c, cfg.aff_reduction)?,
+            aff2: Aff::new(k.aff2, c, cfg.aff_reduction)?,
         })
     }
 
@@ -178,13 +180,13 @@ impl Gcgt {
         let mut st = self.conv1_conv.run(s.view()).transpose();
         let mut u = st.clone();
         self.conv2_bn.apply(&mut u, true);
-        cpu::add_assign(&mut st, &self.conv2_conv.run(u.view()));
+        kernels::add_assign(&mut st, &self.conv2_conv.run(u.view()));
         // back to [C, M], IN over M
         let mut s = st.transpose();
         self.conv3_bn
             .after_instance_norm(&mut s, IN_EPS_GROUP, true);
         let mut s = self.conv3_conv.run(s.view());
-        cpu::add_assign(&mut s, cq);
+        kernels::add_assign(&mut s, cq);
         s
     }
 
@@ -193,12 +195,12 @@ impl Gcgt {
         expect_channels("GCGT", q, self.conv1_conv.in_channels())?;
         expect_channels("GCGT", v, self.conv1_conv.in_channels())?;
         dispatch!(self.conv1_conv.dtype(), T => {
-            let (q, v) = (cpu::mats::<T>(q)?, cpu::mats::<T>(v)?);
+            let (q, v) = (kernels::mats::<T>(q)?, kernels::mats::<T>(v)?);
             if q.len() != v.len() {
                 candle_core::bail!("GCGT: batch sizes {} and {} differ", q.len(), v.len());
             }
             let out = trace.per_pair(q.len(), |p, tr| self.run(&q[p], &v[p], tr))?;
-            cpu::stack(&out)
+            kernels::stack(&out)
         })
     }
 
@@ -216,7 +218,7 @@ impl Gcgt {
         trace.record_mat("side", &s)?;
         trace.record_mat("transformer", &t)?;
         let mut t = t.transpose();
-        cpu::add_assign(&mut t, &cq);
+        kernels::add_assign(&mut t, &cq);
         let f = self.aff1.run(&t, &s);
         let f = self.conv_group3.run_recover(&f, q);
         Ok(self.aff2.run(&f, q))

@@ -10,13 +10,12 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
-use super::cpu::{self, matmul, Buf, Mat, Real, Scratch};
+use super::kernels::{self, matmul, Buf, Mat, Real, Scratch};
 use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, ConvBn, EdgeConv};
-use super::Trace;
-
-/// InstanceNorm eps of the ResNet blocks; `conv_group`s and GCGT's side path use 1e-3.
-pub(crate) const IN_EPS: f64 = 1e-5;
-pub(crate) const IN_EPS_GROUP: f64 = 1e-3;
+use crate::model::constants::{IN_EPS, IN_EPS_GROUP};
+use crate::model::host::values;
+use crate::model::keys;
+use crate::model::trace::Trace;
 
 /// Checks that `x [B, C, L]` has `c` channels, so the kernels see the shapes they expect.
 pub(crate) fn expect_channels(what: &str, x: &Tensor, c: usize) -> Result<()> {
@@ -58,13 +57,12 @@ pub struct Edges {
 
 impl<I> ResNetBlock<I> {
     /// `left.2`, `left.4`, `left.6`: what follows the first convolution in either form.
-    fn with_input(vb: &VarBuilder, input: I, out_channels: usize) -> Result<Self> {
-        let left = vb.pp("left");
+    fn with_input(k: keys::ResNetBlock, input: I, out_channels: usize) -> Result<Self> {
         Ok(Self {
             input,
-            bn2: BatchNorm::new(left.pp(2), out_channels)?,
-            conv4: Conv1x1::new(left.pp(4), out_channels, out_channels)?,
-            bn6: BatchNorm::new(left.pp(6), out_channels)?,
+            bn2: BatchNorm::new(k.bn2, out_channels)?,
+            conv4: Conv1x1::new(k.conv4, out_channels, out_channels)?,
+            bn6: BatchNorm::new(k.bn6, out_channels)?,
         })
     }
 }
@@ -72,24 +70,20 @@ impl<I> ResNetBlock<I> {
 impl ResNetBlock<Points> {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, in_channels: usize, out_channels: usize, pre: bool) -> Result<Self> {
+        let k = keys::ResNetBlock::new(&vb);
         let right = if pre {
-            Some(Conv1x1::new(
-                vb.pp("right").pp(0),
-                in_channels,
-                out_channels,
-            )?)
+            Some(Conv1x1::new(k.right.clone(), in_channels, out_channels)?)
         } else {
             // The checkpoint carries `right.0` even when the shortcut is the identity; it is
             // read (so its shape is checked and the file has no unexplained tensor) and
             // dropped.
-            let r = vb.pp("right").pp(0);
-            if r.contains_tensor("weight") || r.contains_tensor("bias") {
-                Conv1x1::new(r, in_channels, out_channels)?;
+            if k.right.contains_tensor("weight") || k.right.contains_tensor("bias") {
+                Conv1x1::new(k.right.clone(), in_channels, out_channels)?;
             }
             None
         };
-        let conv0 = Conv1x1::new(vb.pp("left").pp(0), in_channels, out_channels)?;
-        Self::with_input(&vb, Points { conv0, right }, out_channels)
+        let conv0 = Conv1x1::new(k.conv0.clone(), in_channels, out_channels)?;
+        Self::with_input(k, Points { conv0, right }, out_channels)
     }
 
     /// `x [B, in, L]` -> `[B, out, L]`; the instance norms run over all of `L`.
@@ -104,8 +98,8 @@ impl ResNetBlock<Points> {
         let mut y = self.conv4.run(y.view());
         self.bn6.after_instance_norm(&mut y, IN_EPS, false);
         match &self.input.right {
-            Some(right) => cpu::add_relu(&mut y, &right.run(x.view())),
-            None => cpu::add_relu(&mut y, x),
+            Some(right) => kernels::add_relu(&mut y, &right.run(x.view())),
+            None => kernels::add_relu(&mut y, x),
         }
         y
     }
@@ -117,15 +111,16 @@ impl ResNetBlock<Edges> {
     pub fn on_edges(vb: VarBuilder, channels: usize) -> Result<Self> {
         let c2 = 2 * channels;
         let dtype = vb.dtype();
-        let edge = |name: &str| {
-            let (w, b) = Conv1x1::read(&vb.pp(name).pp(0), c2, c2)?;
+        let k = keys::ResNetBlock::new(&vb);
+        let edge = |conv: &VarBuilder| {
+            let (w, b) = Conv1x1::read(conv, c2, c2)?;
             EdgeConv::new(&w, &b, channels, 1, None, dtype)
         };
         let input = Edges {
-            left0: edge("left")?,
-            right0: edge("right")?,
+            left0: edge(&k.conv0)?,
+            right0: edge(&k.right)?,
         };
-        Self::with_input(&vb, input, c2)
+        Self::with_input(k, input, c2)
     }
 
     /// The block on all `N * k` edges of the graph of `f [C, N]` with neighbour lists `idx
@@ -149,13 +144,13 @@ impl ResNetBlock<Edges> {
         let eps = T::from_f64(IN_EPS);
         // left.0 per edge, then IN + BN + ReLU of each channel over all N * k edges, each
         // row produced where left.4 reads it (in bf16, straight into its operand).
-        let nb = cpu::Neighbours::new(idx, n, k);
+        let nb = kernels::Neighbours::new(idx, n, k);
         let in1_row = |oc: usize, row: &mut [T]| {
-            cpu::simd(
+            kernels::simd(
                 #[inline(always)]
                 || {
-                    cpu::edge_differences(row, &nb, p.row(oc), q.row(oc));
-                    let (mean, var) = cpu::moments(row);
+                    kernels::edge_differences(row, &nb, p.row(oc), q.row(oc));
+                    let (mean, var) = kernels::moments(row);
                     let (a, t) = (s2[oc] / (var + eps).sqrt(), t2[oc]);
                     for v in row.iter_mut() {
                         *v = ((*v - mean) * a + t).maxv(T::zero());
@@ -174,12 +169,21 @@ impl ResNetBlock<Edges> {
         let mut mx = Mat::zeros(o, n);
         mx.data.par_chunks_mut(n).enumerate().for_each(|(oc, out)| {
             let zr = &z[oc * nk..(oc + 1) * nk];
-            cpu::simd(
+            kernels::simd(
                 #[inline(always)]
                 || {
-                    let (mean, var) = cpu::moments(zr);
+                    let (mean, var) = kernels::moments(zr);
                     let a = s6[oc] / (var + eps).sqrt();
-                    cpu::max_over_neighbours(out, zr, &nb, r.row(oc), s.row(oc), mean, a, t6[oc]);
+                    kernels::max_over_neighbours(
+                        out,
+                        zr,
+                        &nb,
+                        r.row(oc),
+                        s.row(oc),
+                        mean,
+                        a,
+                        t6[oc],
+                    );
                 },
             )
         });
@@ -198,7 +202,7 @@ impl ResNetStack {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, blocks: usize) -> Result<Self> {
         let blocks = (0..blocks)
-            .map(|i| ResNetBlock::new(vb.pp(i), channels, channels, false))
+            .map(|i| ResNetBlock::new(keys::resnet_stack_block(&vb, i), channels, channels, false))
             .collect::<Result<_>>()?;
         Ok(Self { blocks })
     }
@@ -228,13 +232,12 @@ impl Aff {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
-        let l = vb.pp("local_att");
-        let g = vb.pp("global_att");
+        let k = keys::Aff::new(&vb);
         Ok(Self {
-            local0: ConvBn::new(l.pp(0), l.pp(1), channels, inner)?,
-            local3: ConvBn::new(l.pp(3), l.pp(4), inner, channels)?,
-            global1: ConvBn::new(g.pp(1), g.pp(2), channels, inner)?,
-            global4: ConvBn::new(g.pp(4), g.pp(5), inner, channels)?,
+            local0: ConvBn::new(k.local0.conv, k.local0.bn, channels, inner)?,
+            local3: ConvBn::new(k.local3.conv, k.local3.bn, inner, channels)?,
+            global1: ConvBn::new(k.global1.conv, k.global1.bn, channels, inner)?,
+            global4: ConvBn::new(k.global4.conv, k.global4.bn, inner, channels)?,
             channels,
         })
     }
@@ -251,13 +254,13 @@ impl Aff {
 
     pub(crate) fn run<T: Real>(&self, x: &Mat<T>, r: &Mat<T>) -> Mat<T> {
         let mut a = x.clone();
-        cpu::add_assign(&mut a, r);
+        kernels::add_assign(&mut a, r);
         let mut h = self.local0.run(a.view());
-        cpu::relu(&mut h);
+        kernels::relu(&mut h);
         let mut local = self.local3.run(h.view());
-        let pooled = cpu::row_means(&a);
+        let pooled = kernels::row_means(&a);
         let mut g = self.global1.run(pooled.view());
-        cpu::relu(&mut g);
+        kernels::relu(&mut g);
         let global = self.global4.run(g.view());
         let cols = local.cols;
         let two = T::from_f64(2.0);
@@ -268,7 +271,7 @@ impl Aff {
             .zip(r.data.par_chunks(cols.max(1)))
             .zip(global.data.par_iter())
             .for_each(|(((o, x), r), &g)| {
-                cpu::simd(
+                kernels::simd(
                     #[inline(always)]
                     || {
                         for ((o, &x), &r) in o.iter_mut().zip(x).zip(r) {
@@ -299,15 +302,14 @@ impl Interaction {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, reduction: usize) -> Result<Self> {
         let inner = channels / reduction;
-        let seq = |name: &str, out: usize| {
-            ConvBn::new(vb.pp(name).pp(0), vb.pp(name).pp(1), channels, out)
-        };
+        let k = keys::Interaction::new(&vb);
+        let seq = |s: keys::ConvBn, out: usize| ConvBn::new(s.conv, s.bn, channels, out);
         Ok(Self {
-            attq: seq("attq", inner)?,
-            attk: seq("attk", inner)?,
-            attv: seq("attv", channels)?,
-            conv: seq("conv", channels)?,
-            gamma: Buf::new(&cpu::values(&vb.get(1, "gamma")?)?, vb.dtype())?,
+            attq: seq(k.attq, inner)?,
+            attk: seq(k.attk, inner)?,
+            attv: seq(k.attv, channels)?,
+            conv: seq(k.conv, channels)?,
+            gamma: Buf::new(&values(&k.gamma.get(1)?)?, vb.dtype())?,
             channels,
         })
     }
@@ -327,15 +329,15 @@ impl Interaction {
             );
         }
         dispatch!(self.gamma.dtype(), T => {
-            let (a, b, c) = (cpu::mats::<T>(n1)?, cpu::mats::<T>(n2)?, cpu::mats::<T>(n3)?);
+            let (a, b, c) = (kernels::mats::<T>(n1)?, kernels::mats::<T>(n2)?, kernels::mats::<T>(n3)?);
             let out: Vec<Mat<T>> = (0..a.len()).map(|i| self.run(&a[i], &b[i], &c[i])).collect();
-            cpu::stack(&out)
+            kernels::stack(&out)
         })
     }
 
     pub(crate) fn run<T: Real>(&self, n1: &Mat<T>, n2: &Mat<T>, n3: &Mat<T>) -> Mat<T> {
         let relu = |mut m: Mat<T>| {
-            cpu::relu(&mut m);
+            kernels::relu(&mut m);
             m
         };
         let q = relu(self.attq.run(n1.view()));
@@ -343,11 +345,11 @@ impl Interaction {
         let v = relu(self.attv.run(n3.view()));
         // s[m, m'] = q[:, m] . k[:, m'], unscaled (docs/architecture.md).
         let mut a = matmul(q.view().t(), k.view());
-        cpu::softmax_rows(&mut a);
+        kernels::softmax_rows(&mut a);
         let o = matmul(v.view(), a.view().t());
         let mut o = self.conv.run(o.view());
         let gamma = T::slice(&self.gamma)[0];
-        cpu::zip_apply(&mut o.data, &n3.data, |o, n| n + o.maxv(T::zero()) * gamma);
+        kernels::zip_apply(&mut o.data, &n3.data, |o, n| n + o.maxv(T::zero()) * gamma);
         o
     }
 }
@@ -363,9 +365,10 @@ pub struct ConvGroup {
 impl ConvGroup {
     /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
     pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
+        let k = keys::ConvGroup::new(&vb);
         Ok(Self {
-            bn: BatchNorm::new(vb.pp(1), channels)?,
-            conv: Conv1x1::new(vb.pp(3), channels, clusters)?,
+            bn: BatchNorm::new(k.bn, channels)?,
+            conv: Conv1x1::new(k.conv, channels, clusters)?,
         })
     }
 
@@ -383,7 +386,7 @@ impl ConvGroup {
 
     pub(crate) fn run_cluster<T: Real>(&self, f: &Mat<T>) -> Mat<T> {
         let mut s = self.conv.run(self.normed(f).view());
-        cpu::softmax_rows(&mut s);
+        kernels::softmax_rows(&mut s);
         matmul(f.view(), s.view().t())
     }
 
@@ -404,7 +407,7 @@ impl ConvGroup {
     pub(crate) fn run_recover<T: Real>(&self, g: &Mat<T>, f_ref: &Mat<T>) -> Mat<T> {
         // The logits laid out [N, M], so that the softmax over M runs along rows.
         let mut s_t = self.conv.run_t(self.normed(f_ref).view());
-        cpu::softmax_rows(&mut s_t);
+        kernels::softmax_rows(&mut s_t);
         matmul(g.view(), s_t.view().t())
     }
 }

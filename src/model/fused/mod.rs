@@ -1,0 +1,20 @@
+//! The fused CPU engine: GCT-Net block by block (docs/architecture.md, "Blocks"), each
+//! pair as row-major matrices through the CPU kernels of `kernels` (grouped by
+//! operation), with candle as the loader and the container of inputs and outputs. It has
+//! the candle backend's names and files ([`super::candle`]), and passes the same parity
+//! tests; here the blocks are fused where the architecture allows (GCET's edge features
+//! are never built, norms run inside the products that read them), which makes it the
+//! fastest path on a CPU and the default.
+//!
+//! Reading order: [`nn`] (primitive layers), [`layers`] (ResNet block, AFF, Interaction,
+//! cluster/recover), [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`].
+
+pub mod ds_block;
+pub mod gcet;
+pub mod gcgt;
+pub mod gctnet;
+pub(crate) mod kernels;
+pub mod layers;
+pub mod nn;
+
+pub use gctnet::GctNet;
