@@ -21,6 +21,9 @@
 //! cargo run --release -- testdata/motorcycle/pairs.npy
 //! ```
 #![warn(missing_docs)]
+// Unsafe code lives only in the fused engine's kernels (`model::fused::kernels`), where
+// every block states its contract.
+#![deny(unsafe_code)]
 pub mod api;
 pub mod dataset;
 pub mod error;

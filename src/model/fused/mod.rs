@@ -13,6 +13,9 @@ pub mod ds_block;
 pub mod gcet;
 pub mod gcgt;
 pub mod gctnet;
+// The crate's only unsafe code: SIMD and AMX intrinsics, `gemm` calls on strided views,
+// and buffers written before their length is set, each block with its SAFETY contract.
+#[allow(unsafe_code)]
 pub(crate) mod kernels;
 pub mod layers;
 pub mod nn;

@@ -140,14 +140,20 @@ impl<'a, T> View<'a, T> {
     }
 
     /// Whether every strided element lies inside `data` (and the strides are not
-    /// negative), which the matrix products need.
+    /// negative), which the matrix products need. The offset of the last element is
+    /// computed with checked arithmetic, so a shape whose offsets overflow does not fit.
     pub(crate) fn fits(&self) -> bool {
         if self.rows == 0 || self.cols == 0 {
             return true;
         }
-        let last =
-            (self.rows - 1) as isize * self.rs.abs() + (self.cols - 1) as isize * self.cs.abs();
-        self.rs >= 0 && self.cs >= 0 && (last as usize) < self.data.len()
+        let (Ok(rs), Ok(cs)) = (usize::try_from(self.rs), usize::try_from(self.cs)) else {
+            return false;
+        };
+        let last = (self.rows - 1)
+            .checked_mul(rs)
+            .zip((self.cols - 1).checked_mul(cs))
+            .and_then(|(r, c)| r.checked_add(c));
+        last.is_some_and(|last| last < self.data.len())
     }
 }
 
@@ -191,4 +197,29 @@ pub(crate) fn filled<T: Real>(
     // panic would have left this function before the length was set.
     unsafe { data.set_len(len) };
     data
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fits_checks_every_offset_without_overflow() {
+        let data = [0.0f32; 12];
+        let view = |rows, cols, rs, cs| View {
+            data: &data,
+            rows,
+            cols,
+            rs,
+            cs,
+        };
+        assert!(view(3, 4, 4, 1).fits());
+        assert!(view(4, 3, 1, 4).fits());
+        assert!(!view(3, 5, 4, 1).fits());
+        assert!(!view(3, 4, -4, 1).fits());
+        // Offsets beyond usize (and isize) do not wrap around into the slice.
+        assert!(!view(usize::MAX, 2, isize::MAX, 1).fits());
+        assert!(!view(2, usize::MAX / 2 + 2, 0, 2).fits());
+        assert!(view(0, usize::MAX, isize::MAX, isize::MAX).fits());
+    }
 }

@@ -8,6 +8,10 @@
 //! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
 //! than the arithmetic (bench/README.md, "Profile").
 
+// Every unsafe block says, in a `// SAFETY:` comment, the contract it relies on and where
+// each precondition is checked.
+#![warn(clippy::undocumented_unsafe_blocks)]
+
 mod affine;
 mod bf16;
 mod edges;

@@ -83,6 +83,18 @@ vector_unit!(
     with_avx2, has_avx2: "avx2", "fma"
 );
 
+/// The AVX-512 kernels' tests need the instructions, so they are ignored by default and
+/// reported as such; `.ci/run` runs them (`cargo test --release avx512_kernel -- --ignored`)
+/// where /proc/cpuinfo lists AVX-512 F, VL, DQ and BW. Run without them, they fail here.
+#[cfg(test)]
+pub(crate) fn require_avx512() {
+    assert_eq!(
+        unit(),
+        Unit::Avx512,
+        "no AVX-512 (F, VL, DQ, BW) on this machine: this test needs it"
+    );
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::exp::exp_f32;
@@ -91,62 +103,74 @@ mod tests {
     use super::super::topk::top_k_of;
     use super::*;
 
+    // Inlined into each `#[target_feature]` wrapper, as in the forward pass.
+    #[inline(always)]
+    fn kernel(r: &[f32]) -> Vec<f32> {
+        let mut s = r.to_vec();
+        softmax_row(&mut s);
+        let (mean, var) = moments(r);
+        let mut top = Vec::new();
+        top_k_of(r, 9, &mut top);
+        s.extend([mean, var, max_of(r), exp_f32(r[7])]);
+        s.extend(top.iter().map(|&i| i as f32));
+        s.extend(r.iter().map(|&v| exp_f32(v)));
+        s
+    }
+
+    fn row() -> Vec<f32> {
+        (0..3001)
+            .map(|i| ((i * 7919 % 4093) as f32 / 97.0 - 21.0).sin() * 30.0)
+            .collect()
+    }
+
+    fn bits(v: Vec<f32>) -> Vec<u32> {
+        v.into_iter().map(f32::to_bits).collect()
+    }
+
     /// The claim behind `simd`: compiling a kernel for AVX-512 or AVX2 changes its speed,
-    /// not its values. Each kernel runs once per instruction set this CPU has and once in
-    /// baseline code, and every output bit must agree.
+    /// not its values. The kernel runs compiled for AVX2 (where this CPU has it) and
+    /// through `simd` (this CPU's widest unit), and every output bit must agree with the
+    /// baseline code's; the AVX-512 build alone is `avx512_kernel_does_not_change_values`.
     #[test]
     fn vector_units_do_not_change_values() {
-        let row: Vec<f32> = (0..3001)
-            .map(|i| ((i * 7919 % 4093) as f32 / 97.0 - 21.0).sin() * 30.0)
-            .collect();
-        // Inlined into each `#[target_feature]` wrapper, as in the forward pass.
-        #[inline(always)]
-        fn kernel(r: &[f32]) -> Vec<f32> {
-            let mut s = r.to_vec();
-            softmax_row(&mut s);
-            let (mean, var) = moments(r);
-            let mut top = Vec::new();
-            top_k_of(r, 9, &mut top);
-            s.extend([mean, var, max_of(r), exp_f32(r[7])]);
-            s.extend(top.iter().map(|&i| i as f32));
-            s.extend(r.iter().map(|&v| exp_f32(v)));
-            s
+        let row = row();
+        let plain = bits(kernel(&row));
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            // SAFETY: the CPU has every feature `with_avx2` enables (`has_avx2` just now).
+            let avx2 = unsafe {
+                with_avx2(
+                    #[inline(always)]
+                    || kernel(&row),
+                )
+            };
+            assert_eq!(bits(avx2), plain);
         }
-        let bits = |v: Vec<f32>| v.into_iter().map(f32::to_bits).collect::<Vec<_>>();
+        let widest = simd(
+            #[inline(always)]
+            || kernel(&row),
+        );
+        assert_eq!(bits(widest), plain);
+    }
+
+    /// The same for the AVX-512 build.
+    #[test]
+    #[ignore = "needs AVX-512 (F, VL, DQ, BW); .ci/run runs it where the CPU has it"]
+    fn avx512_kernel_does_not_change_values() {
+        require_avx512();
+        let row = row();
         let plain = bits(kernel(&row));
         #[cfg(target_arch = "x86_64")]
         {
-            if has_avx512() {
-                // SAFETY: the CPU has every feature `with_avx512` enables.
-                assert_eq!(
-                    bits(unsafe {
-                        with_avx512(
-                            #[inline(always)]
-                            || kernel(&row),
-                        )
-                    }),
-                    plain
-                );
-            }
-            if has_avx2() {
-                // SAFETY: the CPU has every feature `with_avx2` enables.
-                assert_eq!(
-                    bits(unsafe {
-                        with_avx2(
-                            #[inline(always)]
-                            || kernel(&row),
-                        )
-                    }),
-                    plain
-                );
-            }
+            // SAFETY: `require_avx512` found every feature `with_avx512` enables (it
+            // panics otherwise).
+            let avx512 = unsafe {
+                with_avx512(
+                    #[inline(always)]
+                    || kernel(&row),
+                )
+            };
+            assert_eq!(bits(avx512), plain);
         }
-        assert_eq!(
-            bits(simd(
-                #[inline(always)]
-                || kernel(&row)
-            )),
-            plain
-        );
     }
 }

@@ -2,6 +2,9 @@
 //! operands `packing` lays out, in parallel chunks of the output, each task on its own
 //! tile configuration.
 
+use std::marker::PhantomData;
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
 use super::detect::amx_available;
@@ -24,7 +27,7 @@ pub(super) fn left_product(
 ) {
     let (b, width) = pairs_of_right(x, terms.tile_parts().1);
     let dims = (x.rows, x.cols);
-    let out = SharedOut::accumulating(dst);
+    let out = SharedOut::new(dst, None);
     let b = as_pairs(&b);
     amx_left(&out, rows, left, dims, b, width, terms, parallel)
 }
@@ -41,11 +44,7 @@ pub(super) fn affine(
     let (m, n) = (bias.len(), x.cols);
     let (b, width) = pairs_of_right(x, terms.tile_parts().1);
     let mut dst: Vec<f32> = Vec::with_capacity(m * n);
-    let out = SharedOut {
-        ptr: dst.as_mut_ptr(),
-        len: m * n,
-        init: Some(bias_tiles(bias)),
-    };
+    let out = SharedOut::over_bias(&mut dst.spare_capacity_mut()[..m * n], bias);
     amx_left(
         &out,
         m,
@@ -56,6 +55,7 @@ pub(super) fn affine(
         terms,
         parallel,
     );
+    drop(out);
     // SAFETY: the capacity is m n, and `amx_left` with a bias writes every
     // element of the dense [m, n] result (`run_blocks` visits every 32 x 32
     // block of it and `Tiles::block` stores each block's whole clipped extent),
@@ -79,8 +79,7 @@ pub(super) fn left_product_of_rows<T: Real>(
 ) {
     let (b, width) = pairs_of_produced_rows(k, n, terms.tile_parts().1, row);
     let b = as_pairs(&b);
-    let mut out = SharedOut::accumulating(dst);
-    out.init = bias.map(bias_tiles);
+    let out = SharedOut::new(dst, bias);
     let dims = (k, n);
     amx_left(&out, rows, left, dims, b, width, terms, parallel)
 }
@@ -174,7 +173,7 @@ pub(super) fn right_product(
     );
     let (a, width) = pairs_of_left(x, x_parts);
     let a = as_pairs(&a);
-    let dst = SharedOut::accumulating(dst);
+    let dst = SharedOut::new(dst, None);
     let left = |r0: usize, _| Operand {
         pairs: a,
         first: r0 * width,
@@ -258,23 +257,36 @@ struct Sweep<'a> {
     k_blocks: usize,
 }
 
-/// The output matrix of a product, shared by tasks that write disjoint parts of it.
-struct SharedOut {
+/// The output matrix of a product, shared by tasks that write disjoint parts of it, for
+/// as long as the slice it was made from is borrowed (`'a`).
+struct SharedOut<'a> {
     ptr: *mut f32,
     len: usize,
     /// `None`: the product is added to the matrix's values. `Some(t)`: the matrix is
     /// overwritten, never read, with the product added to a bias given as [`bias_tiles`]
     /// (only for left products, where the bias is per row); it may then be uninitialised.
     init: Option<Vec<f32>>,
+    _slice: PhantomData<&'a mut [f32]>,
 }
 
-impl SharedOut {
-    /// `dst += ..`.
-    fn accumulating(dst: &mut [f32]) -> Self {
+impl<'a> SharedOut<'a> {
+    /// `dst += ..`, or with `bias`, `dst = bias + ..` (`dst` is then never read).
+    fn new(dst: &'a mut [f32], bias: Option<&[f32]>) -> Self {
         Self {
             ptr: dst.as_mut_ptr(),
             len: dst.len(),
-            init: None,
+            init: bias.map(bias_tiles),
+            _slice: PhantomData,
+        }
+    }
+
+    /// `dst = bias + ..` into memory not yet initialised (written, never read).
+    fn over_bias(dst: &'a mut [MaybeUninit<f32>], bias: &[f32]) -> Self {
+        Self {
+            ptr: dst.as_mut_ptr().cast::<f32>(),
+            len: dst.len(),
+            init: Some(bias_tiles(bias)),
+            _slice: PhantomData,
         }
     }
 }
@@ -290,9 +302,10 @@ fn bias_tiles(bias: &[f32]) -> Vec<f32> {
     t
 }
 
-// SAFETY: tasks holding a `SharedOut` write disjoint elements (the callers' contract), and
-// the matrix outlives them.
-unsafe impl Sync for SharedOut {}
+// SAFETY: a `SharedOut` is a `&'a mut [f32]` split among tasks: it cannot outlive the
+// slice (`'a`), and the tasks sharing it write disjoint elements (`run_blocks` gives each
+// task its own column or row range; `Tiles::block`'s contract).
+unsafe impl Sync for SharedOut<'_> {}
 
 /// This thread's tile registers, configured for the 16 x 64-byte tiles of the layouts
 /// above; released when dropped. Only [`Tiles::start`] creates one, and only after
@@ -413,33 +426,14 @@ impl Tiles {
             (Some(t), true) => (t[r0 * 16..].as_ptr(), 64usize, 0usize),
             _ => (c.cast_const(), ldc, 64),
         };
-        // The four tiles' first rows: both column halves of rows `0 .. 16`, then of rows
-        // `16 .. 32`.
-        let (p0, p2) = (src as usize, src as usize + 16 * lds);
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: tiles are configured as 16 rows x 64 bytes. Each load reads 16 rows at
-        // stride `lds` from its first row: for the block (or `tmp`) its 32 rows of 128
-        // bytes (see the main kernel's comment); for the bias, rows `r0 .. r0 + 32` of 64
-        // bytes, inside `init` (checked above). Nothing is written and only the tile
-        // registers change.
-        unsafe {
-            std::arch::asm!(
-                "tileloadd tmm0, [{p0} + {lds}*1]",
-                "tileloadd tmm1, [{p1} + {lds}*1]",
-                "tileloadd tmm2, [{p2} + {lds}*1]",
-                "tileloadd tmm3, [{p3} + {lds}*1]",
-                p0 = in(reg) p0,
-                p1 = in(reg) p0 + half,
-                p2 = in(reg) p2,
-                p3 = in(reg) p2 + half,
-                lds = in(reg) lds,
-                options(nostack, readonly, preserves_flags),
-            );
-        }
         let (base_a, base_b) = (a.pairs.as_ptr(), b.pairs.as_ptr());
-        // The second sweep's start pointers and tile count (0: none), and both operands'
-        // steps along `K` in bytes, read by the kernel from memory.
-        let mut plan = [0usize; 7];
+        // What the kernel reads from memory (the general registers are too few for all of
+        // it), by byte offset: [0] [8] [16] [24] the second sweep's start pointers (`a`'s
+        // two strips, then `b`'s), [32] its tile count (0: none), [40] [48] both operands'
+        // steps along `K` in bytes, [56] [64] the first rows the C tiles load from (rows
+        // `0 .. 16`, then `16 .. 32`, of the left column half), [72] the offset of the
+        // right column half, [80] the C tiles' load stride.
+        let mut plan = [0usize; 11];
         if let Some(s) = &second {
             // SAFETY: offsets inside the operands' slices (the `end` checks above).
             plan[..5].copy_from_slice(&unsafe {
@@ -454,19 +448,38 @@ impl Tiles {
         }
         plan[5] = a.k_step * 4;
         plan[6] = b.k_step * 4;
+        plan[7] = src as usize;
+        plan[8] = src as usize + 16 * lds;
+        plan[9] = half;
+        plan[10] = lds;
         #[cfg(target_arch = "x86_64")]
-        // SAFETY: tiles are configured (`Tiles::start`) as 16 rows x 64 bytes (16 pairs).
-        // Each tile load reads 16 rows of 16 pairs at its operand's stride, from
-        // `first (+ next) + kb k_step` for kb < k_blocks of each sweep: inside the
-        // operand's slice by the `end` checks above (the second sweep's pointers, count
-        // and both steps come from `plan`, a live local read only). The C tiles are
-        // written at `c` with row stride `ldc`: 32 rows of 128 bytes, inside the
-        // matrix for a full block (`r0 + 32 <= rows`, `c0 + 32 <= cols`) and inside `tmp`
-        // otherwise. No other memory is touched, the stack is not used, and only the
-        // named registers change (and the flags). The C tiles hold what the asm block
-        // above loaded (no other code touches tile registers).
+        // SAFETY: tiles are configured (`Tiles::start`) as 16 rows x 64 bytes (16 pairs,
+        // or 16 f32). The block loads the four C tiles, runs both sweeps on them and
+        // stores them, so no tile register is assumed to keep a value from another asm
+        // block (tile registers cannot be named as operands). Each C tile load reads 16
+        // rows at stride `lds` from its first row (`plan` [56] to [80]): for the block (or
+        // `tmp`) its 32 rows of 128 bytes, inside the matrix for a full block (`r0 + 32 <=
+        // rows`, `c0 + 32 <= cols`) and inside `tmp` otherwise; for the bias, rows `r0 ..
+        // r0 + 32` of 64 bytes, inside `init` (checked above). Each operand tile load
+        // reads 16 rows of 16 pairs at its operand's stride, from `first (+ next) + kb
+        // k_step` for kb < k_blocks of each sweep: inside the operand's slice by the `end`
+        // checks above (the second sweep's pointers, count and both steps come from
+        // `plan`, a live local read only). The C tiles are stored at `c` with row stride
+        // `ldc`: the same 32 rows of 128 bytes of the matrix or `tmp`. No other memory is
+        // touched, the stack is not used, and only the named registers change (and the
+        // flags).
         unsafe {
             std::arch::asm!(
+                // The C tiles: both column halves of rows `0 .. 16`, then of `16 .. 32`.
+                "mov {t}, [{plan} + 56]",
+                "mov {lds}, [{plan} + 80]",
+                "tileloadd tmm0, [{t} + {lds}*1]",
+                "add {t}, [{plan} + 72]",
+                "tileloadd tmm1, [{t} + {lds}*1]",
+                "mov {t}, [{plan} + 64]",
+                "tileloadd tmm2, [{t} + {lds}*1]",
+                "add {t}, [{plan} + 72]",
+                "tileloadd tmm3, [{t} + {lds}*1]",
                 "xor {t}, {t}",
                 "2:",
                 "tileloadd tmm4, [{a0} + {sa}*1]",
@@ -508,6 +521,7 @@ impl Tiles {
                 c = in(reg) c,
                 ldc = in(reg) ldc,
                 t = out(reg) _,
+                lds = out(reg) _,
                 plan = in(reg) plan.as_ptr(),
                 a0 = inout(reg) base_a.add(a.first) => _,
                 a1 = inout(reg) base_a.add(a.first + a.next) => _,

@@ -40,43 +40,33 @@ fn detect() -> bool {
     if !(amx_bf16 && amx_tile) {
         return false;
     }
-    const SYS_ARCH_PRCTL: usize = 158;
-    const ARCH_GET_XCOMP_PERM: usize = 0x1022;
-    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
-    const XFEATURE_XTILEDATA: usize = 18;
-    let request: isize;
-    // SAFETY: the raw Linux system call arch_prctl(ARCH_REQ_XCOMP_PERM, 18), which asks
-    // the kernel to let this process use the AMX tile data state; it takes two integers,
-    // reads and writes no user memory, and clobbers only rax (its result), rcx and r11.
-    unsafe {
-        std::arch::asm!(
-            "syscall",
-            inlateout("rax") SYS_ARCH_PRCTL => request,
-            in("rdi") ARCH_REQ_XCOMP_PERM,
-            in("rsi") XFEATURE_XTILEDATA,
-            lateout("rcx") _,
-            lateout("r11") _,
-            options(nostack),
-        );
-    }
+    // The arch_prctl codes of the kernel's <asm/prctl.h> and the tile data's state
+    // component (Intel SDM, XSAVE feature 18).
+    const ARCH_GET_XCOMP_PERM: libc::c_long = 0x1022;
+    const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+    const XFEATURE_XTILEDATA: libc::c_long = 18;
+    // SAFETY: arch_prctl(ARCH_REQ_XCOMP_PERM, 18) asks the kernel to let this process use
+    // the AMX tile data state; it takes two integers and reads and writes no user memory.
+    let request = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_REQ_XCOMP_PERM,
+            XFEATURE_XTILEDATA,
+        )
+    };
     if request != 0 {
         return false;
     }
     let mut granted: u64 = 0;
-    let status: isize;
-    // SAFETY: arch_prctl(ARCH_GET_XCOMP_PERM, &granted) writes the permitted feature mask
-    // (8 bytes) to `granted`, a live local; rcx and r11 are clobbered by `syscall`.
-    unsafe {
-        std::arch::asm!(
-            "syscall",
-            inlateout("rax") SYS_ARCH_PRCTL => status,
-            in("rdi") ARCH_GET_XCOMP_PERM,
-            in("rsi") &mut granted as *mut u64,
-            lateout("rcx") _,
-            lateout("r11") _,
-            options(nostack),
-        );
-    }
+    // SAFETY: arch_prctl(ARCH_GET_XCOMP_PERM, &granted) writes the permitted feature mask,
+    // 8 bytes, to `granted`, a live local `u64`.
+    let status = unsafe {
+        libc::syscall(
+            libc::SYS_arch_prctl,
+            ARCH_GET_XCOMP_PERM,
+            &mut granted as *mut u64,
+        )
+    };
     status == 0 && granted >> XFEATURE_XTILEDATA & 1 == 1
 }
 
