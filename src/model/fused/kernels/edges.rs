@@ -288,9 +288,9 @@ mod vector {
 mod tests {
     use super::*;
 
-    /// The vector path gives the scalar path's bits (NaNs and ties included).
-    #[test]
-    fn vector_max_is_the_scalar_max() {
+    /// `max_over_neighbours` against the scalar formula's bits (NaNs and ties included),
+    /// on this machine's path: the vector one with AVX-512, the scalar one otherwise.
+    fn check_max() {
         let (n, k) = (203, 9);
         let val = |i: usize, m: usize| ((i * m % 1013) as f32 / 37.0 - 13.0).sin() * 4.0;
         let mut z: Vec<f32> = (0..n * k).map(|i| val(i, 7919)).collect();
@@ -316,9 +316,8 @@ mod tests {
         assert!(got.iter().all(|v| !v.is_nan()));
     }
 
-    /// The vector paths of the two gathers give the scalar formulas' bits.
-    #[test]
-    fn vector_gathers_are_the_scalar_gathers() {
+    /// The two gathers against the scalar formulas' bits, on this machine's path.
+    fn check_gathers() {
         let (n, k) = (203, 9);
         let val = |i: usize, m: usize| ((i * m % 1013) as f32 / 37.0 - 13.0).sin() * 4.0;
         let idx: Vec<u32> = (0..n * k).map(|i| ((i * 2654435761) % n) as u32).collect();
@@ -345,6 +344,32 @@ mod tests {
                 .collect();
             assert_eq!(bits(&out), bits(&want));
         }
+    }
+
+    #[test]
+    fn max_is_the_scalar_formula() {
+        check_max();
+    }
+
+    #[test]
+    fn gathers_are_the_scalar_formulas() {
+        check_gathers();
+    }
+
+    // The vector paths run only with AVX-512: these are ignored by default and reported
+    // as such (`super::super::simd::require_avx512`).
+    #[test]
+    #[ignore = "needs AVX-512 (F, VL, DQ, BW); .ci/run runs it where the CPU has it"]
+    fn avx512_kernel_max_is_the_scalar_max() {
+        super::super::simd::require_avx512();
+        check_max();
+    }
+
+    #[test]
+    #[ignore = "needs AVX-512 (F, VL, DQ, BW); .ci/run runs it where the CPU has it"]
+    fn avx512_kernel_gathers_are_the_scalar_gathers() {
+        super::super::simd::require_avx512();
+        check_gathers();
     }
 
     #[test]

@@ -40,3 +40,26 @@ pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;
+
+#[cfg(test)]
+mod tests {
+    use super::bf16::Bf16Kernel;
+
+    /// Which kernels this machine runs, one line for CI's log (`.ci/run` runs it with
+    /// `--nocapture`): the vector unit of the element-wise kernels, the bf16 kernel a
+    /// bf16 network gets, and whether AMX is available.
+    #[test]
+    fn kernels_report() {
+        let simd = match super::simd::unit() {
+            super::simd::Unit::Avx512 => "avx512",
+            super::simd::Unit::Avx2 => "avx2",
+            super::simd::Unit::Baseline => "baseline",
+        };
+        let bf16 = match Bf16Kernel::best() {
+            Bf16Kernel::Amx => "amx",
+            Bf16Kernel::Emulated => "emulated",
+        };
+        let amx = if super::amx_available() { "yes" } else { "no" };
+        println!("kernels: simd: {simd}, bf16: {bf16}, amx: {amx}");
+    }
+}
