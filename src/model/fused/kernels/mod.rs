@@ -8,7 +8,12 @@
 //! pool spin-waits at a barrier per op; on a busy 2-core machine that waiting cost more
 //! than the arithmetic (bench/README.md, "Profile").
 
-mod amx;
+// Every unsafe block says, in a `// SAFETY:` comment, the contract it relies on and where
+// each precondition is checked.
+#![warn(clippy::undocumented_unsafe_blocks)]
+
+mod affine;
+mod bf16;
 mod edges;
 mod elementwise;
 mod exp;
@@ -21,16 +26,40 @@ mod simd;
 mod softmax;
 mod topk;
 
-pub use amx::{
+pub use affine::{affine, affine_rows_into, affine_t};
+pub use bf16::{
     amx_available, bf16_weights_kernel, with_bf16_weights, Bf16Kernel, Bf16Weight, Terms,
 };
 pub use edges::{edge_differences, max_over_neighbours, relu_centre_minus_taps, Neighbours};
 pub use elementwise::{add_assign, add_relu, relu, zip_apply};
 pub use mat::{mats, stack, Mat, View};
-pub use matmul::{affine, affine_rows_into, affine_t, matmul, matmul_into_with};
+pub use matmul::{matmul, matmul_into_with};
 pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
-pub use param::{values, Buf, Real};
+pub use param::{Buf, Real};
 pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;
+
+#[cfg(test)]
+mod tests {
+    use super::bf16::Bf16Kernel;
+
+    /// Which kernels this machine runs, one line for CI's log (`.ci/run` runs it with
+    /// `--nocapture`): the vector unit of the element-wise kernels, the bf16 kernel a
+    /// bf16 network gets, and whether AMX is available.
+    #[test]
+    fn kernels_report() {
+        let simd = match super::simd::unit() {
+            super::simd::Unit::Avx512 => "avx512",
+            super::simd::Unit::Avx2 => "avx2",
+            super::simd::Unit::Baseline => "baseline",
+        };
+        let bf16 = match Bf16Kernel::best() {
+            Bf16Kernel::Amx => "amx",
+            Bf16Kernel::Emulated => "emulated",
+        };
+        let amx = if super::amx_available() { "yes" } else { "no" };
+        println!("kernels: simd: {simd}, bf16: {bf16}, amx: {amx}");
+    }
+}
