@@ -4,7 +4,8 @@
 //! `super::` path), form no cycle. A parent's naming of its children (declaring,
 //! re-exporting, calling them) is the module tree, not an edge; a child's naming of its
 //! parent is one. Test modules (`#[cfg(test)] mod ..`) are left out: they may reach the
-//! crate root. The command line (`src/bin/`) is a crate of its own.
+//! crate root. Every crate of the workspace is checked on its own: the library, the
+//! geometry and the command line.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -379,16 +380,20 @@ fn name(m: &ModPath) -> String {
     }
 }
 
-/// The import graph of the library: file module -> (file module -> where).
-fn import_graph() -> BTreeMap<ModPath, BTreeMap<ModPath, String>> {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+/// The import graph of the crate whose sources are `src`: file module -> (file module ->
+/// where).
+fn import_graph(src: &Path) -> BTreeMap<ModPath, BTreeMap<ModPath, String>> {
+    let shown = src
+        .strip_prefix(env!("CARGO_MANIFEST_DIR"))
+        .unwrap_or(src)
+        .to_path_buf();
     let mut files = Vec::new();
-    rust_files(&src, &mut files);
+    rust_files(src, &mut files);
     let sources: Vec<Source> = files
         .iter()
         .map(|f| Source {
-            file: f.strip_prefix(&src).expect("under src").to_path_buf(),
-            module: module_of(&src, f),
+            file: f.strip_prefix(src).expect("under src").to_path_buf(),
+            module: module_of(src, f),
             code: without_test_modules(&code_only(
                 &std::fs::read_to_string(f).expect("read source"),
             )),
@@ -418,7 +423,9 @@ fn import_graph() -> BTreeMap<ModPath, BTreeMap<ModPath, String>> {
             if !target.starts_with(&s.module) {
                 edges
                     .entry(target)
-                    .or_insert_with(|| format!("src/{}:{line}", s.file.display()));
+                    .or_insert_with(|| {
+                        format!("{}:{line}", shown.join(&s.file).display())
+                    });
             }
         }
     }
@@ -474,7 +481,15 @@ fn find_cycle(graph: &BTreeMap<ModPath, BTreeMap<ModPath, String>>) -> Option<Ve
 
 #[test]
 fn imports_point_one_way() {
-    let graph = import_graph();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    for krate in ["crates/gctnet-geometry/src", "crates/gct-infer/src"] {
+        let graph = import_graph(&root.join(krate));
+        assert!(graph.len() > 5, "{krate}: {} modules", graph.len());
+        if let Some(cycle) = find_cycle(&graph) {
+            panic!("import cycle in {krate}:\n  {}", cycle.join("\n  "));
+        }
+    }
+    let graph = import_graph(&root.join("src"));
     let edges: usize = graph.values().map(BTreeMap::len).sum();
     // The graph is the library's: the API reaches the model, which reaches the errors.
     let m = |p: &str| p.split("::").map(str::to_string).collect::<ModPath>();
