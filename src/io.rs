@@ -10,6 +10,7 @@ use crate::error::DataError;
 
 /// The element values of an array, in the file's own type.
 #[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
 pub enum ArrayData {
     /// `float32`
     F32(Vec<f32>),
@@ -372,22 +373,70 @@ pub fn write_npy_to<W: Write + Seek>(w: W, array: &Array) -> std::io::Result<()>
     })
 }
 
-/// Writes one array as a `.npy` file.
-pub fn write_npy(path: impl AsRef<Path>, array: &Array) -> Result<(), DataError> {
+/// Writes `path` through `write`, atomically: into a temporary file beside it, then
+/// renamed over it, so that an interrupted run leaves the old file or none, never half of
+/// a new one. The temporary file is removed when `write` fails.
+pub fn write_atomically<T>(
+    path: impl AsRef<Path>,
+    write: impl FnOnce(&mut std::io::BufWriter<std::fs::File>) -> Result<T, DataError>,
+) -> Result<T, DataError> {
     let path = path.as_ref();
+    let name = path
+        .file_name()
+        .ok_or_else(|| fail(path, "not a file name"))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".{}.tmp", std::process::id()));
+    let tmp = path.with_file_name(tmp_name);
     let file =
-        std::fs::File::create(path).map_err(|e| fail(path, format!("cannot create: {e}")))?;
-    write_npy_to(std::io::BufWriter::new(file), array)
-        .map_err(|e| fail(path, format!("cannot write: {e}")))
+        std::fs::File::create(&tmp).map_err(|e| fail(path, format!("cannot create: {e}")))?;
+    let mut w = std::io::BufWriter::new(file);
+    let done = write(&mut w).and_then(|value| {
+        let file = w
+            .into_inner()
+            .map_err(|e| fail(path, format!("cannot write: {}", e.error())))?;
+        file.sync_all()
+            .map_err(|e| fail(path, format!("cannot write: {e}")))?;
+        std::fs::rename(&tmp, path).map_err(|e| fail(path, format!("cannot replace: {e}")))?;
+        Ok(value)
+    });
+    if done.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    done
 }
 
-/// Writes named arrays as an uncompressed `.npz` archive (`np.load` reads it).
+/// Writes `bytes` to `path` ([`write_atomically`]).
+pub fn write_file(path: impl AsRef<Path>, bytes: &[u8]) -> Result<(), DataError> {
+    let path = path.as_ref();
+    write_atomically(path, |w| {
+        w.write_all(bytes)
+            .map_err(|e| fail(path, format!("cannot write: {e}")))
+    })
+}
+
+/// Writes one array as a `.npy` file ([`write_atomically`]).
+pub fn write_npy(path: impl AsRef<Path>, array: &Array) -> Result<(), DataError> {
+    let path = path.as_ref();
+    write_atomically(path, |w| {
+        write_npy_to(w, array).map_err(|e| fail(path, format!("cannot write: {e}")))
+    })
+}
+
+/// Writes named arrays as an uncompressed `.npz` archive (`np.load` reads it;
+/// [`write_atomically`]).
 pub fn write_npz(path: impl AsRef<Path>, arrays: &[(String, Array)]) -> Result<(), DataError> {
     let path = path.as_ref();
+    write_atomically(path, |w| write_npz_to(path, w, arrays))
+}
+
+fn write_npz_to<W: Write + Seek>(
+    path: &Path,
+    w: W,
+    arrays: &[(String, Array)],
+) -> Result<(), DataError> {
     let io = |e: std::io::Error| fail(path, format!("cannot write: {e}"));
-    let file =
-        std::fs::File::create(path).map_err(|e| fail(path, format!("cannot create: {e}")))?;
-    let mut zip = npyz::npz::NpzWriter::new(std::io::BufWriter::new(file));
+    let mut zip = npyz::npz::NpzWriter::new(w);
     for (name, array) in arrays {
         let shape: Vec<u64> = array.shape.iter().map(|&d| d as u64).collect();
         with_values!(array, v => {

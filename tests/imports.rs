@@ -423,9 +423,7 @@ fn import_graph(src: &Path) -> BTreeMap<ModPath, BTreeMap<ModPath, String>> {
             if !target.starts_with(&s.module) {
                 edges
                     .entry(target)
-                    .or_insert_with(|| {
-                        format!("{}:{line}", shown.join(&s.file).display())
-                    });
+                    .or_insert_with(|| format!("{}:{line}", shown.join(&s.file).display()));
             }
         }
     }

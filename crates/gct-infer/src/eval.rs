@@ -63,7 +63,8 @@ fn usage(message: String) -> anyhow::Error {
     anyhow::Error::new(Usage(message))
 }
 
-/// Where the per-pair rows go, written as they come so that memory stays flat.
+/// Where the per-pair rows go, written and flushed as they come, so that memory stays flat
+/// and an interrupted run loses no finished row.
 enum Rows {
     Json(BufWriter<File>, bool),
     Csv(BufWriter<File>),
@@ -129,6 +130,11 @@ impl Rows {
                 write!(w, "{}\n  {row}", if *first { "" } else { "," })?;
                 *first = false;
             }
+        }
+        // Each row reaches the file as it is computed: a run that stops early keeps every
+        // row before it (a JSON file then lacks its closing `]`).
+        match self {
+            Rows::Csv(w) | Rows::Json(w, _) => w.flush()?,
         }
         Ok(())
     }

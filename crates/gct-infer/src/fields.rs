@@ -3,7 +3,7 @@
 //! terminal, and the test suite holds the JSON and NPZ writers to the same tables.
 
 /// The CLI reference page, compiled in.
-const CLI_MD: &str = include_str!("../../../docs/cli.md");
+const CLI_MD: &str = include_str!("../cli.md");
 
 /// The fields of the main command's output.
 pub const OUTPUT: &str = "output-fields";

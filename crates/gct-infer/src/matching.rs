@@ -10,8 +10,8 @@ use anyhow::{Context, Result};
 use clap::Args;
 use gctnet::candle_core::{Device, Tensor};
 use gctnet::geometry::{normalize_correspondences, Intrinsics, RobustOptions};
-use gctnet::io::{write_npz, Array, ArrayData};
-use gctnet::matching::{self, draw, GrayImage, ImageMatches, Keypoint, MatchOptions};
+use gctnet::io::{write_file, write_npz, Array, ArrayData};
+use gctnet::matching::{self, draw, image, GrayImage, ImageMatches, Keypoint, MatchOptions};
 use gctnet::{PoseFrom, Pruned};
 use serde_json::{json, Value};
 
@@ -233,8 +233,7 @@ fn f64_rows<const C: usize>(rows: &[[f64; C]]) -> Array {
 fn write_result(path: &Path, p: &PairOutput, x: &MatchExtras) -> Result<()> {
     if has_extension(path, &["json"]) {
         let v = json!({ "results": [result_json(p, x)] });
-        return std::fs::write(path, serde_json::to_string(&v)?)
-            .with_context(|| format!("{}: cannot write", path.display()));
+        return Ok(write_file(path, serde_json::to_string(&v)?.as_bytes())?);
     }
     let mut arrays = Vec::new();
     output::pair_arrays("", p, &mut arrays);
@@ -405,9 +404,14 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                 &caption,
                 &density,
             );
+            // Encoded in memory, then written atomically like every output.
+            let format = image::ImageFormat::from_path(path)
+                .with_context(|| format!("{}: cannot write the drawing", path.display()))?;
+            let mut bytes = std::io::Cursor::new(Vec::new());
             picture
-                .save(path)
-                .with_context(|| format!("{}: cannot write the drawing", path.display()))
+                .write_to(&mut bytes, format)
+                .with_context(|| format!("{}: cannot write the drawing", path.display()))?;
+            Ok(write_file(path, bytes.get_ref())?)
         })?;
     }
     let extras = MatchExtras {

@@ -4,9 +4,9 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use gctnet::geometry::{RecoveredPose, RobustEstimate, RobustOptions};
-use gctnet::io::{write_npz, Array, ArrayData};
+use gctnet::io::{write_file, write_npz, Array, ArrayData};
 use gctnet::nalgebra::Matrix3;
 use gctnet::{Pruned, Weights};
 use serde_json::{json, Value};
@@ -239,8 +239,7 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
 /// failed inputs too; NPZ holds results only (failures are on stderr and in the exit code).
 pub fn write(path: &Path, results: &[PairOutput], failures: &[Failure]) -> Result<()> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("json") => std::fs::write(path, to_json(results, failures)?)
-            .with_context(|| format!("{}: cannot write", path.display()))?,
+        Some("json") => write_file(path, to_json(results, failures)?.as_bytes())?,
         Some("npz") => {
             let mut arrays = Vec::new();
             for (i, p) in results.iter().enumerate() {
