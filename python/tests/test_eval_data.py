@@ -17,7 +17,7 @@ from gctnet_tools.fixtures import eval_data
 TESTDATA = pathlib.Path(__file__).resolve().parents[2] / "testdata"
 
 
-def test_fresh_build_equals_the_committed_files(tmp_path):
+def test_freshness_build_equals_the_committed_files(tmp_path):
     eval_data.main(["--testdata", str(tmp_path)])
     for name in ("synthetic-default.hdf5", "synthetic-latest.hdf5", "bad-dtype.hdf5"):
         with h5py.File(TESTDATA / "oanet" / name) as a, h5py.File(

@@ -1,7 +1,11 @@
 """Tests of the committed fixtures (testdata/fixture, testdata/golden): the manifest
 matches the files, the weights and inputs regenerate bit for bit from the seed,
 the goldens are what the reference computes, and each block fed its golden
-input gives its golden output."""
+input gives its golden output.
+
+The `test_freshness_*` tests hold the committed goldens against the reference that
+wrote them (python/gctnet_tools/reference.py, on this machine's PyTorch): they say the
+goldens are current, not that the engine matches them; the Rust parity suites do that."""
 
 import json
 
@@ -142,7 +146,7 @@ def test_fixture_switches_every_path_on():
             assert float(v.abs().max()) > 0.01, k
 
 
-def test_weights_and_inputs_regenerate_bit_for_bit(manifest):
+def test_freshness_weights_and_inputs_regenerate_bit_for_bit(manifest):
     torch.set_num_threads(1)
     rng = np.random.default_rng(manifest["seed"])
     calib_x, _ = make_golden.make_inputs(rng, make_golden.CALIBRATION)
@@ -163,7 +167,7 @@ def test_weights_and_inputs_regenerate_bit_for_bit(manifest):
 
 
 @pytest.mark.parametrize("set_name", ["b2_n256", "b1_n2000"])
-def test_f64_goldens_are_what_the_reference_computes(model64, set_name):
+def test_freshness_f64_goldens_are_what_the_reference_computes(model64, set_name):
     g = golden("f64", set_name)
     trace = make_golden.run_traced(model64, g["x"])
     for name, want in g.items():
@@ -186,7 +190,7 @@ def test_f64_goldens_are_what_the_reference_computes(model64, set_name):
 F32_ACROSS_CPUS = 2e-3
 
 
-def test_f32_goldens_are_what_the_reference_computes(model32):
+def test_freshness_f32_goldens_are_what_the_reference_computes(model32):
     g = golden("f32", "b2_n256")
     forced = {k: g[k] for k in CHOICES}
     trace = make_golden.run_traced(model32, g["x"], forced)
@@ -197,7 +201,7 @@ def test_f32_goldens_are_what_the_reference_computes(model32):
 
 
 @pytest.mark.parametrize("precision, tol", [("f64", 1e-10), ("f32", 1e-4)])
-def test_each_block_fed_its_golden_input_gives_its_golden_output(
+def test_freshness_each_block_fed_its_golden_input_gives_its_golden_output(
     model32, model64, precision, tol
 ):
     g = golden(precision, "b2_n256")
@@ -257,7 +261,7 @@ def test_logits_are_not_saturated():
             assert frac < 0.1, (p, k, frac)
 
 
-def test_sensitivity_runs_are_the_manifests_draws(manifest):
+def test_freshness_sensitivity_runs_are_the_manifests_draws(manifest):
     """The stored perturbed inputs regenerate from the seeds, and the stored reference
     outputs on them give the manifest's per-seed metrics (the distribution the Rust
     float32 end-to-end test compares with)."""

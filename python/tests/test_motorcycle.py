@@ -44,7 +44,7 @@ def test_normalised_equals_pixels_through_k(bundled):
         )
 
 
-def test_fresh_build_is_identical(bundled):
+def test_freshness_build_is_identical(bundled):
     data = motorcycle.build()
     np.testing.assert_array_equal(data["pairs_px"], bundled["pairs_px"])
     np.testing.assert_array_equal(data["labels"], bundled["labels"])
