@@ -218,18 +218,19 @@ fn amx_kernel_agrees_with_the_emulation() {
 }
 
 /// Inlier decisions and pose of bf16 against f32 on the bundled real pairs, on the kernel
-/// this machine has. Measured (AMX / emulation): 1.48 % / 1.37 % of decisions differ;
-/// poses 0.57 / 0.53 degrees apart at the median, 6 / 4 of 14 pairs 1 degree or more
-/// apart, up to 5.0 degrees (chessboard_12) — a regression guard on an inaccurate mode.
+/// this machine has: a regression guard on an inaccurate mode. Measured with the bundled
+/// model, the emulated kernel (AMD EPYC, AVX2): 1.06 % of decisions differ, poses 0.39
+/// degrees apart at the median, 6 of 14 pairs 1 degree or more apart. With AMX (a
+/// previous bundled model, Sapphire Rapids): 1.48 %, 0.57 degrees, 6 pairs.
 #[test]
 fn bf16_on_real_pairs_against_f32() {
     real_pairs(Precision::Bf16, 0.025, 1.5, 9);
 }
 
-/// The same for three terms. Measured (AMX / emulation): 0.55 % / 0.071 % of decisions
-/// differ; poses 0.002 degrees apart at the median; with AMX one pair, chessboard_07 (the
-/// one whose outcome turns on rounding), 9.6 degrees apart, with the emulation none 1
-/// degree or more (at most 0.5).
+/// The same for three terms. Measured with the bundled model, emulated (AMD EPYC,
+/// AVX2): 0.021 % of decisions differ, poses 0.003 degrees apart at the median, none 1
+/// degree or more. With AMX (a previous bundled model): 0.55 %, 0.002 degrees, one pair
+/// (chessboard_07, whose outcome turns on rounding) 9.6 degrees apart.
 #[test]
 fn bf16x3_on_real_pairs_against_f32() {
     real_pairs(Precision::Bf16x3, 0.01, 0.05, 1);

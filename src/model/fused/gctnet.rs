@@ -62,6 +62,13 @@ impl GctNet {
         if vb.dtype() != DType::F32 {
             candle_core::bail!("bf16 products need an F32 network, not {:?}", vb.dtype());
         }
+        // The tile kernel faults on a CPU without AMX: refused here, at load, rather than
+        // at the first forward pass.
+        if kernel == Bf16Kernel::Amx && !kernels::amx_available() {
+            candle_core::bail!(
+                "the AMX bf16 kernel needs AMX-BF16 and AMX-TILE and the OS's tile permission; this machine has none (use Bf16Kernel::Emulated)"
+            );
+        }
         let bf16 = Some((kernel, terms));
         let mut net = kernels::with_bf16_weights(bf16, || Self::new(vb, config))?;
         net.bf16 = bf16;
