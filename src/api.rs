@@ -253,10 +253,17 @@ impl Options {
             });
         }
         if let PoseFrom::Robust(r) | PoseFrom::RobustPrefiltered(r) = &self.pose_from {
-            r.check().map_err(|e| Error::Geometry {
-                pair: 0,
-                stage: GeometryStage::Robust,
-                source: e,
+            r.check().map_err(|e| match e {
+                geometry::GeometryError::InvalidOption { what, value } => Error::InvalidOption {
+                    option: what,
+                    value: value.to_string(),
+                    reason: "outside its range (RobustOptions documents each one)",
+                },
+                other => Error::Geometry {
+                    pair: 0,
+                    stage: GeometryStage::Robust,
+                    source: other,
+                },
             })?;
         }
         Ok(())

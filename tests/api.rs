@@ -387,7 +387,16 @@ fn the_builder_checks_its_options() {
     let mut robust = gctnet::RobustOptions::default();
     robust.sampson_threshold = 0.0;
     let err = build(Pruner::builder().pose(PoseFrom::Robust(robust)));
-    assert!(err.to_string().contains("sampson_threshold"), "{err}");
+    assert!(
+        matches!(
+            err,
+            Error::InvalidOption {
+                option: "sampson_threshold",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
     let err = build(
         Pruner::builder()
             .precision(Precision::Bf16)

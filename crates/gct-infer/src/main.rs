@@ -104,6 +104,48 @@ struct RobustArgs {
     no_local_optimisation: bool,
 }
 
+/// The two cameras' intrinsics, in pixels: `--k1`/`--k2` or `--intrinsics`.
+#[derive(Args, Debug)]
+struct CameraArgs {
+    /// Intrinsics of image 1 as fx,fy,cx,cy (pixels).
+    #[arg(
+        long,
+        value_name = "FX,FY,CX,CY",
+        allow_hyphen_values = true,
+        requires = "k2",
+        conflicts_with = "intrinsics"
+    )]
+    k1: Option<String>,
+    /// Intrinsics of image 2 as fx,fy,cx,cy.
+    #[arg(
+        long,
+        value_name = "FX,FY,CX,CY",
+        allow_hyphen_values = true,
+        requires = "k1",
+        conflicts_with = "intrinsics"
+    )]
+    k2: Option<String>,
+    /// A .npy of shape [2, 3, 3]: K1 then K2.
+    #[arg(long, value_name = "K1K2.npy")]
+    intrinsics: Option<PathBuf>,
+}
+
+impl CameraArgs {
+    /// K1 and K2 as given (`None`: no intrinsics flag), or a usage error naming the flag.
+    fn given(&self) -> Result<Option<(Intrinsics, Intrinsics)>> {
+        if let Some(path) = &self.intrinsics {
+            return Ok(Some(read_intrinsics(path)?));
+        }
+        match (&self.k1, &self.k2) {
+            (Some(k1), Some(k2)) => Ok(Some((
+                parse_intrinsics("k1", k1)?,
+                parse_intrinsics("k2", k2)?,
+            ))),
+            _ => Ok(None),
+        }
+    }
+}
+
 impl RobustArgs {
     /// The robust options with `seed`, or a usage error naming the flag at fault.
     fn options(&self, seed: u64) -> Result<RobustOptions> {
@@ -226,27 +268,8 @@ struct InferArgs {
     /// Inputs are pixel coordinates; normalise them with --k1/--k2 or --intrinsics.
     #[arg(long)]
     pixels: bool,
-    /// Intrinsics of image 1 as fx,fy,cx,cy.
-    #[arg(
-        long,
-        value_name = "FX,FY,CX,CY",
-        allow_hyphen_values = true,
-        requires = "pixels",
-        conflicts_with = "intrinsics"
-    )]
-    k1: Option<String>,
-    /// Intrinsics of image 2 as fx,fy,cx,cy.
-    #[arg(
-        long,
-        value_name = "FX,FY,CX,CY",
-        allow_hyphen_values = true,
-        requires = "pixels",
-        conflicts_with = "intrinsics"
-    )]
-    k2: Option<String>,
-    /// A .npy of shape [2, 3, 3]: K1 then K2.
-    #[arg(long, value_name = "K1K2.npy", requires = "pixels")]
-    intrinsics: Option<PathBuf>,
+    #[command(flatten)]
+    cameras: CameraArgs,
     /// Inlier threshold on the symmetric epipolar distance.
     #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     threshold: f64,
@@ -417,18 +440,14 @@ fn read_intrinsics(path: &Path) -> Result<(Intrinsics, Intrinsics)> {
 }
 
 fn intrinsics(args: &InferArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
-    if !args.pixels {
-        return Ok(None);
-    }
-    if let Some(path) = &args.intrinsics {
-        return Ok(Some(read_intrinsics(path)?));
-    }
-    match (&args.k1, &args.k2) {
-        (Some(k1), Some(k2)) => Ok(Some((
-            parse_intrinsics("k1", k1)?,
-            parse_intrinsics("k2", k2)?,
-        ))),
-        _ => usage!("--pixels needs --k1 and --k2, or --intrinsics K1K2.npy"),
+    let given = args.cameras.given()?;
+    match (args.pixels, given) {
+        (true, Some(k)) => Ok(Some(k)),
+        (true, None) => usage!("--pixels needs --k1 and --k2, or --intrinsics K1K2.npy"),
+        (false, None) => Ok(None),
+        (false, Some(_)) => {
+            usage!("--k1/--k2 and --intrinsics apply to pixel coordinates: add --pixels")
+        }
     }
 }
 

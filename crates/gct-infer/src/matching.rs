@@ -16,7 +16,7 @@ use gctnet::{PoseFrom, Pruned};
 use serde_json::{json, Value};
 
 use crate::output::{self, PairOutput};
-use crate::{load, parse_intrinsics, read_intrinsics, ModelArgs, Usage};
+use crate::{load, CameraArgs, ModelArgs, Usage};
 
 const EXAMPLE: &str = "Examples:
   gct-infer match testdata/motorcycle/left.png testdata/motorcycle/right.png --intrinsics testdata/motorcycle/K1K2.npy --draw matches.png
@@ -35,26 +35,10 @@ pub struct MatchArgs {
     image2: PathBuf,
     #[command(flatten)]
     model: ModelArgs,
-    /// Intrinsics of image 1 as fx,fy,cx,cy (pixels). Without intrinsics they are
-    /// guessed: focal 1.2 x the larger image side, principal point at the centre.
-    #[arg(
-        long,
-        value_name = "FX,FY,CX,CY",
-        requires = "k2",
-        conflicts_with = "intrinsics"
-    )]
-    k1: Option<String>,
-    /// Intrinsics of image 2 as fx,fy,cx,cy.
-    #[arg(
-        long,
-        value_name = "FX,FY,CX,CY",
-        requires = "k1",
-        conflicts_with = "intrinsics"
-    )]
-    k2: Option<String>,
-    /// A .npy of shape [2, 3, 3]: K1 then K2.
-    #[arg(long, value_name = "K1K2.npy")]
-    intrinsics: Option<PathBuf>,
+    /// The cameras (without intrinsics they are guessed: focal 1.2 x the larger image
+    /// side, principal point at the centre).
+    #[command(flatten)]
+    cameras: CameraArgs,
     /// Keypoints kept per image, the strongest by SIFT response.
     #[arg(long, value_name = "N", default_value_t = 2000)]
     max_keypoints: usize,
@@ -164,19 +148,6 @@ fn check_flags(args: &MatchArgs) -> Result<MatchOptions> {
 }
 
 /// The intrinsics given on the command line, or `None` to guess them.
-fn given_intrinsics(args: &MatchArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
-    if let Some(path) = &args.intrinsics {
-        return Ok(Some(read_intrinsics(path)?));
-    }
-    match (&args.k1, &args.k2) {
-        (Some(k1), Some(k2)) => Ok(Some((
-            parse_intrinsics("k1", k1)?,
-            parse_intrinsics("k2", k2)?,
-        ))),
-        _ => Ok(None),
-    }
-}
-
 fn keypoint_rows(kps: &[Keypoint]) -> Vec<[f64; 5]> {
     kps.iter()
         .map(|k| [k.x, k.y, k.size, k.angle, k.response])
@@ -306,7 +277,7 @@ fn pose_caption(p: &PairOutput, pruned: &Pruned) -> String {
 /// Runs `gct-infer match`.
 pub fn run(args: &MatchArgs) -> Result<()> {
     let options = check_flags(args)?;
-    let given = given_intrinsics(args)?;
+    let given = args.cameras.given()?;
     let (pose_from, pose_name) = pose_from();
     let pruner = load(&args.model)?
         .epipolar_threshold(args.threshold)

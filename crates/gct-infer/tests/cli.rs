@@ -287,6 +287,11 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
         "--pixels needs --k1 and --k2, or --intrinsics K1K2.npy",
     );
     fails(
+        &[pairs, "--k1", "1,1,0,0", "--k2", "1,1,0,0"],
+        2,
+        "--k1/--k2 and --intrinsics apply to pixel coordinates: add --pixels",
+    );
+    fails(
         &[pairs, "--pixels", "--k1", "1,2,3", "--k2", "1,1,0,0"],
         2,
         "expected four numbers fx,fy,cx,cy, got 3",
