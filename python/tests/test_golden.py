@@ -5,7 +5,8 @@ input gives its golden output.
 
 The `test_freshness_*` tests hold the committed goldens against the reference that
 wrote them (python/gctnet_tools/reference.py, on this machine's PyTorch): they say the
-goldens are current, not that the engine matches them; the Rust parity suites do that."""
+goldens are current, not that the engine matches them; the Rust parity suites do that.
+"""
 
 import json
 
