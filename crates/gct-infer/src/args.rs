@@ -213,6 +213,13 @@ pub(crate) fn load(model: &ModelArgs) -> Result<PrunerBuilder> {
         Ok(b) => b,
         Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
     };
+    // Without AMX the bf16 products are an emulation: operands rounded to bf16, products
+    // in f32. It gives bf16's values, never f32's speed (docs/performance.md).
+    if matches!(precision, Precision::Bf16 | Precision::Bf16x3) && !gctnet::model::amx_available() {
+        eprintln!(
+            "warning: this CPU has no AMX: --precision {precision} runs as an emulation (bf16 rounding, f32 products), slower than --precision f32 and less accurate"
+        );
+    }
     Ok(Pruner::builder()
         .weights(weights)
         .precision(precision)

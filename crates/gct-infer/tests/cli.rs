@@ -1000,6 +1000,25 @@ fn bf16_precision_combinations_are_usage_errors() {
     }
 }
 
+/// bf16 on a CPU without AMX says on stderr that it is emulated; with AMX it says nothing.
+#[test]
+fn emulated_bf16_is_announced() {
+    let input = motorcycle("pairs.npy");
+    let warning = "runs as an emulation (bf16 rounding, f32 products), slower than --precision f32";
+    for precision in ["bf16", "bf16x3"] {
+        let o = run(&[input.as_str(), "--precision", precision, "--quiet"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(
+            stderr(&o).contains(warning),
+            !gctnet::model::amx_available(),
+            "{precision}: {}",
+            stderr(&o)
+        );
+    }
+    let o = run(&[input.as_str(), "--quiet"]);
+    assert!(!stderr(&o).contains("emulation"), "{}", stderr(&o));
+}
+
 /// Every pose mode writes exactly the fields docs/cli.md lists for it, in JSON and in NPZ,
 /// and `--help` prints that table.
 #[test]
