@@ -752,6 +752,39 @@ impl Pruner {
         Ok(out.remove(0))
     }
 
+    /// [`Pruner::prune`] with a matcher's own confidence per match (`scores`, higher =
+    /// more likely an inlier: LightGlue's match probabilities, ratio-test margins) as the
+    /// order in which the robust stage draws samples, in place of the network's
+    /// ([`sampling_scores`]). The network's outputs are those of [`Pruner::prune`]. Only
+    /// for the guided robust pose ([`PoseFrom::Robust`]), the one that draws samples in
+    /// an order: any other is an [`Error::InvalidOption`].
+    pub fn prune_with_scores<M: Matches + ?Sized>(
+        &self,
+        matches: &M,
+        scores: &[f64],
+    ) -> Result<Pruned> {
+        let corr = matches.correspondences()?;
+        if scores.len() != corr.len() {
+            return Err(InputError::UnpairedScores {
+                scores: scores.len(),
+                matches: corr.len(),
+            }
+            .into());
+        }
+        if !matches!(self.options.pose_from, PoseFrom::Robust(_)) {
+            return Err(Error::InvalidOption {
+                option: "scores",
+                value: format!("{} scores", scores.len()),
+                reason: "order the samples of the guided robust pose (PoseFrom::Robust) only",
+            });
+        }
+        let x = Self::input_tensor(std::slice::from_ref(&corr))?;
+        self.on_pool(|| {
+            let out = self.net.forward(&x)?;
+            self.decide_with(&out, 0, &corr, Some(scores))
+        })
+    }
+
     /// Prunes matches given in pixels, normalising them with each image's intrinsics.
     pub fn prune_pixels<M: Matches + ?Sized>(
         &self,
@@ -796,19 +829,24 @@ impl Pruner {
             }
             .into());
         }
-        let flat: Vec<f64> = pairs
-            .iter()
-            .flat_map(|p| p.iter().flatten().copied())
-            .collect();
-        // Built on the host: the network moves it to its device, and the verification reads
-        // the host copy.
-        let x = Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?;
+        let x = Self::input_tensor(pairs)?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
             (0..pairs.len())
                 .map(|b| self.decide(&out, b, &pairs[b]))
                 .collect()
         })
+    }
+
+    /// The network's input `[B, N, 4]` of pairs of equal size. Built on the host: the
+    /// network moves it to its device, and the verification reads the host copy.
+    fn input_tensor(pairs: &[Vec<Correspondence>]) -> Result<Tensor> {
+        let n = pairs.first().map_or(0, Vec::len);
+        let flat: Vec<f64> = pairs
+            .iter()
+            .flat_map(|p| p.iter().flatten().copied())
+            .collect();
+        Ok(Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?)
     }
 
     /// The raw forward pass on `x [B, N, 4]` (camera-normalised, f32 or f64).
@@ -825,6 +863,18 @@ impl Pruner {
 
     /// Turns pair `b` of a forward pass into decisions and a pose.
     pub fn decide(&self, out: &ForwardOutput, b: usize, corr: &[Correspondence]) -> Result<Pruned> {
+        self.decide_with(out, b, corr, None)
+    }
+
+    /// [`Pruner::decide`], the guided robust stage sampling in the order of `guide`
+    /// where given, of the network's scores otherwise.
+    fn decide_with(
+        &self,
+        out: &ForwardOutput,
+        b: usize,
+        corr: &[Correspondence],
+        guide: Option<&[f64]>,
+    ) -> Result<Pruned> {
         let row = |t: &Tensor| -> Result<Vec<f64>> {
             Ok(t.get(b)?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
         };
@@ -890,8 +940,15 @@ impl Pruner {
                 (pose, None)
             }
             PoseFrom::Robust(opts) => {
-                let scores = sampling_scores(&logits, &keep);
-                let est = robust_essential(corr, Some(&scores), &opts)
+                let network_scores;
+                let scores = match guide {
+                    Some(s) => s,
+                    None => {
+                        network_scores = sampling_scores(&logits, &keep);
+                        &network_scores
+                    }
+                };
+                let est = robust_essential(corr, Some(scores), &opts)
                     .map_err(geometry_err(GeometryStage::Robust))?;
                 (None, Some(est))
             }

@@ -186,6 +186,14 @@ pub enum InputError {
         /// Points of image 2.
         image2: usize,
     },
+    /// Per-match scores of another length than the matches.
+    #[error("{scores} scores for {matches} matches; give one score per match")]
+    UnpairedScores {
+        /// How many scores.
+        scores: usize,
+        /// How many matches.
+        matches: usize,
+    },
     /// A batch whose pairs hold different numbers of matches.
     #[error("pair {pair} has {matches} matches but pair 0 has {first}; a batch needs equal sizes")]
     UnequalPairs {

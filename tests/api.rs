@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use gctnet::geometry::Intrinsics;
 use gctnet::nalgebra::Point2;
-use gctnet::{Error, InputError, PoseFrom, Precision, Pruner, Weights};
+use gctnet::{Error, InputError, PoseFrom, Precision, Pruner, RobustOptions, Weights};
 
 fn fixture() -> Weights {
     Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture")
@@ -467,4 +467,45 @@ fn an_own_thread_pool_gives_the_same_result() {
     let (a, b) = (global.prune(&corr).unwrap(), own.prune(&corr).unwrap());
     assert_eq!(a.network.logits, b.network.logits);
     assert_eq!(a.essential(), b.essential());
+}
+
+#[test]
+fn a_matchers_scores_order_the_robust_stage_in_place_of_the_networks() {
+    let robust = Pruner::builder()
+        .weights(fixture())
+        .pose(PoseFrom::Robust(RobustOptions::default()))
+        .build()
+        .expect("builds");
+    let corr = scene(0, 256);
+    let base = robust.prune(&corr).expect("prune");
+    // The network's own order given as scores is the default guided pose.
+    let same = robust
+        .prune_with_scores(&corr, &base.network.sampling_scores())
+        .expect("own scores");
+    assert_eq!(same.essential(), base.essential());
+    // Another order gives what the robust stage alone gives with it; the network's
+    // outputs are those of `prune`.
+    let order: Vec<f64> = (0..corr.len()).map(|i| -(i as f64)).collect();
+    let guided = robust.prune_with_scores(&corr, &order).expect("scores");
+    let alone = gctnet::robust_essential(&corr, Some(&order), &RobustOptions::default())
+        .expect("robust alone");
+    assert_eq!(guided.essential(), Some(alone.essential));
+    assert_eq!(
+        guided.robust.as_ref().map(|r| r.iterations),
+        Some(alone.iterations)
+    );
+    assert_eq!(guided.network.logits, base.network.logits);
+    match robust.prune_with_scores(&corr, &order[..10]) {
+        Err(Error::Input(InputError::UnpairedScores {
+            scores: 10,
+            matches: 256,
+        })) => {}
+        other => panic!("expected UnpairedScores, got {other:?}"),
+    }
+    match pruner(Precision::F32).prune_with_scores(&corr, &order) {
+        Err(Error::InvalidOption {
+            option: "scores", ..
+        }) => {}
+        other => panic!("expected InvalidOption for the evaluation pose, got {other:?}"),
+    }
 }
