@@ -480,7 +480,11 @@ fn find_cycle(graph: &BTreeMap<ModPath, BTreeMap<ModPath, String>>) -> Option<Ve
 #[test]
 fn imports_point_one_way() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    for krate in ["crates/gctnet-geometry/src", "crates/gct-infer/src"] {
+    for krate in [
+        "crates/gctnet-geometry/src",
+        "crates/gct-infer/src",
+        "crates/gctnet-py/src",
+    ] {
         let graph = import_graph(&root.join(krate));
         assert!(graph.len() > 5, "{krate}: {} modules", graph.len());
         if let Some(cycle) = find_cycle(&graph) {

@@ -1,0 +1,181 @@
+//! `gctnet.robust_essential` and its result: the robust stage on its own
+//! (gctnet_geometry's `robust_essential`).
+
+use gctnet::geometry::GeometryError;
+use gctnet::{RobustEstimate, RobustOptions};
+use numpy::{PyArray1, PyArray2};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use crate::arrays;
+use crate::errors::{raise, Kind};
+
+/// The keyword options of the robust stage, by `RobustOptions`' field names.
+pub const OPTION_NAMES: [&str; 8] = [
+    "sampson_threshold",
+    "confidence",
+    "min_iterations",
+    "max_iterations",
+    "seed",
+    "local_optimisation",
+    "selection_factor",
+    "cheirality",
+];
+
+/// `RobustOptions::default()` with the entries of `options` set; an unknown name or a
+/// value of the wrong type is an `InvalidOptionError`, one out of range too (checked by
+/// the library).
+pub fn options(options: Option<&Bound<'_, PyDict>>) -> PyResult<RobustOptions> {
+    let mut opts = RobustOptions::default();
+    let Some(options) = options else {
+        return Ok(opts);
+    };
+    for (key, value) in options.iter() {
+        let name: String = key.extract()?;
+        let bad_type = |expected: &str| {
+            raise(
+                Kind::InvalidOption,
+                format!("`{name}` = {value}: expected {expected}"),
+            )
+        };
+        let float = || value.extract::<f64>().map_err(|_| bad_type("a number"));
+        let count = || {
+            value
+                .extract::<usize>()
+                .map_err(|_| bad_type("a non-negative integer"))
+        };
+        let flag = || {
+            value
+                .extract::<bool>()
+                .map_err(|_| bad_type("True or False"))
+        };
+        match name.as_str() {
+            "sampson_threshold" => opts.sampson_threshold = float()?,
+            "confidence" => opts.confidence = float()?,
+            "min_iterations" => opts.min_iterations = count()?,
+            "max_iterations" => opts.max_iterations = count()?,
+            "seed" => {
+                opts.seed = value
+                    .extract::<u64>()
+                    .map_err(|_| bad_type("a non-negative integer"))?
+            }
+            "local_optimisation" => opts.local_optimisation = flag()?,
+            "selection_factor" => opts.selection_factor = float()?,
+            "cheirality" => opts.cheirality = flag()?,
+            _ => {
+                return Err(raise(
+                    Kind::InvalidOption,
+                    format!(
+                        "unknown robust option `{name}`: expected one of {}",
+                        OPTION_NAMES.join(", ")
+                    ),
+                ))
+            }
+        }
+    }
+    opts.check()
+        .map_err(|e| raise(Kind::InvalidOption, e.to_string()))?;
+    Ok(opts)
+}
+
+/// The robust estimate of E and the pose (camera-normalised coordinates).
+#[pyclass(name = "RobustEstimate", module = "gctnet", frozen)]
+pub struct PyRobustEstimate {
+    pub inner: RobustEstimate,
+}
+
+#[pymethods]
+impl PyRobustEstimate {
+    /// The essential matrix `[3, 3]`, unit Frobenius norm, `x2^T E x1 = 0`.
+    #[getter]
+    fn essential<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        arrays::from_matrix3(py, &self.inner.essential)
+    }
+
+    /// Per correspondence: squared Sampson error to `essential` within the threshold.
+    #[getter]
+    fn inlier_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_slice(py, &self.inner.inlier_mask)
+    }
+
+    /// The count of `inlier_mask`.
+    #[getter]
+    fn num_inliers(&self) -> usize {
+        self.inner.num_inliers
+    }
+
+    /// Rotation from camera 1 to camera 2 `[3, 3]` (`X2 = R X1 + t`).
+    #[getter]
+    #[allow(non_snake_case)]
+    fn R<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        arrays::from_matrix3(py, &self.inner.pose.pose.r)
+    }
+
+    /// Unit translation `[3]`.
+    #[getter]
+    fn t<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        arrays::from_vector3(py, &self.inner.pose.pose.t)
+    }
+
+    /// Per correspondence: an inlier in front of both cameras under the pose.
+    #[getter]
+    fn pose_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_slice(py, &self.inner.pose.mask)
+    }
+
+    /// How many minimal samples were drawn.
+    #[getter]
+    fn iterations(&self) -> usize {
+        self.inner.iterations
+    }
+
+    /// MSAC's `sum min(d, threshold^2)` over all correspondences (lower is better).
+    #[getter]
+    fn score(&self) -> f64 {
+        self.inner.score
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "RobustEstimate(num_inliers={}, iterations={}, score={:e})",
+            self.inner.num_inliers, self.inner.iterations, self.inner.score
+        )
+    }
+}
+
+/// Robust essential matrix and pose of camera-normalised correspondences `xs` `[N, 4]`
+/// (float32 or float64): LO-RANSAC on the five-point solver, without the network.
+/// `scores` (one per correspondence, higher first) orders the minimal samples (PROSAC);
+/// without, they are drawn uniformly. Options, with the library's defaults:
+/// `sampson_threshold=1e-3`, `confidence=0.9999`, `min_iterations=1000`,
+/// `max_iterations=100000`, `seed=0`, `local_optimisation=True`,
+/// `selection_factor=1.0`, `cheirality=True`. Raises `InputError` for unusable input
+/// and `GeometryError` when no model is found.
+#[pyfunction]
+#[pyo3(signature = (xs, scores=None, **options))]
+pub fn robust_essential(
+    py: Python<'_>,
+    xs: &Bound<'_, PyAny>,
+    scores: Option<&Bound<'_, PyAny>>,
+    options: Option<&Bound<'_, PyDict>>,
+) -> PyResult<PyRobustEstimate> {
+    let corr = arrays::correspondences(xs, "xs")?;
+    let scores = scores.map(|s| arrays::scores(s, corr.len())).transpose()?;
+    let opts = self::options(options)?;
+    let est = py
+        .detach(|| gctnet::robust_essential(&corr, scores.as_deref(), &opts))
+        .map_err(|e| {
+            // Unusable input is the caller's error; a search without a model is the
+            // geometry's.
+            let kind = match e {
+                GeometryError::TooFewPoints { .. }
+                | GeometryError::LengthMismatch { .. }
+                | GeometryError::NonFinite { .. }
+                | GeometryError::NegativeWeight { .. } => Kind::Input,
+                GeometryError::InvalidOption { .. } => Kind::InvalidOption,
+                _ => Kind::Geometry,
+            };
+            raise(kind, format!("robust estimation: {e}"))
+        })?;
+    Ok(PyRobustEstimate { inner: est })
+}

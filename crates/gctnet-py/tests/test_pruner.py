@@ -1,0 +1,248 @@
+"""`gctnet.Pruner` against the command line and the PyTorch reference: the same
+library behind both, so in f32 with the same options every output is bit for bit the
+CLI's; in f64 the network is the reference's to the parity suites' 1e-9."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from conftest import FIXTURE, TESTDATA, run_cli, stereo_pair
+
+import gctnet
+
+# The arrays `gct-infer --output x.npz` writes for a pair, by the Pruned attribute that
+# holds the same values.
+NPZ_FIELDS = {
+    "w0": lambda p: p.w0,
+    "w1": lambda p: p.w1,
+    "probability": lambda p: p.probability,
+    "stage_logits_0": lambda p: p.logits[0],
+    "stage_logits_1": lambda p: p.logits[1],
+    "stage_logits_2": lambda p: p.logits[2],
+    "stage_logits_3": lambda p: p.logits[3],
+    "keep_0": lambda p: p.keep[0],
+    "keep_1": lambda p: p.keep[1],
+    "epipolar_distance": lambda p: p.epipolar_distance,
+    "network_essential": lambda p: p.network_essential,
+    "network_inlier_mask": lambda p: p.network_inlier_mask,
+    "essential": lambda p: p.essential,
+    "inlier_mask": lambda p: p.inlier_mask,
+    "num_inliers": lambda p: p.num_inliers,
+    "R": lambda p: p.R,
+    "t": lambda p: p.t,
+    "pose_mask": lambda p: p.pose_mask,
+    "robust_iterations": lambda p: p.robust.iterations,
+    "robust_num_inliers": lambda p: p.robust.num_inliers,
+    "robust_score": lambda p: p.robust.score,
+}
+
+
+def assert_same_as_cli(pruned, npz_path):
+    with np.load(npz_path) as cli:
+        missing = set(NPZ_FIELDS) - set(cli.files)
+        assert not missing, f"the CLI wrote no {missing}"
+        for name, get in NPZ_FIELDS.items():
+            ours = np.asarray(get(pruned))
+            theirs = cli[name].reshape(ours.shape)
+            assert ours.dtype.kind == theirs.dtype.kind or name.startswith(
+                ("keep", "num", "robust_")
+            ), name
+            assert np.array_equal(ours, theirs), f"{name} differs from the CLI's"
+
+
+@pytest.fixture(scope="module")
+def pruner():
+    return gctnet.Pruner(threads=2)
+
+
+@pytest.mark.parametrize("pair", ["motorcycle", "chessboard_01", "chessboard_03"])
+def test_prune_equals_the_cli_bit_for_bit_in_f32(tmp_path, pruner, pair, motorcycle):
+    xs = motorcycle if pair == "motorcycle" else stereo_pair(pair)["xs"]
+    np.save(tmp_path / "xs.npy", xs)
+    run_cli(tmp_path / "xs.npy", "--threads", 2, "--output", tmp_path / "cli.npz")
+    assert_same_as_cli(pruner.prune(xs), tmp_path / "cli.npz")
+
+
+def test_prune_pixels_equals_the_cli_with_intrinsics(tmp_path, pruner):
+    px = np.load(TESTDATA / "motorcycle" / "pairs_px.npy")
+    k = np.load(TESTDATA / "motorcycle" / "K1K2.npy")
+    run_cli(
+        TESTDATA / "motorcycle" / "pairs_px.npy",
+        "--pixels",
+        "--intrinsics",
+        TESTDATA / "motorcycle" / "K1K2.npy",
+        "--output",
+        tmp_path / "cli.npz",
+    )
+    assert_same_as_cli(pruner.prune_pixels(px, k[0], k[1]), tmp_path / "cli.npz")
+    # (fx, fy, cx, cy) is the same camera as its 3x3 K.
+    k4 = [[m[0, 0], m[1, 1], m[0, 2], m[1, 2]] for m in k]
+    again = pruner.prune_pixels(px, k4[0], k4[1])
+    assert np.array_equal(
+        again.inlier_mask, pruner.prune_pixels(px, k[0], k[1]).inlier_mask
+    )
+
+
+@pytest.mark.parametrize("pose", ["prefiltered", "evaluation", "inliers"])
+def test_each_pose_method_equals_the_cli(tmp_path, motorcycle, pose):
+    np.save(tmp_path / "xs.npy", motorcycle)
+    run_cli(tmp_path / "xs.npy", "--pose", pose, "--output", tmp_path / "cli.npz")
+    pruned = gctnet.Pruner(pose=pose).prune(motorcycle)
+    assert pruned.pose_from == pose
+    with np.load(tmp_path / "cli.npz") as cli:
+        for name in ["essential", "inlier_mask", "R", "t", "w1"]:
+            assert np.array_equal(NPZ_FIELDS[name](pruned), cli[name]), name
+
+
+def test_options_reach_the_robust_stage_as_the_cli_flags_do(tmp_path, motorcycle):
+    np.save(tmp_path / "xs.npy", motorcycle)
+    run_cli(
+        tmp_path / "xs.npy",
+        "--robust-threshold",
+        "2e-3",
+        "--seed",
+        7,
+        "--no-local-optimisation",
+        "--threshold",
+        "3e-4",
+        "--output",
+        tmp_path / "cli.npz",
+    )
+    pruner = gctnet.Pruner(
+        epipolar_threshold=3e-4,
+        robust=dict(sampson_threshold=2e-3, seed=7, local_optimisation=False),
+    )
+    assert_same_as_cli(pruner.prune(motorcycle), tmp_path / "cli.npz")
+
+
+def test_float32_input_equals_the_cli_on_the_same_float32_file(
+    tmp_path, pruner, motorcycle
+):
+    xs = motorcycle.astype(np.float32)
+    np.save(tmp_path / "xs.npy", xs)
+    run_cli(tmp_path / "xs.npy", "--output", tmp_path / "cli.npz")
+    assert_same_as_cli(pruner.prune(xs), tmp_path / "cli.npz")
+
+
+def test_strided_and_list_inputs_give_the_same_result(pruner, motorcycle):
+    base = pruner.prune(motorcycle)
+    wide = np.zeros((len(motorcycle), 8))
+    wide[:, ::2] = motorcycle  # a view with a column stride of 2
+    for xs in [wide[:, ::2], np.asfortranarray(motorcycle), motorcycle.tolist()]:
+        assert np.array_equal(pruner.prune(xs).essential, base.essential)
+
+
+def test_robust_essential_equals_the_cli_without_network(tmp_path, motorcycle):
+    np.save(tmp_path / "xs.npy", motorcycle)
+    run_cli(tmp_path / "xs.npy", "--no-network", "--output", tmp_path / "cli.npz")
+    est = gctnet.robust_essential(motorcycle)
+    with np.load(tmp_path / "cli.npz") as cli:
+        assert np.array_equal(est.essential, cli["essential"])
+        assert np.array_equal(est.inlier_mask, cli["inlier_mask"])
+        assert np.array_equal(est.R, cli["R"])
+        assert est.iterations == int(cli["robust_iterations"][0])
+
+
+def test_scores_order_the_robust_stage_as_robust_essential_does(pruner, motorcycle):
+    # The network's own order through `scores` gives the network's default pose; a
+    # matcher's order gives what the robust stage alone gives with it.
+    base = pruner.prune(motorcycle)
+    same = pruner.prune(motorcycle, scores=base.sampling_scores)
+    assert np.array_equal(same.essential, base.essential)
+    order = np.linspace(1.0, 0.0, len(motorcycle))
+    guided = pruner.prune(motorcycle, scores=order)
+    alone = gctnet.robust_essential(motorcycle, scores=order)
+    assert np.array_equal(guided.essential, alone.essential)
+    assert np.array_equal(guided.w1, base.w1)
+
+
+def test_batch_equals_one_pair_at_a_time(pruner, motorcycle):
+    a, b = stereo_pair("chessboard_01")["xs"], stereo_pair("chessboard_03")["xs"]
+    singles = [pruner.prune(x) for x in (a, b)]
+    batched = pruner.prune_batch(np.stack([a, b]))
+    listed = pruner.prune_batch([a, b[:1500]])
+    assert np.array_equal(listed[1].essential, pruner.prune(b[:1500]).essential)
+    for s, t in zip(singles, batched):
+        for name in ["w0", "w1", "essential", "inlier_mask", "R", "t"]:
+            assert np.array_equal(NPZ_FIELDS[name](s), NPZ_FIELDS[name](t)), name
+    assert np.array_equal(listed[0].w1, singles[0].w1)
+
+
+def test_f64_matches_the_pytorch_reference():
+    from gctnet_tools.fixtures import golden as make_golden
+
+    torch.set_num_threads(1)
+    x = np.load(TESTDATA / "golden" / "f64" / "b2_n256" / "x.npy")  # [B, 1, N, 4]
+    reference = make_golden.load_fixture_model(FIXTURE).double()
+    with torch.no_grad():
+        ref = reference(torch.from_numpy(x))
+    pruner = gctnet.Pruner(FIXTURE, precision="f64", pose="evaluation")
+    ours = pruner.prune_batch(x[:, 0])
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()
+    for b, pruned in enumerate(ours):
+        for stage in range(4):
+            assert rel(pruned.logits[stage], ref.logits[stage][b].numpy()) < 1e-9
+        for block in range(2):
+            assert np.array_equal(pruned.keep[block], ref.keep[block][b].numpy())
+        e_ref = ref.e_hat[b].numpy().reshape(3, 3)
+        e = pruned.network_essential * np.sign(np.vdot(pruned.network_essential, e_ref))
+        assert np.abs(e - e_ref).max() < 1e-9
+        assert rel(pruned.epipolar_distance, ref.ed[b].numpy()) < 1e-9
+
+
+def test_one_pruner_shared_by_threads_gives_the_one_thread_results(pruner):
+    pairs = [
+        stereo_pair(n)["xs"]
+        for n in ["chessboard_01", "chessboard_02", "chessboard_03"]
+    ]
+    pairs += [p[::-1].copy() for p in pairs]
+    expected = [pruner.prune(p).essential for p in pairs]
+    got = [None] * len(pairs)
+
+    def work(i):
+        got[i] = pruner.prune(pairs[i]).essential
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(len(pairs))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for e, g in zip(expected, got):
+        assert np.array_equal(e, g)
+
+
+def test_the_gil_is_released_while_pruning(motorcycle):
+    # While a thread prunes, this one keeps running Python: with the GIL held for the
+    # whole call it could not count at all until the call returned.
+    pruner = gctnet.Pruner(threads=1)
+    done = threading.Event()
+    counted = 0
+
+    def work():
+        for _ in range(3):
+            pruner.prune(motorcycle)
+        done.set()
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    while not done.is_set():
+        counted += 1
+    worker.join()
+    assert counted > 1000
+
+
+def test_properties_and_help_describe_the_pruner():
+    p = gctnet.Pruner(precision="bf16", threads=1)
+    assert (p.precision, p.backend, p.threads, p.pose) == ("bf16", "fused", 1, "robust")
+    assert p.bf16_kernel in ("amx", "emulated")
+    assert p.min_points == 32
+    assert "camera-normalised" in gctnet.Pruner.prune.__doc__
+    assert "weights" in gctnet.Pruner.__doc__ and "backend" in gctnet.Pruner.__doc__
+    assert gctnet.Pruner.__text_signature__.startswith("(weights=None")
+
+
+def test_weights_as_bytes_equal_weights_as_a_file(motorcycle):
+    a = gctnet.Pruner(FIXTURE).prune(motorcycle)
+    b = gctnet.Pruner(FIXTURE.read_bytes()).prune(motorcycle)
+    assert np.array_equal(a.w1, b.w1)
