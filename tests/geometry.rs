@@ -776,3 +776,218 @@ fn metrics_match_the_python_reference() {
     }
     println!("max |pose error - Python| {worst:.1e}");
 }
+
+// ------------------------------------------------- fundamental matrix (pixels)
+
+fn fundamental_cases() -> common::Npz {
+    let path = common::testdata().join("fundamental/cases.npz");
+    npyz::npz::NpzArchive::open(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (run convert/make_fundamental_cases.py)",
+            path.display()
+        )
+    })
+}
+
+fn matrix_at(values: &[f64], i: usize) -> Matrix3<f64> {
+    Matrix3::from_row_slice(&values[9 * i..9 * i + 9])
+}
+
+/// `|x2^T F x1|` over the rows, for F of unit norm and `x = (u, v, 1)`, relative to the
+/// size of the homogeneous points.
+fn worst_algebraic_residual(f: &Matrix3<f64>, corr: &[Correspondence]) -> f64 {
+    corr.iter()
+        .map(|p| {
+            let (a, b) = (Vector3::new(p[0], p[1], 1.0), Vector3::new(p[2], p[3], 1.0));
+            (b.transpose() * f * a)[0].abs() / (a.norm() * b.norm())
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn fundamental_seven_point_solutions_are_opencvs_and_one_is_the_true_f() {
+    let mut npz = fundamental_cases();
+    let px: Vec<f64> = read(&mut npz, "seven_px");
+    let truth: Vec<f64> = read(&mut npz, "seven_true");
+    let opencv: Vec<f64> = read(&mut npz, "seven_opencv");
+    let count: Vec<i64> = read(&mut npz, "seven_opencv_count");
+    let (mut worst_true, mut worst_opencv) = (0.0_f64, 0.0_f64);
+    for (case, &k) in count.iter().enumerate() {
+        let sample: [Correspondence; 7] = std::array::from_fn(|i| {
+            let r = &px[(case * 7 + i) * 4..(case * 7 + i) * 4 + 4];
+            [r[0], r[1], r[2], r[3]]
+        });
+        let solutions = seven_point_fundamentals(&sample).expect("finite sample");
+        let ours = solutions.as_slice();
+        for f in ours {
+            assert!((f.norm() - 1.0).abs() < 1e-12);
+            assert!(
+                f.determinant().abs() < 1e-9,
+                "case {case}: det {:e}",
+                f.determinant()
+            );
+            assert!(worst_algebraic_residual(f, &sample) < 1e-10, "case {case}");
+        }
+        let nearest = |set: &[Matrix3<f64>], g: &Matrix3<f64>| {
+            set.iter()
+                .map(|f| dist_up_to_sign(f, g))
+                .fold(f64::INFINITY, f64::min)
+        };
+        worst_true = worst_true.max(nearest(ours, &matrix_at(&truth, case)));
+        // OpenCV rounds the points to f32 before solving; on the same rounded points
+        // the solution sets are the same.
+        let rounded = sample.map(|p| p.map(|v| v as f32 as f64));
+        let on_rounded = seven_point_fundamentals(&rounded).expect("finite sample");
+        assert_eq!(
+            on_rounded.as_slice().len(),
+            k as usize,
+            "case {case}: solution count"
+        );
+        for j in 0..k as usize {
+            let g = matrix_at(&opencv, case * 3 + j);
+            worst_opencv = worst_opencv.max(nearest(on_rounded.as_slice(), &g));
+        }
+    }
+    println!("seven-point: true F within {worst_true:e}, OpenCV's within {worst_opencv:e}");
+    assert!(worst_true < 1e-9, "true F off by {worst_true:e}");
+    assert!(
+        worst_opencv < 1e-9,
+        "OpenCV's solutions off by {worst_opencv:e}"
+    );
+}
+
+#[test]
+fn fundamental_eight_point_is_opencvs_and_the_true_f_without_noise() {
+    let mut npz = fundamental_cases();
+    let px: Vec<f64> = read(&mut npz, "eight_px");
+    let offsets: Vec<i64> = read(&mut npz, "eight_offsets");
+    let truth: Vec<f64> = read(&mut npz, "eight_true");
+    let opencv: Vec<f64> = read(&mut npz, "eight_opencv");
+    let noise: Vec<f64> = read(&mut npz, "eight_noise_px");
+    let (mut worst_true, mut worst_opencv) = (0.0_f64, 0.0_f64);
+    for case in 0..noise.len() {
+        let (a, b) = (offsets[case] as usize, offsets[case + 1] as usize);
+        let corr: Vec<Correspondence> = px[4 * a..4 * b]
+            .chunks_exact(4)
+            .map(|r| [r[0], r[1], r[2], r[3]])
+            .collect();
+        let f = eight_point_fundamental(&corr).expect("eight-point");
+        assert!(f.determinant().abs() < 1e-12, "case {case}: rank 2");
+        // OpenCV rounds the points to f32 before solving: the same algorithm on the
+        // same rounded points differs by rounding only.
+        let rounded: Vec<Correspondence> =
+            corr.iter().map(|p| p.map(|v| v as f32 as f64)).collect();
+        let g = eight_point_fundamental(&rounded).expect("eight-point");
+        worst_opencv = worst_opencv.max(dist_up_to_sign(&g, &matrix_at(&opencv, case)));
+        if noise[case] == 0.0 {
+            worst_true = worst_true.max(dist_up_to_sign(&f, &matrix_at(&truth, case)));
+        }
+    }
+    println!(
+        "eight-point: true F within {worst_true:e} (noise-free), OpenCV's within {worst_opencv:e}"
+    );
+    assert!(worst_true < 1e-12, "true F off by {worst_true:e}");
+    assert!(
+        worst_opencv < 1e-12,
+        "OpenCV's FM_8POINT off by {worst_opencv:e}"
+    );
+}
+
+/// Pixel correspondences of points on one plane (a homography between the images).
+fn planar_pixels(rng: &mut Rng, n: usize) -> Vec<Correspondence> {
+    let h = Matrix3::new(1.1, 0.05, 30.0, -0.04, 0.95, -12.0, 1e-4, -5e-5, 1.0);
+    (0..n)
+        .map(|_| {
+            let a = Vector3::new(rng.uniform(0.0, 640.0), rng.uniform(0.0, 480.0), 1.0);
+            let b = h * a;
+            [a[0], a[1], b[0] / b[2], b[1] / b[2]]
+        })
+        .collect()
+}
+
+#[test]
+fn fundamental_degenerate_inputs_are_named_never_a_panic() {
+    let mut rng = Rng(7);
+    // All points on a plane: a family of fundamental matrices, not one.
+    let plane = planar_pixels(&mut rng, 30);
+    match eight_point_fundamental(&plane) {
+        Err(GeometryError::Degenerate { what }) => assert!(what.contains("more than one")),
+        other => panic!("planar input: expected Degenerate, got {other:?}"),
+    }
+    let sample: [Correspondence; 7] = std::array::from_fn(|i| plane[i]);
+    assert!(seven_point_fundamentals(&sample)
+        .unwrap()
+        .as_slice()
+        .is_empty());
+    // Collinear points in both images.
+    let line: Vec<Correspondence> = (0..12)
+        .map(|i| {
+            let s = i as f64;
+            [10.0 + s, 20.0 + 2.0 * s, 5.0 + 3.0 * s, 7.0 - s]
+        })
+        .collect();
+    assert!(matches!(
+        eight_point_fundamental(&line),
+        Err(GeometryError::Degenerate { .. })
+    ));
+    let sample: [Correspondence; 7] = std::array::from_fn(|i| line[i]);
+    assert!(seven_point_fundamentals(&sample)
+        .unwrap()
+        .as_slice()
+        .is_empty());
+    // The same point seven times.
+    let same = [[100.0, 200.0, 110.0, 190.0]; 7];
+    assert!(seven_point_fundamentals(&same)
+        .unwrap()
+        .as_slice()
+        .is_empty());
+    match eight_point_fundamental(&[[100.0, 200.0, 110.0, 190.0]; 9]) {
+        Err(GeometryError::Degenerate { what }) => assert!(what.contains("same point")),
+        other => panic!("coinciding points: expected Degenerate, got {other:?}"),
+    }
+    // Too few, and non-finite.
+    assert_eq!(
+        eight_point_fundamental(&plane[..7]),
+        Err(GeometryError::TooFewPoints { needed: 8, got: 7 })
+    );
+    let mut bad = plane.clone();
+    bad[3][2] = f64::NAN;
+    assert!(matches!(
+        eight_point_fundamental(&bad),
+        Err(GeometryError::NonFinite { index: 3, .. })
+    ));
+    let nan_sample: [Correspondence; 7] = std::array::from_fn(|i| bad[i]);
+    assert!(matches!(
+        seven_point_fundamentals(&nan_sample),
+        Err(GeometryError::NonFinite { index: 3, .. })
+    ));
+}
+
+#[test]
+fn fundamental_normalising_transform_centres_and_scales_to_root_two() {
+    let mut rng = Rng(11);
+    let pts: Vec<[f64; 2]> = (0..50)
+        .map(|_| [rng.uniform(100.0, 1800.0), rng.uniform(50.0, 1000.0)])
+        .collect();
+    let t = normalising_transform(&pts).expect("transform");
+    let moved: Vec<Vector3<f64>> = pts
+        .iter()
+        .map(|p| t * Vector3::new(p[0], p[1], 1.0))
+        .collect();
+    let n = moved.len() as f64;
+    let (cx, cy) = (
+        moved.iter().map(|m| m[0]).sum::<f64>() / n,
+        moved.iter().map(|m| m[1]).sum::<f64>() / n,
+    );
+    let mean = moved.iter().map(|m| m[0].hypot(m[1])).sum::<f64>() / n;
+    assert!(
+        cx.abs() < 1e-12 && cy.abs() < 1e-12,
+        "centroid ({cx}, {cy})"
+    );
+    assert!((mean - 2f64.sqrt()).abs() < 1e-12, "mean distance {mean}");
+    assert_eq!((t[(0, 1)], t[(1, 0)], t[(2, 2)]), (0.0, 0.0, 1.0));
+    assert!(matches!(
+        normalising_transform(&[]),
+        Err(GeometryError::TooFewPoints { .. })
+    ));
+}

@@ -20,7 +20,7 @@ const EIGEN_MAX_ITER: usize = 10_000;
 
 /// One row of the linear system, in the order of docs/architecture.md, so that `row . vec(E) = x2^T E x1`
 /// for `E` stored row-major.
-fn row(p: &Correspondence) -> SVector<f64, 9> {
+pub(crate) fn row(p: &Correspondence) -> SVector<f64, 9> {
     let [x1, y1, x2, y2] = *p;
     SVector::<f64, 9>::from([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, 1.0])
 }

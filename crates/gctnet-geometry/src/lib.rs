@@ -5,7 +5,9 @@
 //! distance used for verification and inlier decisions, the relative pose with
 //! OpenCV `recoverPose` semantics, the evaluation metrics (pose errors, mAP,
 //! precision / recall / F1), and robust estimation of E and the pose from putative
-//! correspondences ([`robust`], built on Nistér's five-point solver).
+//! correspondences ([`robust`], built on Nistér's five-point solver); for uncalibrated
+//! images, the fundamental matrix from pixels (the seven-point and normalised
+//! eight-point solvers).
 //!
 //! ```
 //! use gctnet_geometry::{recover_pose, symmetric_epipolar_distance, weighted_eight_point};
@@ -23,10 +25,12 @@
 mod camera;
 mod eight_point;
 mod epipolar;
+mod fundamental;
 mod metrics;
 mod pose;
 mod refine;
 pub mod robust;
+mod solutions;
 mod svd;
 
 pub use camera::{normalize_correspondences, Intrinsics};
@@ -35,6 +39,10 @@ pub use eight_point::{
     weighted_eight_point,
 };
 pub use epipolar::{sampson_distance, symmetric_epipolar_distance};
+pub use fundamental::{
+    eight_point_fundamental, normalising_transform, seven_point_fundamentals, SevenPointSolutions,
+    MAX_SEVEN_POINT_SOLUTIONS,
+};
 pub use metrics::{
     map_at, median, pose_auc, pose_error, precision_recall_f1, quaternion_from_matrix,
     try_precision_recall_f1, Prf, FAILED_POSE_ERROR,
@@ -45,6 +53,7 @@ pub use pose::{
 };
 pub use refine::{refine_pose, Loss, RefineOptions, RefinedPose, MIN_REFINE_POINTS};
 pub use robust::{robust_essential, RobustEstimate, RobustOptions};
+pub use solutions::MinimalSolutions;
 
 /// (x1, y1, x2, y2): camera-normalised coordinates of one correspondence, image 1 then 2.
 pub type Correspondence = [f64; 4];

@@ -19,30 +19,14 @@
 
 use nalgebra::Matrix3;
 
+use super::super::solutions::MinimalSolutions;
 use super::super::Correspondence;
 
 /// A five-point problem has at most ten essential matrices.
 pub const MAX_SOLUTIONS: usize = 10;
 
 /// The essential matrices of one minimal sample, unit Frobenius norm, on the stack.
-#[derive(Debug, Clone, Copy)]
-#[non_exhaustive]
-pub struct FivePointSolutions {
-    essentials: [Matrix3<f64>; MAX_SOLUTIONS],
-    len: usize,
-}
-
-impl FivePointSolutions {
-    /// The solutions found (none for a degenerate sample).
-    pub fn as_slice(&self) -> &[Matrix3<f64>] {
-        &self.essentials[..self.len]
-    }
-
-    fn push(&mut self, e: Matrix3<f64>) {
-        self.essentials[self.len] = e;
-        self.len += 1;
-    }
-}
+pub type FivePointSolutions = MinimalSolutions<MAX_SOLUTIONS>;
 
 /// Below this ratio of the smallest to the largest diagonal entry of the QR factor of
 /// the constraints, the five rows count as dependent (repeated or coplanar rays): the
@@ -570,10 +554,7 @@ const POLISH_STEPS: usize = 8;
 /// `x2^T E x1 = 0`), each of unit Frobenius norm, sign arbitrary. A degenerate sample
 /// (dependent constraints, a singular elimination, no real root) gives none.
 pub fn five_point_essentials(sample: &[Correspondence; 5]) -> FivePointSolutions {
-    let mut solutions = FivePointSolutions {
-        essentials: [Matrix3::zeros(); MAX_SOLUTIONS],
-        len: 0,
-    };
+    let mut solutions = FivePointSolutions::new();
     let Some(basis) = null_space(sample) else {
         return solutions;
     };
