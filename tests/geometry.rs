@@ -991,3 +991,237 @@ fn fundamental_normalising_transform_centres_and_scales_to_root_two() {
         Err(GeometryError::TooFewPoints { .. })
     ));
 }
+
+/// The robust cases of `testdata/fundamental/` (see its manifest).
+struct RobustFundamentalCase {
+    corr: Vec<Correspondence>,
+    truth: Matrix3<f64>,
+    is_inlier: Vec<bool>,
+    /// The noise-free points of the inliers.
+    clean: Vec<Correspondence>,
+    /// 0 general, 1 a dominant plane, 2 planar.
+    kind: i64,
+    outlier_share: f64,
+    /// OpenCV's F per method of `ROBUST_METHODS` (NaN where it found none).
+    opencv: Vec<Matrix3<f64>>,
+}
+
+const OPENCV_FUNDAMENTAL_METHODS: [&str; 3] = ["fm_ransac", "usac_magsac", "usac_accurate"];
+
+fn rows(values: &[f64], a: usize, b: usize) -> Vec<Correspondence> {
+    values[4 * a..4 * b]
+        .chunks_exact(4)
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect()
+}
+
+fn robust_fundamental_cases() -> Vec<RobustFundamentalCase> {
+    let mut npz = fundamental_cases();
+    let px: Vec<f64> = read(&mut npz, "robust_px");
+    let offsets: Vec<i64> = read(&mut npz, "robust_offsets");
+    let truth: Vec<f64> = read(&mut npz, "robust_true");
+    let labels: Vec<bool> = read(&mut npz, "robust_is_inlier");
+    let clean: Vec<f64> = read(&mut npz, "robust_clean");
+    let clean_offsets: Vec<i64> = read(&mut npz, "robust_clean_offsets");
+    let kind: Vec<i64> = read(&mut npz, "robust_kind");
+    let share: Vec<f64> = read(&mut npz, "robust_outlier_share");
+    let opencv: Vec<Vec<f64>> = OPENCV_FUNDAMENTAL_METHODS
+        .iter()
+        .map(|m| read(&mut npz, &format!("robust_{m}")))
+        .collect();
+    (0..kind.len())
+        .map(|i| {
+            let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
+            let (c, d) = (clean_offsets[i] as usize, clean_offsets[i + 1] as usize);
+            RobustFundamentalCase {
+                corr: rows(&px, a, b),
+                truth: matrix_at(&truth, i),
+                is_inlier: labels[a..b].to_vec(),
+                clean: rows(&clean, c, d),
+                kind: kind[i],
+                outlier_share: share[i],
+                opencv: opencv.iter().map(|f| matrix_at(f, i)).collect(),
+            }
+        })
+        .collect()
+}
+
+/// The root-mean-square Sampson error (pixels) of the noise-free inliers under `f`: how
+/// far `f` is from the true geometry where the scene has any (infinite without an F).
+fn rms_sampson(f: &Matrix3<f64>, clean: &[Correspondence]) -> f64 {
+    if !f.iter().all(|v| v.is_finite()) {
+        return f64::INFINITY;
+    }
+    let d = sampson_distance(clean, f);
+    (d.iter().sum::<f64>() / d.len() as f64).sqrt()
+}
+
+#[test]
+fn robust_fundamental_is_as_accurate_as_opencvs_up_to_80_percent_outliers() {
+    let cases = robust_fundamental_cases();
+    let opts = RobustOptions::fundamental();
+    println!("case  kind  outliers   ours   FM_RANSAC  USAC_MAGSAC  USAC_ACCURATE  (RMS Sampson px of the true inliers)  recall precision planar");
+    let (mut ours_sum, mut opencv_sum, mut general) = (0.0, [0.0; 3], 0);
+    for (i, c) in cases.iter().enumerate() {
+        let est = robust_fundamental(&c.corr, None, &opts).expect("robust F");
+        assert!(
+            est.fundamental.determinant().abs() < 1e-12,
+            "case {i}: rank 2"
+        );
+        assert!((est.fundamental.norm() - 1.0).abs() < 1e-12);
+        let ours = rms_sampson(&est.fundamental, &c.clean);
+        let theirs: Vec<f64> = c.opencv.iter().map(|f| rms_sampson(f, &c.clean)).collect();
+        let best = theirs.iter().copied().fold(f64::INFINITY, f64::min);
+        let hits = est
+            .inlier_mask
+            .iter()
+            .zip(&c.is_inlier)
+            .filter(|(a, b)| **a && **b)
+            .count();
+        let recall = hits as f64 / c.is_inlier.iter().filter(|b| **b).count() as f64;
+        let precision = hits as f64 / est.num_inliers.max(1) as f64;
+        println!(
+            "{i:4}  {:4}  {:8.1}  {ours:6.3}  {:9.3}  {:11.3}  {:13.3}  {recall:41.3} {precision:9.3} {}",
+            c.kind, c.outlier_share, theirs[0], theirs[1], theirs[2], est.planar
+        );
+        // The truth fits the noise-free points exactly, so this is an error measure.
+        assert!(rms_sampson(&c.truth, &c.clean) < 1e-9);
+        assert_eq!(
+            est.planar,
+            c.kind == 2,
+            "case {i} (kind {}): planar flag {}, {} of {} inliers on the best plane",
+            c.kind,
+            est.planar,
+            est.plane_inliers,
+            est.num_inliers
+        );
+        if c.kind == 2 {
+            // F is not determined by a plane; only the flag is asked of it.
+            continue;
+        }
+        // Per case: within a tenth of a pixel of the best of OpenCV's three methods
+        // (noise 0.5 px on each coordinate).
+        assert!(
+            ours <= best + 0.1,
+            "case {i}: RMS Sampson error {ours:.3} px against OpenCV's best {best:.3}"
+        );
+        assert!(
+            recall > 0.85 && precision > 0.9,
+            "case {i}: recall {recall}, precision {precision}"
+        );
+        ours_sum += ours;
+        for (sum, e) in opencv_sum.iter_mut().zip(&theirs) {
+            *sum += e;
+        }
+        general += 1;
+    }
+    let ours_mean = ours_sum / general as f64;
+    println!("mean over the {general} non-planar cases: ours {ours_mean:.3} px");
+    // Over the cases: at least as accurate as each of OpenCV's methods.
+    for (method, sum) in OPENCV_FUNDAMENTAL_METHODS.iter().zip(opencv_sum) {
+        let mean = sum / general as f64;
+        println!("  OpenCV {method}: {mean:.3} px");
+        assert!(
+            ours_mean <= mean,
+            "mean {ours_mean:.3} px against {method}'s {mean:.3}"
+        );
+    }
+}
+
+#[test]
+fn robust_fundamental_same_seed_same_result_and_scores_guide_the_search() {
+    let cases = robust_fundamental_cases();
+    let c = cases
+        .iter()
+        .find(|c| c.kind == 0 && c.outlier_share == 0.7)
+        .expect("case");
+    let opts = RobustOptions::fundamental();
+    let a = robust_fundamental(&c.corr, None, &opts).unwrap();
+    assert_eq!(a, robust_fundamental(&c.corr, None, &opts).unwrap());
+    let good: Vec<f64> = c.is_inlier.iter().map(|&b| b as u8 as f64).collect();
+    let guided = robust_fundamental(&c.corr, Some(&good), &opts).unwrap();
+    let (ea, eg) = (
+        rms_sampson(&a.fundamental, &c.clean),
+        rms_sampson(&guided.fundamental, &c.clean),
+    );
+    println!("unguided {ea:.3} px, guided by the labels {eg:.3} px");
+    assert!(eg <= ea + 0.05, "guided {eg} against unguided {ea}");
+}
+
+#[test]
+fn robust_fundamental_degenerate_inputs_are_named_or_flagged_never_a_panic() {
+    let mut rng = Rng(13);
+    let opts = RobustOptions::fundamental();
+    let plane = planar_pixels(&mut rng, 60);
+    // Noisy points on one plane: a result, flagged planar.
+    let noisy: Vec<Correspondence> = plane
+        .iter()
+        .map(|p| p.map(|v| v + rng.uniform(-0.3, 0.3)))
+        .collect();
+    let est = robust_fundamental(&noisy, None, &opts).expect("a flagged result");
+    assert!(
+        est.planar,
+        "{} of {} on a plane",
+        est.plane_inliers, est.num_inliers
+    );
+    // Exactly on a plane: no sample has an isolated solution, and the error says why.
+    match robust_fundamental(&plane, None, &opts) {
+        Err(GeometryError::Degenerate { what }) => assert!(what.contains("plane"), "{what}"),
+        other => panic!("exact plane: expected Degenerate, got {other:?}"),
+    }
+    let line: Vec<Correspondence> = (0..12)
+        .map(|i| {
+            let s = i as f64;
+            [10.0 + s, 20.0 + 2.0 * s, 5.0 + 3.0 * s, 7.0 - s]
+        })
+        .collect();
+    match robust_fundamental(&line, None, &opts) {
+        Err(GeometryError::Degenerate { what }) => assert!(what.contains("one line"), "{what}"),
+        other => panic!("collinear: expected Degenerate, got {other:?}"),
+    }
+    assert_eq!(
+        robust_fundamental(&noisy[..6], None, &opts),
+        Err(GeometryError::TooFewPoints { needed: 7, got: 6 })
+    );
+    let mut bad = noisy.clone();
+    bad[5][1] = f64::INFINITY;
+    assert!(matches!(
+        robust_fundamental(&bad, None, &opts),
+        Err(GeometryError::NonFinite { .. })
+    ));
+    assert!(matches!(
+        robust_fundamental(&noisy, Some(&[1.0; 3]), &opts),
+        Err(GeometryError::LengthMismatch { .. })
+    ));
+    let mut bad_opts = opts;
+    bad_opts.sampson_threshold = -1.0;
+    assert!(matches!(
+        robust_fundamental(&noisy, None, &bad_opts),
+        Err(GeometryError::InvalidOption {
+            what: "sampson_threshold",
+            ..
+        })
+    ));
+}
+
+#[test]
+fn essential_from_fundamental_is_k2t_f_k1() {
+    let mut rng = Rng(17);
+    let (corr, pose) = scene(&mut rng, 40, 12.0);
+    let (k1, k2) = (
+        Intrinsics::new(800.0, 790.0, 320.0, 240.0),
+        Intrinsics::new(650.0, 660.0, 300.0, 250.0),
+    );
+    let px: Vec<Correspondence> = corr
+        .iter()
+        .map(|p| {
+            let [a, b] = k1.denormalize([p[0], p[1]]);
+            let [c, d] = k2.denormalize([p[2], p[3]]);
+            [a, b, c, d]
+        })
+        .collect();
+    let f = eight_point_fundamental(&px).unwrap();
+    let e = essential_from_fundamental(&f, &k1, &k2);
+    let truth = pose.essential();
+    assert!(dist_up_to_sign(&e, &(truth / truth.norm())) < 1e-9);
+}

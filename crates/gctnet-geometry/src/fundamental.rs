@@ -80,14 +80,14 @@ pub fn normalising_transform(points: &[[f64; 2]]) -> Result<Matrix3<f64>, Geomet
 }
 
 /// Correspondences in the frames of the normalising transforms of their two images.
-struct Normalised {
-    corr: Vec<Correspondence>,
-    t1: Matrix3<f64>,
-    t2: Matrix3<f64>,
+pub(crate) struct Normalised {
+    pub corr: Vec<Correspondence>,
+    pub t1: Matrix3<f64>,
+    pub t2: Matrix3<f64>,
 }
 
 /// `corr` in the frames of [`normalising_transform`] of each image.
-fn normalised(corr: &[Correspondence]) -> Result<Normalised, GeometryError> {
+pub(crate) fn normalised(corr: &[Correspondence]) -> Result<Normalised, GeometryError> {
     check_finite_corr(corr)?;
     let image =
         |first: usize| -> Vec<[f64; 2]> { corr.iter().map(|p| [p[first], p[first + 1]]).collect() };
@@ -111,7 +111,7 @@ fn normalised(corr: &[Correspondence]) -> Result<Normalised, GeometryError> {
 }
 
 /// Whether an eigenvalue of `A^T A` counts as zero beside the largest (NaN counts).
-fn dependent(value: f64, largest: f64) -> bool {
+pub(crate) fn dependent(value: f64, largest: f64) -> bool {
     !matches!(
         value.partial_cmp(&(DEPENDENT_RATIO * largest)),
         Some(std::cmp::Ordering::Greater)
@@ -120,7 +120,7 @@ fn dependent(value: f64, largest: f64) -> bool {
 
 /// `T2^T f T1` with unit Frobenius norm: a solution of the normalised frames back in the
 /// images' own.
-fn denormalised(f: &Matrix3<f64>, t1: &Matrix3<f64>, t2: &Matrix3<f64>) -> Matrix3<f64> {
+pub(crate) fn denormalised(f: &Matrix3<f64>, t1: &Matrix3<f64>, t2: &Matrix3<f64>) -> Matrix3<f64> {
     let g = t2.transpose() * f * t1;
     g / g.norm()
 }
@@ -134,6 +134,13 @@ fn null_space_basis(
         let r = row(p);
         a += r * r.transpose();
     }
+    ascending_eigen(a)
+}
+
+/// The eigenvalues (ascending) and eigenvectors of a symmetric 9x9 matrix.
+pub(crate) fn ascending_eigen(
+    a: SMatrix<f64, 9, 9>,
+) -> Result<(Vec<f64>, Vec<SMatrix<f64, 9, 1>>), GeometryError> {
     let eig = SymmetricEigen::try_new(a, f64::EPSILON, EIGEN_MAX_ITER).ok_or_else(|| {
         GeometryError::Degenerate {
             what: "9x9 eigensolver did not converge".into(),
@@ -150,8 +157,44 @@ fn null_space_basis(
     ))
 }
 
-fn as_matrix(v: &SMatrix<f64, 9, 1>) -> Matrix3<f64> {
+pub(crate) fn as_matrix(v: &SMatrix<f64, 9, 1>) -> Matrix3<f64> {
     Matrix3::from_row_slice(v.as_slice())
+}
+
+/// `f` with its smallest singular value set to zero: the nearest rank-2 matrix.
+fn rank_two(f: &Matrix3<f64>) -> Matrix3<f64> {
+    let (u, s, v) = svd3(f);
+    u * Matrix3::from_diagonal(&Vector3::new(s[0], s[1], 0.0)) * v.transpose()
+}
+
+/// The weighted normalised eight-point solve: the F minimising
+/// `sum_i w_i (x2_i^T F x1_i)^2` over unit-norm F in the normalised frames of `corr`,
+/// made rank 2 and denormalised (unit Frobenius norm). `None` where fewer than eight
+/// weights are positive or the solution is not unique. The refits of the robust search
+/// call it with Sampson weights (`robust`).
+pub(crate) fn weighted_eight_point_normalised(
+    corr: &Normalised,
+    weights: &[f64],
+) -> Option<Matrix3<f64>> {
+    if weights.iter().filter(|&&w| w > 0.0).count() < 8 {
+        return None;
+    }
+    let mut a = SMatrix::<f64, 9, 9>::zeros();
+    for (p, &w) in corr.corr.iter().zip(weights) {
+        if w > 0.0 {
+            let r = row(p);
+            a += w * r * r.transpose();
+        }
+    }
+    let (values, vectors) = ascending_eigen(a).ok()?;
+    if dependent(values[1], values[8]) {
+        return None;
+    }
+    Some(denormalised(
+        &rank_two(&as_matrix(&vectors[0])),
+        &corr.t1,
+        &corr.t2,
+    ))
 }
 
 /// The fundamental matrices of one seven-point sample, unit Frobenius norm, on the
@@ -280,8 +323,5 @@ pub fn eight_point_fundamental(corr: &[Correspondence]) -> Result<Matrix3<f64>, 
                 .into(),
         });
     }
-    let f = as_matrix(&vectors[0]);
-    let (u, s, v) = svd3(&f);
-    let rank2 = u * Matrix3::from_diagonal(&Vector3::new(s[0], s[1], 0.0)) * v.transpose();
-    Ok(denormalised(&rank2, &t1, &t2))
+    Ok(denormalised(&rank_two(&as_matrix(&vectors[0])), &t1, &t2))
 }

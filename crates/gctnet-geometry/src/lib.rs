@@ -52,7 +52,10 @@ pub use pose::{
     RecoveredPose, DISTANCE_THRESHOLD, EVALUATION_MIN_POINTS,
 };
 pub use refine::{refine_pose, Loss, RefineOptions, RefinedPose, MIN_REFINE_POINTS};
-pub use robust::{robust_essential, RobustEstimate, RobustOptions};
+pub use robust::{
+    essential_from_fundamental, robust_essential, robust_fundamental, RobustEstimate,
+    RobustFundamental, RobustOptions, FUNDAMENTAL_THRESHOLD_PX,
+};
 pub use solutions::MinimalSolutions;
 
 /// (x1, y1, x2, y2): camera-normalised coordinates of one correspondence, image 1 then 2.

@@ -1,10 +1,9 @@
-//! Guards against inputs that cannot determine an essential matrix, checked before the
+//! Guards against inputs that cannot determine an essential or fundamental matrix, checked before the
 //! search so that they give an error instead of a meaningless model. Degenerate minimal
 //! samples are left to the solver, which returns no model for them.
 
 use super::super::eight_point::{check_finite_corr, check_per_correspondence};
 use super::super::{Correspondence, GeometryError};
-use super::SAMPLE_SIZE;
 
 /// Smallest over largest eigenvalue of a point set's scatter at or below which it counts
 /// as a line: a spread across the line of 1e-6 of the spread along it, well above the
@@ -38,13 +37,18 @@ fn scatter_eigenvalues(corr: &[Correspondence], image: usize) -> [f64; 2] {
     [small, large]
 }
 
-/// Checks correspondences (and scores, when given) for the robust search: at least five,
-/// all finite, at least five distinct, and neither image's points all on one line
-/// (points on a plane through a camera centre: every E of that pencil fits them).
-pub fn check_input(corr: &[Correspondence], scores: Option<&[f64]>) -> Result<(), GeometryError> {
-    if corr.len() < SAMPLE_SIZE {
+/// Checks correspondences (and scores, when given) for a robust search on minimal
+/// samples of `sample_size`: at least that many, all finite, at least that many
+/// distinct, and neither image's points all on one line (points on a plane through a
+/// camera centre: every model of that pencil fits them).
+pub fn check_input(
+    corr: &[Correspondence],
+    scores: Option<&[f64]>,
+    sample_size: usize,
+) -> Result<(), GeometryError> {
+    if corr.len() < sample_size {
         return Err(GeometryError::TooFewPoints {
-            needed: SAMPLE_SIZE,
+            needed: sample_size,
             got: corr.len(),
         });
     }
@@ -58,10 +62,10 @@ pub fn check_input(corr: &[Correspondence], scores: Option<&[f64]>) -> Result<()
         .collect();
     distinct.sort_unstable();
     distinct.dedup();
-    if distinct.len() < SAMPLE_SIZE {
+    if distinct.len() < sample_size {
         return Err(GeometryError::Degenerate {
             what: format!(
-                "only {} distinct correspondences of {}; five are needed",
+                "only {} distinct correspondences of {}; {sample_size} are needed",
                 distinct.len(),
                 corr.len()
             ),

@@ -75,7 +75,7 @@ pub fn local_optimisation(scorer: &Scorer<'_>, mut model: Model, rounds: usize) 
     let opts =
         RefineOptions::new(Loss::Truncated { scale: threshold }).with_max_iterations(LM_ITERATIONS);
     for _ in 0..rounds {
-        let Some(e) = refit(scorer, &model.essential, REACH, &opts) else {
+        let Some(e) = refit(scorer, &model.matrix, REACH, &opts) else {
             break;
         };
         match scorer.score_below(&e, Some(model.score)) {
@@ -95,7 +95,7 @@ pub fn final_refinement(scorer: &Scorer<'_>, model: Model) -> Model {
     let threshold = scorer.threshold_sq().sqrt();
     let opts = RefineOptions::new(Loss::Cauchy { scale: threshold })
         .with_max_iterations(FINAL_LM_ITERATIONS);
-    refit(scorer, &model.essential, 1.0, &opts)
+    refit(scorer, &model.matrix, 1.0, &opts)
         .and_then(|e| scorer.score_below(&e, None))
         .unwrap_or(model)
 }

@@ -1,6 +1,9 @@
-//! Robust essential matrix and relative pose from putative correspondences, in the
-//! shape of the USAC framework (Raguram et al., TPAMI 2013; OpenCV's `usac` module):
-//! a loop over small named parts, each in its own file.
+//! Robust essential matrix and relative pose from putative correspondences, and the
+//! fundamental matrix of uncalibrated images ([`robust_fundamental`]), in the shape of
+//! the USAC framework (Raguram et al., TPAMI 2013; OpenCV's `usac` module): one loop
+//! (`search`) over small named parts, each in its own file. What differs between E and F
+//! is the `Estimator` (`essential.rs`, `fundamental.rs`); the table is E's, and
+//! `fundamental.rs` says what F puts in place of each part.
 //!
 //! | part | here |
 //! |---|---|
@@ -30,8 +33,12 @@
 
 mod cheirality;
 mod degeneracy;
+mod essential;
+mod estimator;
 mod five_point;
+mod fundamental;
 mod local_optimisation;
+mod planar;
 mod sampler;
 mod scorer;
 mod solver;
@@ -45,12 +52,17 @@ pub use cheirality::{in_front, oriented_epipolar};
 pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
 pub use sampler::SAMPLE_SIZE;
 
+pub use fundamental::{essential_from_fundamental, robust_fundamental, RobustFundamental};
+
 // The search's parts: tested here, not offered as API.
-pub(crate) use cheirality::sample_in_front;
 pub(crate) use degeneracy::check_input;
-pub(crate) use local_optimisation::{final_refinement, local_optimisation};
+use essential::Essential;
+use estimator::Estimator;
+#[cfg(test)]
+pub(crate) use local_optimisation::local_optimisation;
 pub(crate) use sampler::{OrderedSampler, Sampler, UniformSampler};
 pub(crate) use scorer::{Model, Scorer};
+#[cfg(test)]
 pub(crate) use solver::five_point;
 pub(crate) use sprt::Sprt;
 #[cfg(test)]
@@ -132,7 +144,22 @@ pub struct RobustEstimate {
     pub score: f64,
 }
 
+/// The default inlier threshold of [`robust_fundamental`], in pixels: the Sampson error
+/// of a correspondence whose points are off by about a pixel (PoseLib's default; OpenCV's
+/// `findFundamentalMat` defaults to 3 for `FM_RANSAC`).
+pub const FUNDAMENTAL_THRESHOLD_PX: f64 = 1.0;
+
 impl RobustOptions {
+    /// The defaults for [`robust_fundamental`] on pixel coordinates: those of
+    /// [`RobustOptions::default`] with `sampson_threshold` =
+    /// [`FUNDAMENTAL_THRESHOLD_PX`].
+    pub fn fundamental() -> Self {
+        Self {
+            sampson_threshold: FUNDAMENTAL_THRESHOLD_PX,
+            ..Self::default()
+        }
+    }
+
     /// Whether every setting lies in its range: [`GeometryError::InvalidOption`] names
     /// the first that does not ([`robust_essential`] checks this first).
     pub fn check(&self) -> Result<(), GeometryError> {
@@ -155,18 +182,6 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
         return bad("max_iterations", 0.0);
     }
     Ok(())
-}
-
-/// `model` with, under [`RobustOptions::cheirality`], its score by
-/// [`Scorer::cheiral_score`].
-fn cheiral(scorer: &Scorer<'_>, model: Model, opts: &RobustOptions) -> Model {
-    if !opts.cheirality {
-        return model;
-    }
-    Model {
-        score: scorer.cheiral_score(&model.essential, model.score),
-        ..model
-    }
 }
 
 /// Robust essential matrix and pose of camera-normalised correspondences: LO-RANSAC
@@ -194,10 +209,41 @@ pub fn robust_essential(
     scores: Option<&[f64]>,
     opts: &RobustOptions,
 ) -> Result<RobustEstimate, GeometryError> {
+    let estimator = Essential {
+        cheirality: opts.cheirality,
+    };
+    let (best, iterations) = search(&estimator, corr, scores, opts)?;
+    let inlier_mask = Scorer::new(corr, opts.sampson_threshold).inlier_mask(&best.matrix);
+    let pose = recover_pose(&best.matrix, corr, Some(&inlier_mask))?;
+    Ok(RobustEstimate {
+        essential: best.matrix,
+        num_inliers: best.inliers,
+        inlier_mask,
+        pose,
+        iterations,
+        score: Scorer::new(corr, opts.sampson_threshold).msac(&best.matrix),
+    })
+}
+
+/// The search of [`robust_essential`] and [`robust_fundamental`] for `estimator`'s
+/// model: the input and options checked, then LO-RANSAC to the confidence bound, the
+/// winner polished and refined. Returns the winner, scored by MSAC at the inlier
+/// threshold, and the number of minimal samples drawn.
+fn search<P: Estimator>(
+    estimator: &P,
+    corr: &[Correspondence],
+    scores: Option<&[f64]>,
+    opts: &RobustOptions,
+) -> Result<(Model, usize), GeometryError> {
     check_options(opts)?;
-    check_input(corr, scores)?;
+    check_input(corr, scores, P::SAMPLE_SIZE)?;
     let mut sampler: Box<dyn Sampler> = match scores {
-        Some(s) => Box::new(OrderedSampler::new(s, opts.max_iterations, opts.seed)),
+        Some(s) => Box::new(OrderedSampler::new(
+            s,
+            P::SAMPLE_SIZE,
+            opts.max_iterations,
+            opts.seed,
+        )),
         None => Box::new(UniformSampler::new(corr.len(), opts.seed)),
     };
     let scorer = Scorer::shuffled(
@@ -206,7 +252,7 @@ pub fn robust_essential(
         opts.selection_factor,
         opts.seed,
     );
-    let mut sprt = Sprt::default();
+    let mut sprt = Sprt::new(P::MODEL_COST);
     let mut best: Option<Model> = None;
     // Local optimisation runs on a minimal model with more inliers than every earlier
     // minimal model (PoseLib's trigger) or a lower score than all of them (LO-RANSAC's),
@@ -214,22 +260,20 @@ pub fn robust_essential(
     // and its refinement is what competes.
     let mut best_minimal: Option<(f64, usize)> = None;
     let (mut needed, mut iterations) = (opts.max_iterations, 0);
-    let mut sample = [0usize; SAMPLE_SIZE];
+    let mut sample = vec![0usize; P::SAMPLE_SIZE];
     let mut candidates = Vec::new();
     while iterations < opts.max_iterations
         && (iterations < opts.min_iterations || iterations < needed)
     {
         iterations += 1;
         sampler.draw(&mut sample);
-        five_point(corr, &sample, &mut candidates);
+        estimator.solve(corr, &sample, &mut candidates);
         sprt.record_sample(candidates.len());
-        if opts.cheirality {
-            candidates.retain(|e| sample_in_front(e, corr, &sample));
-        }
-        for e in candidates.drain(..) {
+        candidates.retain(|m| estimator.feasible(m, corr, &sample));
+        for m in candidates.drain(..) {
             // The SPRT alone decides which models are scored in full: one with fewer
             // inliers than the best minimal model may still score lower.
-            let Some(model) = scorer.verify(&e, None, &mut sprt) else {
+            let Some(model) = scorer.verify(&m, None, &mut sprt) else {
                 continue;
             };
             let promising = best_minimal
@@ -237,12 +281,13 @@ pub fn robust_essential(
             if !promising {
                 continue;
             }
+            let model = estimator.recover(&scorer, model, &sample);
             best_minimal = Some(best_minimal.map_or((model.score, model.inliers), |(s, n)| {
                 (s.min(model.score), n.max(model.inliers))
             }));
             let mut improved = false;
             let mut consider = |m: Model| {
-                let m = cheiral(&scorer, m, opts);
+                let m = estimator.search_score(&scorer, m);
                 if best.as_ref().is_none_or(|b| m.score < b.score) {
                     best = Some(m);
                     improved = true;
@@ -250,7 +295,7 @@ pub fn robust_essential(
             };
             consider(model);
             if opts.local_optimisation {
-                consider(local_optimisation(&scorer, model, 1));
+                consider(estimator.local_optimisation(&scorer, model, 1));
             }
             if !improved {
                 continue;
@@ -261,31 +306,36 @@ pub fn robust_essential(
                 opts.confidence,
                 best.inliers,
                 corr.len(),
+                P::SAMPLE_SIZE,
                 opts.max_iterations,
                 sprt.threshold(),
             );
         }
     }
     let best = best.ok_or_else(|| GeometryError::Degenerate {
-        what: format!("no minimal sample of {iterations} gave an essential matrix"),
+        what: format!(
+            "no minimal sample of {iterations} gave {} {}",
+            article(P::NAME),
+            P::NAME
+        ),
     })?;
     // The winner scored exactly (the search's scores may carry cheirality's penalty),
     // polished by local optimisation, then refined on all its inliers.
-    let best = scorer.score_below(&best.essential, None).unwrap_or(best);
+    let best = scorer.score_below(&best.matrix, None).unwrap_or(best);
     let best = if opts.local_optimisation {
-        let best = local_optimisation(&scorer, best, 5);
-        final_refinement(&scorer, best)
+        let best = estimator.local_optimisation(&scorer, best, 5);
+        estimator.final_refinement(&scorer, best)
     } else {
         best
     };
-    let inlier_mask = scorer.inlier_mask(&best.essential);
-    let pose = recover_pose(&best.essential, corr, Some(&inlier_mask))?;
-    Ok(RobustEstimate {
-        essential: best.essential,
-        num_inliers: best.inliers,
-        inlier_mask,
-        pose,
-        iterations,
-        score: Scorer::new(corr, opts.sampson_threshold).msac(&best.essential),
-    })
+    Ok((best, iterations))
+}
+
+/// "an" before a vowel, "a" otherwise.
+fn article(noun: &str) -> &'static str {
+    if noun.starts_with(['a', 'e', 'i', 'o', 'u']) {
+        "an"
+    } else {
+        "a"
+    }
 }

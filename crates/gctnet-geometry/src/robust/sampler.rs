@@ -4,18 +4,19 @@
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-/// Correspondences per minimal sample (the five-point solver's).
+/// Correspondences per minimal sample of the essential matrix (the five-point solver's).
 pub const SAMPLE_SIZE: usize = 5;
 
-/// Draws minimal samples: [`SAMPLE_SIZE`] distinct indices into the correspondences.
+/// Draws minimal samples: `out.len()` distinct indices into the correspondences (the
+/// sample size the sampler was made for).
 pub trait Sampler {
     /// Writes the next sample into `out`.
-    fn draw(&mut self, out: &mut [usize; SAMPLE_SIZE]);
+    fn draw(&mut self, out: &mut [usize]);
 }
 
 /// `out[from..]` filled with distinct indices below `k`, distinct from `out[..from]` too.
-fn fill_distinct(rng: &mut StdRng, k: usize, out: &mut [usize; SAMPLE_SIZE], from: usize) {
-    for i in from..SAMPLE_SIZE {
+fn fill_distinct(rng: &mut StdRng, k: usize, out: &mut [usize], from: usize) {
+    for i in from..out.len() {
         out[i] = loop {
             let c = rng.random_range(0..k);
             if !out[..i].contains(&c) {
@@ -25,7 +26,7 @@ fn fill_distinct(rng: &mut StdRng, k: usize, out: &mut [usize; SAMPLE_SIZE], fro
     }
 }
 
-/// Every set of [`SAMPLE_SIZE`] correspondences equally likely (RANSAC).
+/// Every set of `out.len()` correspondences equally likely (RANSAC).
 #[derive(Debug)]
 pub struct UniformSampler {
     n: usize,
@@ -33,12 +34,9 @@ pub struct UniformSampler {
 }
 
 impl UniformSampler {
-    /// Samples from `n >= SAMPLE_SIZE` correspondences with a seeded generator.
+    /// Samples from `n` correspondences (at least the sample size) with a seeded
+    /// generator.
     pub fn new(n: usize, seed: u64) -> Self {
-        assert!(
-            n >= SAMPLE_SIZE,
-            "the sampler needs at least {SAMPLE_SIZE} points"
-        );
         Self {
             n,
             rng: StdRng::seed_from_u64(seed),
@@ -47,13 +45,19 @@ impl UniformSampler {
 }
 
 impl Sampler for UniformSampler {
-    fn draw(&mut self, out: &mut [usize; SAMPLE_SIZE]) {
+    fn draw(&mut self, out: &mut [usize]) {
+        assert!(
+            self.n >= out.len(),
+            "a sample of {} from {} points",
+            out.len(),
+            self.n
+        );
         fill_distinct(&mut self.rng, self.n, out, 0);
     }
 }
 
 /// PROSAC's progressive sampler: correspondences sorted by descending score, samples
-/// drawn from the `n` most confident, `n` growing from [`SAMPLE_SIZE`] to all of them.
+/// drawn from the `n` most confident, `n` growing from the sample size `m` to all of them.
 ///
 /// The growth schedule is the paper's: `T_n` is the expected number of samples, out of
 /// `T_N = growth_samples`, drawn from the top `n` alone by uniform sampling, and the
@@ -62,6 +66,8 @@ impl Sampler for UniformSampler {
 /// draws uniformly, so what an exhaustive search finds does not depend on the scores.
 #[derive(Debug)]
 pub struct OrderedSampler {
+    /// The sample size `m`.
+    size: usize,
     order: Vec<usize>,
     rng: StdRng,
     /// Samples drawn so far.
@@ -76,12 +82,13 @@ pub struct OrderedSampler {
 
 impl OrderedSampler {
     /// Sorts by `scores` (highest first, ties by index; NaN counts as lowest) and
-    /// prepares the schedule for `growth_samples` samples. Needs `scores.len() >= 5`.
-    pub fn new(scores: &[f64], growth_samples: usize, seed: u64) -> Self {
+    /// prepares the schedule of samples of `size` for `growth_samples` samples. Needs
+    /// `scores.len() >= size`.
+    pub fn new(scores: &[f64], size: usize, growth_samples: usize, seed: u64) -> Self {
         let n_all = scores.len();
         assert!(
-            n_all >= SAMPLE_SIZE,
-            "the sampler needs at least {SAMPLE_SIZE} points"
+            size > 0 && n_all >= size,
+            "a sample of {size} from {n_all} points"
         );
         let mut order: Vec<usize> = (0..n_all).collect();
         let key = |i: usize| {
@@ -93,11 +100,12 @@ impl OrderedSampler {
         };
         order.sort_by(|&a, &b| key(b).total_cmp(&key(a)).then(a.cmp(&b)));
         // T_m = T_N * prod_{i<m} (m - i) / (N - i)
-        let m = SAMPLE_SIZE;
+        let m = size;
         let t_m = (0..m).fold(growth_samples.max(1) as f64, |acc, i| {
             acc * (m - i) as f64 / (n_all - i) as f64
         });
         Self {
+            size,
             order,
             rng: StdRng::seed_from_u64(seed),
             t: 0,
@@ -115,9 +123,10 @@ impl OrderedSampler {
 }
 
 impl Sampler for OrderedSampler {
-    fn draw(&mut self, out: &mut [usize; SAMPLE_SIZE]) {
+    fn draw(&mut self, out: &mut [usize]) {
+        assert_eq!(out.len(), self.size, "the sampler's sample size");
         self.t += 1;
-        let m = SAMPLE_SIZE;
+        let m = self.size;
         if self.t > self.t_n_prime && self.n < self.order.len() {
             self.n += 1;
             let t_next = self.t_n * self.n as f64 / (self.n - m) as f64;

@@ -1,5 +1,6 @@
 //! MSAC scoring (Torr & Zisserman, 2000) on the squared Sampson error, over every
-//! correspondence.
+//! correspondence: one formula for E on camera-normalised coordinates and for F on
+//! pixels.
 
 use nalgebra::Matrix3;
 use rand::rngs::StdRng;
@@ -12,11 +13,11 @@ use super::super::Correspondence;
 use super::cheirality::in_front;
 use super::sprt::{Sprt, Step};
 
-/// A candidate essential matrix with its score.
+/// A candidate model (an essential or a fundamental matrix) with its score.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Model {
     /// Unit Frobenius norm.
-    pub essential: Matrix3<f64>,
+    pub matrix: Matrix3<f64>,
     /// `sum_i min(d_i, t^2)`, lower is better, `t` the scorer's truncation.
     pub score: f64,
     /// How many correspondences have `d_i <= threshold^2`.
@@ -72,10 +73,10 @@ impl<'a> Scorer<'a> {
 
     /// The MSAC score of `e` at the inlier threshold, `sum_i min(d_i, threshold^2)`.
     pub fn msac(&self, e: &Matrix3<f64>) -> f64 {
-        let essential = e / e.norm();
+        let matrix = e / e.norm();
         self.corr
             .iter()
-            .map(|p| sampson_error(p, &essential).min(self.threshold_sq))
+            .map(|p| sampson_error(p, &matrix).min(self.threshold_sq))
             .sum()
     }
 
@@ -91,11 +92,11 @@ impl<'a> Scorer<'a> {
         if !(norm > 0.0 && norm.is_finite()) {
             return None;
         }
-        let essential = e / norm;
+        let matrix = e / norm;
         let bound = bound.unwrap_or(f64::INFINITY);
         let (mut score, mut inliers) = (0.0, 0);
         for p in &self.order {
-            let d = sampson_error(p, &essential);
+            let d = sampson_error(p, &matrix);
             inliers += (d <= self.threshold_sq) as usize;
             score += d.min(self.score_sq);
             if score >= bound {
@@ -103,7 +104,7 @@ impl<'a> Scorer<'a> {
             }
         }
         Some(Model {
-            essential,
+            matrix,
             score,
             inliers,
         })
@@ -119,11 +120,11 @@ impl<'a> Scorer<'a> {
         if !(norm > 0.0 && norm.is_finite()) {
             return None;
         }
-        let essential = e / norm;
+        let matrix = e / norm;
         let bound = bound.unwrap_or(f64::INFINITY);
         let (mut score, mut inliers, mut ratio) = (0.0, 0, 1.0);
         for (k, p) in self.order.iter().enumerate() {
-            let d = sampson_error(p, &essential);
+            let d = sampson_error(p, &matrix);
             let consistent = d <= self.threshold_sq;
             inliers += consistent as usize;
             score += d.min(self.score_sq);
@@ -136,7 +137,7 @@ impl<'a> Scorer<'a> {
             }
         }
         Some(Model {
-            essential,
+            matrix,
             score,
             inliers,
         })

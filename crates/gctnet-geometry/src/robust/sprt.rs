@@ -13,7 +13,7 @@
 
 /// The five-point solver's cost in units of one correspondence's Sampson error (about
 /// 40 us against 10 ns on the development machine, both single-threaded).
-const MODEL_COST: f64 = 4000.0;
+pub const FIVE_POINT_COST: f64 = 4000.0;
 
 /// `delta` before any model has been rejected: a bad model agrees with about 1 % of
 /// the correspondences (OpenCV's default).
@@ -25,6 +25,8 @@ const DELTA_CHANGE: f64 = 0.05;
 /// The test's state over one search.
 #[derive(Debug, Clone)]
 pub struct Sprt {
+    /// `t_M`: the minimal solver's cost in units of one point's verification.
+    model_cost: f64,
     epsilon: f64,
     delta: f64,
     /// `A`; infinite (no rejection) until a best model sets `epsilon`.
@@ -42,7 +44,15 @@ pub struct Sprt {
 
 impl Default for Sprt {
     fn default() -> Self {
+        Self::new(FIVE_POINT_COST)
+    }
+}
+
+impl Sprt {
+    /// The test for a minimal solver that costs `model_cost` verifications of one point.
+    pub fn new(model_cost: f64) -> Self {
         Self {
+            model_cost,
             epsilon: 0.0,
             delta: INITIAL_DELTA,
             threshold: f64::INFINITY,
@@ -133,7 +143,7 @@ impl Sprt {
         } else {
             1.0
         };
-        let k = MODEL_COST * c / per_sample;
+        let k = self.model_cost * c / per_sample;
         let mut a = k + 1.0;
         for _ in 0..10 {
             a = k + 1.0 + a.ln();

@@ -260,7 +260,12 @@ fn scores_order_the_search_but_do_not_decide_it() {
             })
             .count()
     };
-    let ordered = all_inliers(&mut OrderedSampler::new(&good, opts.max_iterations, 0));
+    let ordered = all_inliers(&mut OrderedSampler::new(
+        &good,
+        SAMPLE_SIZE,
+        opts.max_iterations,
+        0,
+    ));
     let uniform = all_inliers(&mut UniformSampler::new(c.corr.len(), 0));
     println!("all-inlier samples among the first 200: ordered {ordered}, uniform {uniform}");
     assert!(
@@ -290,7 +295,7 @@ fn samplers_draw_distinct_indices_and_prosac_starts_at_the_top() {
     let n = 50;
     let mut u = UniformSampler::new(n, 3);
     let scores: Vec<f64> = (0..n).map(|i| (i * 37 % n) as f64).collect();
-    let mut o = OrderedSampler::new(&scores, 1000, 3);
+    let mut o = OrderedSampler::new(&scores, SAMPLE_SIZE, 1000, 3);
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| scores[b].total_cmp(&scores[a]));
     let mut s = [0usize; SAMPLE_SIZE];
@@ -320,14 +325,16 @@ fn samplers_draw_distinct_indices_and_prosac_starts_at_the_top() {
 #[test]
 fn termination_bound_closed_form() {
     // log(1 - 0.99) / log(1 - 0.5^5) = 145.07
-    assert_eq!(iterations_needed(0.99, 50, 100, 10_000), 145);
-    assert_eq!(iterations_needed(0.999, 100, 100, 10_000), 0);
-    assert_eq!(iterations_needed(0.999, 0, 100, 10_000), 10_000);
-    assert_eq!(iterations_needed(0.999, 20, 100, 10_000), 10_000);
+    assert_eq!(iterations_needed(0.99, 50, 100, 5, 10_000), 145);
+    assert_eq!(iterations_needed(0.999, 100, 100, 5, 10_000), 0);
+    assert_eq!(iterations_needed(0.999, 0, 100, 5, 10_000), 10_000);
+    assert_eq!(iterations_needed(0.999, 20, 100, 5, 10_000), 10_000);
+    // Seven-point samples: log(1 - 0.99) / log(1 - 0.5^7) = 587.1
+    assert_eq!(iterations_needed(0.99, 50, 100, 7, 10_000), 587);
     // With good models rejected 1 time in 10: log(0.01) / log(1 - 0.5^5 * 0.9) = 161.3
-    assert_eq!(iterations_needed_sprt(0.99, 50, 100, 10_000, 10.0), 161);
+    assert_eq!(iterations_needed_sprt(0.99, 50, 100, 5, 10_000, 10.0), 161);
     assert_eq!(
-        iterations_needed_sprt(0.99, 50, 100, 10_000, f64::INFINITY),
+        iterations_needed_sprt(0.99, 50, 100, 5, 10_000, f64::INFINITY),
         145
     );
 }
@@ -484,8 +491,8 @@ fn local_optimisation_improves_minimal_models() {
         let refined = local_optimisation(&scorer, model, 5);
         assert!(refined.score <= model.score);
         let err = |m: &Model| {
-            let mask = scorer.inlier_mask(&m.essential);
-            let pose = recover_pose(&m.essential, &c.corr, Some(&mask)).unwrap();
+            let mask = scorer.inlier_mask(&m.matrix);
+            let pose = recover_pose(&m.matrix, &c.corr, Some(&mask)).unwrap();
             degrees(pose_error(&pose.pose, &c.gt))
         };
         before.push(err(&model));
