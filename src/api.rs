@@ -24,7 +24,9 @@ use nalgebra::{Matrix3, Point2};
 
 use crate::error::{Error, GeometryStage, InputError, Result, Unsupported};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
-pub use crate::geometry::{robust_essential, RobustEstimate, RobustOptions};
+pub use crate::geometry::{
+    robust_essential, robust_fundamental, RobustEstimate, RobustFundamental, RobustOptions,
+};
 use crate::model::{self, Bf16Kernel, Config, ForwardOutput, GctNet, Trace};
 use crate::weights::Weights;
 
@@ -231,6 +233,10 @@ pub struct Options {
     /// Which correspondences the pose is recovered from (default: robust, guided by the
     /// network).
     pub pose_from: PoseFrom,
+    /// The robust fundamental matrix of [`Pruner::prune_fundamental`], guided by the
+    /// network like [`PoseFrom::Robust`]; its `sampson_threshold` is in pixels (default
+    /// [`RobustOptions::fundamental`]: 1 px).
+    pub fundamental: RobustOptions,
 }
 
 impl Default for Options {
@@ -238,6 +244,52 @@ impl Default for Options {
         Self {
             epipolar_threshold: 1e-4,
             pose_from: PoseFrom::default(),
+            fundamental: RobustOptions::fundamental(),
+        }
+    }
+}
+
+/// The epipolar geometry a pair is estimated as: the essential matrix of calibrated
+/// cameras (camera-normalised coordinates, [`Pruner::prune`]), or the fundamental matrix
+/// of uncalibrated images (pixels, [`Pruner::prune_fundamental`]). Parsed from and
+/// displayed as `essential`, `fundamental`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum EpipolarModel {
+    /// E from camera-normalised correspondences: the intrinsics are known.
+    Essential,
+    /// F from pixels: no intrinsics needed; E and a pose follow where they are given.
+    Fundamental,
+}
+
+impl EpipolarModel {
+    /// The name `FromStr` reads.
+    pub fn name(self) -> &'static str {
+        match self {
+            EpipolarModel::Essential => "essential",
+            EpipolarModel::Fundamental => "fundamental",
+        }
+    }
+}
+
+impl std::fmt::Display for EpipolarModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for EpipolarModel {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "essential" => Ok(EpipolarModel::Essential),
+            "fundamental" => Ok(EpipolarModel::Fundamental),
+            _ => Err(Error::InvalidOption {
+                option: "model",
+                value: s.to_string(),
+                reason: "expected essential or fundamental",
+            }),
         }
     }
 }
@@ -252,7 +304,7 @@ impl Options {
                 reason: "must be a positive finite distance",
             });
         }
-        if let PoseFrom::Robust(r) | PoseFrom::RobustPrefiltered(r) = &self.pose_from {
+        let check = |r: &RobustOptions| {
             r.check().map_err(|e| match e {
                 geometry::GeometryError::InvalidOption { what, value } => Error::InvalidOption {
                     option: what,
@@ -264,9 +316,12 @@ impl Options {
                     stage: GeometryStage::Robust,
                     source: other,
                 },
-            })?;
+            })
+        };
+        if let PoseFrom::Robust(r) | PoseFrom::RobustPrefiltered(r) = &self.pose_from {
+            check(r)?;
         }
-        Ok(())
+        check(&self.fundamental)
     }
 }
 
@@ -321,9 +376,47 @@ impl NetworkOutput {
     }
 }
 
+/// What [`Pruner::prune_fundamental`] estimates beyond the network: the robust F in
+/// pixels, and E and the pose that follow from it with the intrinsics it was given.
+#[derive(Debug, Clone)]
+#[non_exhaustive]
+pub struct FundamentalOutcome {
+    /// F (rank 2, unit norm, `x2^T F x1 = 0` on pixels), its inliers by the Sampson
+    /// error in pixels, whether they are planar, iterations and score.
+    pub estimate: RobustFundamental,
+    /// `E = K2^T F K1` (unit norm) with the intrinsics given (or guessed by the caller).
+    pub essential: Matrix3<f64>,
+    /// The pose recovered from `essential` on the camera-normalised correspondences and
+    /// F's inliers ([`geometry::recover_pose`]).
+    pub pose: RecoveredPose,
+}
+
+impl FundamentalOutcome {
+    /// E and the pose of pixel correspondences `px` from their robust F with the
+    /// intrinsics `k1`, `k2`: `E = K2^T F K1`, recovered on the camera-normalised
+    /// correspondences and F's inliers. For a robust F estimated without the network
+    /// ([`robust_fundamental`]); [`Pruner::prune_fundamental`] calls it too.
+    pub fn new(
+        estimate: RobustFundamental,
+        px: &[Correspondence],
+        k1: &Intrinsics,
+        k2: &Intrinsics,
+    ) -> std::result::Result<Self, geometry::GeometryError> {
+        let corr = geometry::normalize_correspondences(px, k1, k2);
+        let essential = estimate.essential(k1, k2);
+        let pose = geometry::recover_pose(&essential, &corr, Some(&estimate.inlier_mask))?;
+        Ok(Self {
+            estimate,
+            essential,
+            pose,
+        })
+    }
+}
+
 /// The outcome for one pair: what the network computed, and the robust estimate when the
 /// pose is robust. [`Pruned::pose`], [`Pruned::essential`] and [`Pruned::inlier_mask`]
-/// give the answer of the pose method that ran ([`Pruned::pose_from`]).
+/// give the answer of the method that ran: [`Pruned::fundamental`]'s where F was
+/// estimated, [`Pruned::pose_from`]'s otherwise.
 #[derive(Debug, Clone)]
 #[non_exhaustive]
 pub struct Pruned {
@@ -332,14 +425,30 @@ pub struct Pruned {
     /// The robust estimate (E, inliers by Sampson error, pose, iterations, score) when
     /// the pose is robust and one was found.
     pub robust: Option<RobustEstimate>,
+    /// The fundamental matrix and what follows from it, from
+    /// [`Pruner::prune_fundamental`] (then `robust` is `None`).
+    pub fundamental: Option<FundamentalOutcome>,
     /// The pose method that produced this outcome.
     pub pose_from: PoseFrom,
 }
 
 impl Pruned {
-    /// The relative pose: the robust estimate's under a robust pose method, the
-    /// network's otherwise; `None` when none was found.
+    /// Which model was estimated: [`EpipolarModel::Fundamental`] where
+    /// [`Pruned::fundamental`] holds one.
+    pub fn model(&self) -> EpipolarModel {
+        if self.fundamental.is_some() {
+            EpipolarModel::Fundamental
+        } else {
+            EpipolarModel::Essential
+        }
+    }
+
+    /// The relative pose: the robust estimate's under a robust pose method (or the one
+    /// from F), the network's otherwise; `None` when none was found.
     pub fn pose(&self) -> Option<&RecoveredPose> {
+        if let Some(f) = &self.fundamental {
+            return Some(&f.pose);
+        }
         if self.pose_from.is_robust() {
             self.robust.as_ref().map(|r| &r.pose)
         } else {
@@ -349,6 +458,9 @@ impl Pruned {
 
     /// The essential matrix of [`Pruned::pose`]'s method.
     pub fn essential(&self) -> Option<Matrix3<f64>> {
+        if let Some(f) = &self.fundamental {
+            return Some(f.essential);
+        }
         if self.pose_from.is_robust() {
             self.robust.as_ref().map(|r| r.essential)
         } else {
@@ -357,9 +469,12 @@ impl Pruned {
     }
 
     /// Per correspondence, inlier by [`Pruned::pose`]'s method: the robust estimate's
-    /// (Sampson error within its threshold) or the network's (epipolar distance); all
-    /// `false` where a robust method found no estimate.
+    /// (Sampson error within its threshold; F's in pixels) or the network's (epipolar
+    /// distance); all `false` where a robust method found no estimate.
     pub fn inlier_mask(&self) -> Vec<bool> {
+        if let Some(f) = &self.fundamental {
+            return f.estimate.inlier_mask.clone();
+        }
         if self.pose_from.is_robust() {
             match &self.robust {
                 Some(r) => r.inlier_mask.clone(),
@@ -609,6 +724,13 @@ impl PrunerBuilder {
         self
     }
 
+    /// The robust fundamental matrix's settings ([`Options::fundamental`]; threshold in
+    /// pixels).
+    pub fn fundamental_options(mut self, options: RobustOptions) -> Self {
+        self.options.fundamental = options;
+        self
+    }
+
     /// All decision options at once.
     pub fn options(mut self, options: Options) -> Self {
         self.options = options;
@@ -796,6 +918,64 @@ impl Pruner {
         self.prune(&geometry::normalize_correspondences(&px, k1, k2))
     }
 
+    /// Prunes pixel matches of uncalibrated images and estimates their fundamental
+    /// matrix. The network sees the matches normalised with `k1`, `k2`: the cameras'
+    /// intrinsics where they are known, an estimate otherwise (such as
+    /// [`Intrinsics::guess`]), which only conditions its input. The
+    /// robust F ([`robust_fundamental`] with [`Options::fundamental`], threshold in
+    /// pixels) runs on the pixels themselves, its samples drawn in the order of the
+    /// network's scores, or of `scores` where given (a matcher's confidence, one per
+    /// match). `E = K2^T F K1` and its pose follow with `k1`, `k2`, and are as right as
+    /// they are. [`Options::pose_from`] does not apply: the network's own outputs are in
+    /// [`Pruned::network`], the estimate in [`Pruned::fundamental`].
+    pub fn prune_fundamental<M: Matches + ?Sized>(
+        &self,
+        matches: &M,
+        k1: &Intrinsics,
+        k2: &Intrinsics,
+        scores: Option<&[f64]>,
+    ) -> Result<Pruned> {
+        let px = matches.correspondences()?;
+        if let Some(s) = scores.filter(|s| s.len() != px.len()) {
+            return Err(InputError::UnpairedScores {
+                scores: s.len(),
+                matches: px.len(),
+            }
+            .into());
+        }
+        let corr = geometry::normalize_correspondences(&px, k1, k2);
+        let x = Self::input_tensor(std::slice::from_ref(&corr))?;
+        let geometry_err = |stage| {
+            move |source| Error::Geometry {
+                pair: 0,
+                stage,
+                source,
+            }
+        };
+        self.on_pool(|| {
+            let out = self.net.forward(&x)?;
+            let network = self.network_output(&out, 0, &corr)?;
+            let network_scores;
+            let guide = match scores {
+                Some(s) => s,
+                None => {
+                    network_scores = network.sampling_scores();
+                    &network_scores
+                }
+            };
+            let estimate = robust_fundamental(&px, Some(guide), &self.options.fundamental)
+                .map_err(geometry_err(GeometryStage::Robust))?;
+            let fundamental = FundamentalOutcome::new(estimate, &px, k1, k2)
+                .map_err(geometry_err(GeometryStage::Pose))?;
+            Ok(Pruned {
+                network,
+                robust: None,
+                fundamental: Some(fundamental),
+                pose_from: self.options.pose_from,
+            })
+        })
+    }
+
     /// Detects and matches SIFT features in two images ([`crate::matching`]), then prunes
     /// the matches with each image's intrinsics. Returns the matches (pixels) and the
     /// decisions, one per match. A matcher with features of its own calls
@@ -875,6 +1055,80 @@ impl Pruner {
         corr: &[Correspondence],
         guide: Option<&[f64]>,
     ) -> Result<Pruned> {
+        let mut network = self.network_output(out, b, corr)?;
+        let geometry_err = |stage| {
+            move |source| Error::Geometry {
+                pair: b,
+                stage,
+                source,
+            }
+        };
+        let no_network_e = || Error::Geometry {
+            pair: b,
+            stage: GeometryStage::EightPoint,
+            source: geometry::GeometryError::AllWeightsZero {
+                count: network.keep[1].len(),
+            },
+        };
+        let pose_from = self.options.pose_from;
+        let (pose, robust) = match pose_from {
+            PoseFrom::Evaluation => {
+                let (e, ed) = network
+                    .essential
+                    .zip(network.epipolar_distance.as_ref())
+                    .ok_or_else(no_network_e)?;
+                let pose = geometry::evaluation_pose(&e, corr, ed)
+                    .map_err(geometry_err(GeometryStage::Pose))?;
+                (pose, None)
+            }
+            PoseFrom::Inliers => {
+                let e = network.essential.ok_or_else(no_network_e)?;
+                let pose = if network.inlier_mask.iter().filter(|&&m| m).count() >= 5 {
+                    Some(
+                        geometry::recover_pose(&e, corr, Some(&network.inlier_mask))
+                            .map_err(geometry_err(GeometryStage::Pose))?,
+                    )
+                } else {
+                    None
+                };
+                (pose, None)
+            }
+            PoseFrom::Robust(opts) => {
+                let network_scores;
+                let scores = match guide {
+                    Some(s) => s,
+                    None => {
+                        network_scores = network.sampling_scores();
+                        &network_scores
+                    }
+                };
+                let est = robust_essential(corr, Some(scores), &opts)
+                    .map_err(geometry_err(GeometryStage::Robust))?;
+                (None, Some(est))
+            }
+            PoseFrom::RobustPrefiltered(opts) => {
+                let est = prefiltered(corr, &network.inlier_mask, &opts)
+                    .map_err(geometry_err(GeometryStage::Robust))?;
+                (None, est)
+            }
+        };
+        network.pose = pose;
+        Ok(Pruned {
+            network,
+            robust,
+            fundamental: None,
+            pose_from,
+        })
+    }
+
+    /// Pair `b` of a forward pass as [`NetworkOutput`], its decisions by
+    /// [`Options::epipolar_threshold`], without a pose.
+    fn network_output(
+        &self,
+        out: &ForwardOutput,
+        b: usize,
+        corr: &[Correspondence],
+    ) -> Result<NetworkOutput> {
         let row = |t: &Tensor| -> Result<Vec<f64>> {
             Ok(t.get(b)?.to_dtype(DType::F64)?.to_vec1::<f64>()?)
         };
@@ -903,77 +1157,18 @@ impl Pruner {
                 .collect(),
             None => vec![false; corr.len()],
         };
-        let geometry_err = |stage| {
-            move |source| Error::Geometry {
-                pair: b,
-                stage,
-                source,
-            }
-        };
-        let no_network_e = || Error::Geometry {
-            pair: b,
-            stage: GeometryStage::EightPoint,
-            source: geometry::GeometryError::AllWeightsZero {
-                count: keep[1].len(),
-            },
-        };
-        let pose_from = self.options.pose_from;
-        let (pose, robust) = match pose_from {
-            PoseFrom::Evaluation => {
-                let (e, ed) = essential
-                    .zip(epipolar_distance.as_ref())
-                    .ok_or_else(no_network_e)?;
-                let pose = geometry::evaluation_pose(&e, corr, ed)
-                    .map_err(geometry_err(GeometryStage::Pose))?;
-                (pose, None)
-            }
-            PoseFrom::Inliers => {
-                let e = essential.ok_or_else(no_network_e)?;
-                let pose = if inlier_mask.iter().filter(|&&m| m).count() >= 5 {
-                    Some(
-                        geometry::recover_pose(&e, corr, Some(&inlier_mask))
-                            .map_err(geometry_err(GeometryStage::Pose))?,
-                    )
-                } else {
-                    None
-                };
-                (pose, None)
-            }
-            PoseFrom::Robust(opts) => {
-                let network_scores;
-                let scores = match guide {
-                    Some(s) => s,
-                    None => {
-                        network_scores = sampling_scores(&logits, &keep);
-                        &network_scores
-                    }
-                };
-                let est = robust_essential(corr, Some(scores), &opts)
-                    .map_err(geometry_err(GeometryStage::Robust))?;
-                (None, Some(est))
-            }
-            PoseFrom::RobustPrefiltered(opts) => {
-                let est = prefiltered(corr, &inlier_mask, &opts)
-                    .map_err(geometry_err(GeometryStage::Robust))?;
-                (None, est)
-            }
-        };
         let probability = logits[1]
             .iter()
             .map(|&w| 1.0 / (1.0 + (-w).exp()))
             .collect();
-        Ok(Pruned {
-            network: NetworkOutput {
-                logits,
-                keep,
-                probability,
-                essential,
-                epipolar_distance,
-                inlier_mask,
-                pose,
-            },
-            robust,
-            pose_from,
+        Ok(NetworkOutput {
+            logits,
+            keep,
+            probability,
+            essential,
+            epipolar_distance,
+            inlier_mask,
+            pose: None,
         })
     }
 }

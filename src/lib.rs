@@ -47,13 +47,16 @@ pub use candle_core;
 pub use nalgebra;
 
 pub use api::{
-    device, Backend, Matches, Network, NetworkOutput, Options, PoseFrom, Precision, Pruned, Pruner,
-    PrunerBuilder,
+    device, Backend, EpipolarModel, FundamentalOutcome, Matches, Network, NetworkOutput, Options,
+    PoseFrom, Precision, Pruned, Pruner, PrunerBuilder,
 };
 pub use error::{
     ConfigError, DataError, DatasetError, DatasetErrorKind, Error, GeometryStage, InputError,
     Result, Unsupported, WeightsError,
 };
-pub use geometry::{robust_essential, Intrinsics, RobustEstimate, RobustOptions};
+pub use geometry::{
+    robust_essential, robust_fundamental, Intrinsics, RobustEstimate, RobustFundamental,
+    RobustOptions,
+};
 pub use model::{keep_freed_memory, Config, ForwardOutput, GctNet, Trace};
 pub use weights::Weights;

@@ -509,3 +509,93 @@ fn a_matchers_scores_order_the_robust_stage_in_place_of_the_networks() {
         other => panic!("expected InvalidOption for the evaluation pose, got {other:?}"),
     }
 }
+
+fn npy_f64(path: &std::path::Path) -> Vec<f64> {
+    let file = std::fs::File::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    npyz::NpyFile::new(std::io::BufReader::new(file))
+        .and_then(|f| f.into_vec::<f64>())
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The Motorcycle pair of `testdata/motorcycle/`: matches in pixels, K1, K2 (ground
+/// truth: rectified stereo, `R = I`, `t = (-1, 0, 0)`).
+fn motorcycle() -> (Vec<[f64; 4]>, Intrinsics, Intrinsics) {
+    let dir = common::testdata().join("motorcycle");
+    let px = npy_f64(&dir.join("pairs_px.npy"));
+    let k = npy_f64(&dir.join("K1K2.npy"));
+    let k_at = |i: usize| {
+        Intrinsics::from_matrix(&gctnet::nalgebra::Matrix3::from_row_slice(
+            &k[9 * i..9 * i + 9],
+        ))
+        .expect("K")
+    };
+    let rows = px
+        .chunks_exact(4)
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect();
+    (rows, k_at(0), k_at(1))
+}
+
+#[test]
+fn the_fundamental_matrix_of_pixels_does_not_depend_on_the_intrinsics_guess() {
+    let (px, k1, k2) = motorcycle();
+    let pruner = Pruner::builder().build().expect("bundled weights");
+    let calibrated = pruner
+        .prune_fundamental(&px, &k1, &k2, None)
+        .expect("with K");
+    let f = calibrated.fundamental.as_ref().expect("F");
+    assert_eq!(calibrated.model(), gctnet::EpipolarModel::Fundamental);
+    assert!(calibrated.robust.is_none());
+    assert_eq!(calibrated.inlier_mask(), f.estimate.inlier_mask);
+    assert!(!f.estimate.planar);
+    // With the true intrinsics, E = K2^T F K1 gives the rectified rig's pose.
+    let pose = calibrated.pose().expect("pose");
+    let (err_r, err_t) = gctnet::geometry::pose_error(
+        &pose.pose,
+        &gctnet::geometry::Pose {
+            r: gctnet::nalgebra::Matrix3::identity(),
+            t: gctnet::nalgebra::Vector3::new(-1.0, 0.0, 0.0),
+        },
+    );
+    println!(
+        "Motorcycle, F mode with K: {} inliers, rotation error {:.2} deg, translation {:.2} deg",
+        f.estimate.num_inliers,
+        err_r.to_degrees(),
+        err_t.to_degrees()
+    );
+    // F has two degrees of freedom more than E (in effect the focal lengths), which this
+    // nearly rectified pair constrains poorly: from F on the same matches, OpenCV 5.1's
+    // findFundamentalMat (1 px) gives t 2.6 (USAC_MAGSAC) to 8.8 (USAC_ACCURATE)
+    // degrees off, PoseLib 2.0.5 4.6 degrees; the E mode 0.24 degrees.
+    assert!(err_r.to_degrees() < 1.0 && err_t.to_degrees() < 10.0);
+    // F is estimated on the pixels: with the same sampling order, other intrinsics
+    // (a guess from the image size) give the same F bit for bit.
+    let order = calibrated.network.sampling_scores();
+    let (g1, g2) = (Intrinsics::guess(741, 500), Intrinsics::guess(741, 500));
+    let a = pruner
+        .prune_fundamental(&px, &k1, &k2, Some(&order))
+        .unwrap();
+    let b = pruner
+        .prune_fundamental(&px, &g1, &g2, Some(&order))
+        .unwrap();
+    let (fa, fb) = (a.fundamental.unwrap(), b.fundamental.unwrap());
+    assert_eq!(fa.estimate, fb.estimate);
+    assert_eq!(fa.estimate, f.estimate);
+    // And it is what the robust stage alone finds in that order.
+    let alone = gctnet::robust_fundamental(&px, Some(&order), &RobustOptions::fundamental())
+        .expect("robust F alone");
+    assert_eq!(fa.estimate, alone);
+    match pruner.prune_fundamental(&px, &k1, &k2, Some(&order[..5])) {
+        Err(Error::Input(InputError::UnpairedScores { scores: 5, .. })) => {}
+        other => panic!("expected UnpairedScores, got {other:?}"),
+    }
+    let mut bad = RobustOptions::fundamental();
+    bad.confidence = 1.5;
+    match Pruner::builder().fundamental_options(bad).build() {
+        Err(Error::InvalidOption {
+            option: "confidence",
+            ..
+        }) => {}
+        other => panic!("expected InvalidOption, got {other:?}"),
+    }
+}

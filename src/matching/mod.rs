@@ -531,9 +531,9 @@ pub fn detect_and_match(
     match_features(&f1, &f2, options)
 }
 
-/// The usual guess for an uncalibrated camera: focal length 1.2 x the larger image side,
-/// square pixels, principal point at the image centre.
+/// The usual guess for an uncalibrated camera ([`Intrinsics::guess`]).
+///
+/// [`Intrinsics::guess`]: crate::geometry::Intrinsics::guess
 pub fn guess_intrinsics(width: usize, height: usize) -> crate::geometry::Intrinsics {
-    let f = 1.2 * width.max(height) as f64;
-    crate::geometry::Intrinsics::new(f, f, width as f64 / 2.0, height as f64 / 2.0)
+    crate::geometry::Intrinsics::guess(width, height)
 }

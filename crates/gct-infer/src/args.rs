@@ -5,9 +5,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use gctnet::geometry::{Intrinsics, RobustOptions};
+use gctnet::geometry::{Intrinsics, RobustOptions, FUNDAMENTAL_THRESHOLD_PX};
 use gctnet::io::read_npy;
-use gctnet::{Backend, Precision, Pruner, PrunerBuilder, Weights};
+use gctnet::{Backend, EpipolarModel, Precision, Pruner, PrunerBuilder, Weights};
 
 /// Robust estimation's flags, shared by inference, `match` and `eval` (the seed is
 /// each command's own).
@@ -26,10 +26,42 @@ pub(crate) struct RobustArgs {
     /// Robust estimation's largest number of minimal samples.
     #[arg(long, value_name = "N", default_value_t = RobustOptions::default().max_iterations)]
     pub(crate) robust_max_iterations: usize,
+    /// The robust fundamental matrix's inlier threshold on the Sampson error, in pixels
+    /// (--model fundamental; the other --robust-* flags apply to it as well).
+    #[arg(long, value_name = "PX", default_value_t = FUNDAMENTAL_THRESHOLD_PX)]
+    pub(crate) fundamental_threshold: f64,
     /// No local optimisation (Levenberg-Marquardt refits of new best models and of the
     /// winner): plain RANSAC with MSAC scoring.
     #[arg(long)]
     pub(crate) no_local_optimisation: bool,
+}
+
+/// `--model`: which epipolar geometry a pair is estimated as.
+#[derive(Args, Debug, Clone)]
+pub(crate) struct EpipolarArgs {
+    /// essential: E from camera-normalised correspondences (the intrinsics are known);
+    /// fundamental: F from pixels, then E = K2^T F K1 and the pose where intrinsics are
+    /// given. Default: essential with intrinsics, fundamental without.
+    #[arg(long = "model", value_enum, value_name = "MODEL")]
+    pub(crate) model: Option<ModelArg>,
+}
+
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum ModelArg {
+    Essential,
+    Fundamental,
+}
+
+impl EpipolarArgs {
+    /// The model asked for, or the default for whether intrinsics are known.
+    pub(crate) fn model(&self, intrinsics_known: bool) -> EpipolarModel {
+        match self.model {
+            Some(ModelArg::Essential) => EpipolarModel::Essential,
+            Some(ModelArg::Fundamental) => EpipolarModel::Fundamental,
+            None if intrinsics_known => EpipolarModel::Essential,
+            None => EpipolarModel::Fundamental,
+        }
+    }
 }
 
 /// The two cameras' intrinsics, in pixels: `--k1`/`--k2` or `--intrinsics`.
@@ -75,10 +107,35 @@ impl CameraArgs {
 }
 
 impl RobustArgs {
-    /// The robust options with `seed`, or a usage error naming the flag at fault.
+    /// The robust options of the essential matrix with `seed`, or a usage error naming
+    /// the flag at fault.
     pub(crate) fn options(&self, seed: u64) -> Result<RobustOptions> {
-        let mut robust = RobustOptions::default();
-        robust.sampson_threshold = self.robust_threshold;
+        self.with(
+            RobustOptions::default(),
+            "--robust-threshold",
+            self.robust_threshold,
+            seed,
+        )
+    }
+
+    /// The robust options of the fundamental matrix (threshold in pixels) with `seed`.
+    pub(crate) fn fundamental_options(&self, seed: u64) -> Result<RobustOptions> {
+        self.with(
+            RobustOptions::fundamental(),
+            "--fundamental-threshold",
+            self.fundamental_threshold,
+            seed,
+        )
+    }
+
+    fn with(
+        &self,
+        mut robust: RobustOptions,
+        threshold_flag: &str,
+        threshold: f64,
+        seed: u64,
+    ) -> Result<RobustOptions> {
+        robust.sampson_threshold = threshold;
         robust.confidence = self.robust_confidence;
         robust.min_iterations = self.robust_min_iterations;
         robust.max_iterations = self.robust_max_iterations;
@@ -86,7 +143,7 @@ impl RobustArgs {
         robust.seed = seed;
         if !(robust.sampson_threshold > 0.0 && robust.sampson_threshold.is_finite()) {
             usage!(
-                "--robust-threshold must be a positive number, got {}",
+                "{threshold_flag} must be a positive number, got {}",
                 robust.sampson_threshold
             );
         }

@@ -199,6 +199,7 @@ fn infer_file(
             time_ms: ms,
             pose_from: args.pose.name(),
             robust: matches!(args.pose, PoseArg::Robust | PoseArg::Prefiltered).then_some(*robust),
+            guessed_intrinsics: false,
             result: r,
         })
         .collect())

@@ -342,6 +342,7 @@ pub fn run(args: &MatchArgs) -> Result<()> {
             PoseFrom::Robust(o) | PoseFrom::RobustPrefiltered(o) => Some(o),
             _ => None,
         },
+        guessed_intrinsics: guessed,
         result: output::Outcome::Network(Box::new(result.clone())),
     };
     if let Some(path) = &args.draw {

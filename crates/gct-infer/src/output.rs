@@ -8,7 +8,7 @@ use anyhow::{bail, Result};
 use gctnet::geometry::{RecoveredPose, RobustEstimate, RobustOptions};
 use gctnet::io::{write_file, write_npz, Array, ArrayData};
 use gctnet::nalgebra::Matrix3;
-use gctnet::{Pruned, Weights};
+use gctnet::{FundamentalOutcome, Pruned, Weights};
 use serde_json::{json, Value};
 
 /// What was computed for one pair.
@@ -17,6 +17,9 @@ pub enum Outcome {
     Network(Box<Pruned>),
     /// Robust estimation alone (`--no-network`).
     RobustOnly(Box<RobustEstimate>),
+    /// The robust fundamental matrix alone (`--no-network --model fundamental`), with E
+    /// and the pose from the intrinsics used.
+    FundamentalOnly(Box<FundamentalOutcome>),
 }
 
 /// One pair's result with where it came from.
@@ -25,17 +28,55 @@ pub struct PairOutput {
     pub pair: usize,
     pub time_ms: f64,
     pub pose_from: &'static str,
-    /// The robust options, when the pose is robust.
+    /// The robust options, when the pose is robust (of F, in pixels, in F mode).
     pub robust: Option<RobustOptions>,
+    /// The intrinsics were guessed, not given: E and the pose from F are not shown in
+    /// the summary (they are in the output files, with the intrinsics marked guessed).
+    pub guessed_intrinsics: bool,
     pub result: Outcome,
 }
 
+/// What the summary and the files say of a robust estimate: iterations, inliers, score.
+struct RobustStats {
+    iterations: usize,
+    num_inliers: usize,
+    score: f64,
+}
+
 impl PairOutput {
-    /// The robust estimate, when there is one.
-    fn robust_estimate(&self) -> Option<&RobustEstimate> {
+    /// The robust estimate's statistics (E's or F's), when there is one.
+    fn robust_stats(&self) -> Option<RobustStats> {
+        let e = |e: &RobustEstimate| RobustStats {
+            iterations: e.iterations,
+            num_inliers: e.num_inliers,
+            score: e.score,
+        };
+        let f = |f: &FundamentalOutcome| RobustStats {
+            iterations: f.estimate.iterations,
+            num_inliers: f.estimate.num_inliers,
+            score: f.estimate.score,
+        };
         match &self.result {
-            Outcome::Network(r) => r.robust.as_ref(),
-            Outcome::RobustOnly(r) => Some(r),
+            Outcome::Network(r) => r.fundamental.as_ref().map(f).or(r.robust.as_ref().map(e)),
+            Outcome::RobustOnly(r) => Some(e(r)),
+            Outcome::FundamentalOnly(r) => Some(f(r)),
+        }
+    }
+
+    /// The fundamental matrix and what follows from it, in F mode.
+    fn fundamental(&self) -> Option<&FundamentalOutcome> {
+        match &self.result {
+            Outcome::Network(r) => r.fundamental.as_ref(),
+            Outcome::RobustOnly(_) => None,
+            Outcome::FundamentalOnly(f) => Some(f),
+        }
+    }
+
+    /// `essential` or `fundamental`.
+    fn model(&self) -> &'static str {
+        match self.fundamental() {
+            Some(_) => "fundamental",
+            None => "essential",
         }
     }
 }
@@ -62,7 +103,7 @@ fn pose_json(pose: &RecoveredPose) -> Value {
 }
 
 /// The robust search's own fields (`robust` in JSON).
-fn robust_json(opts: &RobustOptions, est: Option<&RobustEstimate>) -> Value {
+fn robust_json(opts: &RobustOptions, stats: Option<RobustStats>) -> Value {
     json!({
         "threshold": opts.sampson_threshold,
         "confidence": opts.confidence,
@@ -70,13 +111,23 @@ fn robust_json(opts: &RobustOptions, est: Option<&RobustEstimate>) -> Value {
         "max_iterations": opts.max_iterations,
         "local_optimisation": opts.local_optimisation,
         "seed": opts.seed,
-        "iterations": est.map(|e| e.iterations),
-        "num_inliers": est.map(|e| e.num_inliers),
-        "score": est.map(|e| e.score),
+        "iterations": stats.as_ref().map(|e| e.iterations),
+        "num_inliers": stats.as_ref().map(|e| e.num_inliers),
+        "score": stats.as_ref().map(|e| e.score),
     })
 }
 
+/// F mode's own fields, added to `v`.
+fn fundamental_json(f: &FundamentalOutcome, v: &mut Value) {
+    if let Value::Object(m) = v {
+        m.insert("fundamental".into(), rows(&f.estimate.fundamental));
+        m.insert("planar".into(), json!(f.estimate.planar));
+        m.insert("plane_inliers".into(), json!(f.estimate.plane_inliers));
+    }
+}
+
 pub fn pair_json(p: &PairOutput) -> Value {
+    let robust = p.robust.as_ref().map(|o| robust_json(o, p.robust_stats()));
     let r = match &p.result {
         Outcome::Network(r) => r,
         Outcome::RobustOnly(est) => {
@@ -86,13 +137,32 @@ pub fn pair_json(p: &PairOutput) -> Value {
                 "n": est.inlier_mask.len(),
                 "num_inliers": est.num_inliers,
                 "inlier_mask": est.inlier_mask,
+                "model": p.model(),
                 "essential": rows(&est.essential),
                 "pose_from": p.pose_from,
                 "network": false,
                 "pose": pose_json(&est.pose),
-                "robust": p.robust.as_ref().map(|o| robust_json(o, Some(est))),
+                "robust": robust,
                 "time_ms": p.time_ms,
             });
+        }
+        Outcome::FundamentalOnly(f) => {
+            let mut v = json!({
+                "file": p.file.display().to_string(),
+                "pair": p.pair,
+                "n": f.estimate.inlier_mask.len(),
+                "num_inliers": f.estimate.num_inliers,
+                "inlier_mask": f.estimate.inlier_mask,
+                "model": p.model(),
+                "essential": rows(&f.essential),
+                "pose_from": p.pose_from,
+                "network": false,
+                "pose": pose_json(&f.pose),
+                "robust": robust,
+                "time_ms": p.time_ms,
+            });
+            fundamental_json(f, &mut v);
+            return v;
         }
     };
     let net = &r.network;
@@ -107,6 +177,7 @@ pub fn pair_json(p: &PairOutput) -> Value {
         "w0": net.w0(),
         "w1": net.w1(),
         "probability": net.probability,
+        "model": p.model(),
         "essential": essential(r).as_ref().map_or(Value::Null, rows),
         "pose_from": p.pose_from,
         "pose": r.pose().map(pose_json),
@@ -126,7 +197,10 @@ pub fn pair_json(p: &PairOutput) -> Value {
             "network_num_inliers".into(),
             json!(net.inlier_mask.iter().filter(|&&b| b).count()),
         );
-        m.insert("robust".into(), robust_json(opts, r.robust.as_ref()));
+        m.insert("robust".into(), robust_json(opts, p.robust_stats()));
+    }
+    if let Some(f) = &r.fundamental {
+        fundamental_json(f, &mut v);
     }
     v
 }
@@ -187,10 +261,15 @@ fn pose_arrays(pose: &RecoveredPose, put: &mut impl FnMut(&str, Array)) {
 /// NPZ arrays of one pair, named `{prefix}{field}`.
 pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
     let mut put = |name: &str, a: Array| out.push((format!("{prefix}{name}"), a));
-    if let Some(est) = p.robust_estimate() {
+    if let Some(est) = p.robust_stats() {
         put("robust_iterations", i64s(&[est.iterations]));
         put("robust_num_inliers", i64s(&[est.num_inliers]));
         put("robust_score", f64s(vec![1], vec![est.score]));
+    }
+    if let Some(f) = p.fundamental() {
+        put("fundamental", f64s(vec![3, 3], flat(&f.estimate.fundamental)));
+        put("planar", bools(&[f.estimate.planar]));
+        put("plane_inliers", i64s(&[f.estimate.plane_inliers]));
     }
     let r = match &p.result {
         Outcome::Network(r) => r,
@@ -200,6 +279,14 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
             put("num_inliers", i64s(&[est.num_inliers]));
             put("time_ms", f64s(vec![1], vec![p.time_ms]));
             pose_arrays(&est.pose, &mut put);
+            return;
+        }
+        Outcome::FundamentalOnly(f) => {
+            put("inlier_mask", bools(&f.estimate.inlier_mask));
+            put("essential", f64s(vec![3, 3], flat(&f.essential)));
+            put("num_inliers", i64s(&[f.estimate.num_inliers]));
+            put("time_ms", f64s(vec![1], vec![p.time_ms]));
+            pose_arrays(&f.pose, &mut put);
             return;
         }
     };
@@ -297,6 +384,30 @@ fn pose_line(s: &mut String, pose_from: &str, pose: Option<&RecoveredPose>) {
     }
 }
 
+/// F mode's lines of the summary: F, the planar warning, then E and the pose where the
+/// intrinsics were given.
+fn fundamental_lines(s: &mut String, p: &PairOutput, f: &FundamentalOutcome) {
+    essential_lines(s, "  F =", &f.estimate.fundamental);
+    if f.estimate.planar {
+        let _ = writeln!(
+            s,
+            "  warning: {} of the {} inliers lie on one plane: F is not determined by them, \
+             and neither is a pose from it",
+            f.estimate.plane_inliers, f.estimate.num_inliers
+        );
+    }
+    if p.guessed_intrinsics {
+        let _ = writeln!(
+            s,
+            "  E, pose: not estimated, the intrinsics are unknown (give --k1/--k2 or \
+             --intrinsics; --output holds E and the pose of the guessed focal, marked guessed)"
+        );
+    } else {
+        essential_lines(s, "  E = K2^T F K1 =", &f.essential);
+        pose_line(s, p.pose_from, Some(&f.pose));
+    }
+}
+
 /// The human-readable summary.
 pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
     let mut s = String::new();
@@ -315,6 +426,11 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
         let (mask, essential, pose) = match &p.result {
             Outcome::Network(r) => (r.inlier_mask(), essential(r), r.pose()),
             Outcome::RobustOnly(e) => (e.inlier_mask.clone(), Some(e.essential), Some(&e.pose)),
+            Outcome::FundamentalOnly(f) => (
+                f.estimate.inlier_mask.clone(),
+                Some(f.essential),
+                Some(&f.pose),
+            ),
         };
         let n = mask.len();
         let inliers = mask.iter().filter(|&&m| m).count();
@@ -328,20 +444,27 @@ pub fn summary(results: &[PairOutput], weights: Option<&Weights>) -> String {
             100.0 * inliers as f64 / n.max(1) as f64,
             p.time_ms
         );
-        match &essential {
-            Some(e) => essential_lines(&mut s, "  E =", e),
-            None => {
-                let _ = writeln!(s, "  E: none");
+        if let Some(f) = p.fundamental() {
+            fundamental_lines(&mut s, p, f);
+        } else {
+            match &essential {
+                Some(e) => essential_lines(&mut s, "  E =", e),
+                None => {
+                    let _ = writeln!(s, "  E: none");
+                }
             }
+            pose_line(&mut s, p.pose_from, pose);
         }
-        pose_line(&mut s, p.pose_from, pose);
-        if p.robust.is_some() {
-            match p.robust_estimate() {
+        if let Some(opts) = &p.robust {
+            match p.robust_stats() {
                 Some(est) => {
                     let _ = writeln!(
                         s,
-                        "  robust: {} iterations, {} inliers (Sampson error within the threshold)",
-                        est.iterations, est.num_inliers
+                        "  robust: {} iterations, {} inliers (Sampson error within {}{})",
+                        est.iterations,
+                        est.num_inliers,
+                        opts.sampson_threshold,
+                        if p.fundamental().is_some() { " px" } else { "" }
                     );
                 }
                 None => {

@@ -25,6 +25,13 @@ impl Intrinsics {
         Self { fx, fy, cx, cy }
     }
 
+    /// The usual guess for an uncalibrated camera of an image `width` x `height` pixels:
+    /// focal length 1.2 x the larger side, square pixels, principal point at the centre.
+    pub fn guess(width: usize, height: usize) -> Self {
+        let f = 1.2 * width.max(height) as f64;
+        Self::new(f, f, width as f64 / 2.0, height as f64 / 2.0)
+    }
+
     /// From a 3x3 `K`. Rejects non-finite entries, a zero or negative focal length, a
     /// non-zero skew or lower part, and a last row other than `[0, 0, 1]`: those are
     /// not representable here, and silently dropping them would shift every point.
