@@ -238,6 +238,53 @@ fn config_values_out_of_range_are_named() {
     }
 }
 
+/// Fundamental-matrix mode is the converter's `"fundamental": true` (docs/converting.md);
+/// a file without the key, as every file converted before it existed, is E mode.
+#[test]
+fn fundamental_mode_is_read_from_the_config_and_absent_means_e_mode() {
+    let fixture = Weights::open(common::fixture("gctnet-random.safetensors")).expect("opens");
+    let stored: serde_json::Value =
+        serde_json::from_str(&fixture.metadata()["config"]).expect("config");
+    assert!(
+        stored.get("fundamental").is_none(),
+        "the fixture predates the key"
+    );
+    assert!(!fixture.config().fundamental);
+
+    let path = with_config("fundamental", serde_json::json!(true));
+    let w = Weights::open(&path).expect("opens");
+    assert!(w.config().fundamental);
+    assert_eq!(
+        w.config(),
+        &gctnet::Config {
+            fundamental: true,
+            ..gctnet::Config::default()
+        }
+    );
+    let cfg = w.config().clone();
+    w.build(DType::F32, |vb| GctNet::new(vb, &cfg))
+        .expect("the same tensors build the same network");
+    assert!(
+        !Weights::open(with_config("fundamental", serde_json::json!(false)))
+            .expect("opens")
+            .config()
+            .fundamental
+    );
+
+    // The key written back as the converter writes it: only in fundamental-matrix mode.
+    let written = serde_json::to_value(gctnet::Config::default()).expect("serialises");
+    assert!(written.get("fundamental").is_none());
+    let written = serde_json::to_value(cfg).expect("serialises");
+    assert_eq!(written["fundamental"], serde_json::json!(true));
+
+    let path = with_config("fundamental", serde_json::json!("yes"));
+    let err = Weights::open(&path).unwrap_err();
+    assert!(
+        matches!(&err, WeightsError::NotGctnet { reason, .. } if reason.contains("fundamental") || reason.contains("boolean")),
+        "{err:?}"
+    );
+}
+
 #[test]
 fn min_points_ends_for_every_rate() {
     let base = gctnet::Config::default();

@@ -54,6 +54,13 @@ class GCTNetConfig:
     ``sample_rate`` is the GCGT guidance sample rate, fixed at 0.2 in the authors'
     code. ``k`` must be 9: GCET's two (1,3) convolutions (the first with stride 3)
     reduce exactly 9 neighbour columns to one.
+
+    ``fundamental`` says the checkpoint was trained in fundamental-matrix mode (the
+    training code's ``use_fundamental``; docs/architecture.md, "Fundamental-matrix
+    mode"). The network is the same; only its input (pixels in each image's normalising
+    frame) and the meaning of its eight-point output (``F_n``) differ. ``to_dict`` leaves
+    it out in E mode, so E-mode weights files and checkpoints keep the dict they had
+    before the key existed, and a dict without it is E mode.
     """
 
     channels: int = 128
@@ -67,9 +74,13 @@ class GCTNetConfig:
     aff_reduction: int = 4
     attention_reduction: int = 4
     input_channels: list = field(default_factory=lambda: [4, 6])
+    fundamental: bool = False
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.fundamental:
+            del d["fundamental"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "GCTNetConfig":
@@ -101,6 +112,10 @@ class GCTNetConfig:
         if self.input_channels != [4, 6]:
             raise ValueError(
                 f"input_channels must be [4, 6], got {self.input_channels}"
+            )
+        if not isinstance(self.fundamental, bool):
+            raise ValueError(
+                f"fundamental must be true or false, got {self.fundamental!r}"
             )
 
 

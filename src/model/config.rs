@@ -32,6 +32,19 @@ pub struct Config {
     pub attention_reduction: usize,
     /// Input channels of `ds_0` and `ds_1`: coordinates, then coordinates and two scores.
     pub input_channels: [usize; 2],
+    /// Whether the checkpoint was trained in fundamental-matrix mode (the training code's
+    /// `use_fundamental`; docs/architecture.md, "Fundamental-matrix mode"): its input is
+    /// pixel coordinates moved into each image's normalising frame, and its eight-point
+    /// step gives `F_n` in those frames, not E. The network computes the same either way.
+    /// A file without the key is E mode (every file converted before the key existed),
+    /// and E mode is written without it, so those files stay as they were.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub fundamental: bool,
+}
+
+/// `skip_serializing_if` for [`Config::fundamental`]: E mode is the key's absence.
+fn is_false(value: &bool) -> bool {
+    !*value
 }
 
 impl Default for Config {
@@ -48,6 +61,7 @@ impl Default for Config {
             aff_reduction: 4,
             attention_reduction: 4,
             input_channels: [4, 6],
+            fundamental: false,
         }
     }
 }
