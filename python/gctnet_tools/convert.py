@@ -13,6 +13,12 @@ missing, unexpected or mis-shaped tensor is reported by name and the exit code
 is non-zero, with no output file left behind. ``num_batches_tracked`` is dropped;
 every other tensor keeps its checkpoint name, the name the Rust modules ask for
 (there is no mapping table).
+
+The metadata records whether the checkpoint was trained in fundamental-matrix mode
+(docs/architecture.md, "Fundamental-matrix mode"): read from the checkpoint's stored
+``config`` (``fundamental`` as our training code writes it, ``use_fundamental`` as
+OANet-style configs name it), or given with ``--fundamental`` for a checkpoint that
+carries no config, as the authors' checkpoints do not.
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ import math
 import os
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Optional
 
@@ -44,6 +50,9 @@ GCET_CLUSTERS_KEY = "ds_0.gc.conv_group1.3.weight"  # [M, C, 1, 1]
 GCGT_CLUSTERS_KEY = "ds_0.gsg.conv_group1.3.weight"  # [M, C, 1, 1]
 RES_BLOCK_KEY = "ds_0.res_module1.{}.left.0.weight"
 MAX_LISTED = 20
+# Names of the fundamental-matrix flag in a checkpoint's stored config: our training
+# code's (GCTNetConfig.fundamental) and the OANet family's command-line option.
+FUNDAMENTAL_KEYS = ("fundamental", "use_fundamental")
 
 
 class ConversionError(Exception):
@@ -60,9 +69,10 @@ class Summary:
     config: GCTNetConfig
 
     def line(self) -> str:
+        mode = ", fundamental-matrix mode" if self.config.fundamental else ""
         return (
             f"wrote {self.output}: {self.tensors} tensors, {self.parameters} parameters, "
-            f"{self.bytes} bytes ({self.dtype})"
+            f"{self.bytes} bytes ({self.dtype}{mode})"
         )
 
 
@@ -185,6 +195,46 @@ def split_checkpoint(obj: object, path: Path) -> tuple[dict, dict]:
     return state, meta
 
 
+def stored_mode(obj: object, path: Path) -> Optional[tuple[str, bool]]:
+    """(what the checkpoint's stored config says, fundamental?) or None when the
+    checkpoint stores no config or its config does not say.
+
+    A training checkpoint (a dict with ``state_dict``) may carry ``config``, a dict of
+    the training options; only there is the flag read. Its value must be a bool (or 0 /
+    1); where both names are present they must agree. A GCTNetConfig dict (our training
+    code's) without the key is E mode: ``to_dict`` leaves ``fundamental`` out when false.
+    """
+    if not isinstance(obj, dict) or "state_dict" not in obj:
+        return None
+    config = obj.get("config")
+    if not isinstance(config, dict):
+        return None
+    found = []
+    for key in FUNDAMENTAL_KEYS:
+        if key not in config:
+            continue
+        value = config[key]
+        if isinstance(value, torch.Tensor) and value.numel() == 1:
+            value = value.item()
+        if not (
+            isinstance(value, bool) or (isinstance(value, int) and value in (0, 1))
+        ):
+            raise ConversionError(
+                f"{path}: config '{key}' is {value!r}, expected true or false"
+            )
+        found.append((f"'{key}' = {bool(value)}", bool(value)))
+    if len({v for _, v in found}) > 1:
+        raise ConversionError(
+            f"{path}: config {found[0][0]} but {found[1][0]}; they must agree"
+        )
+    if found:
+        return found[0]
+    model_fields = {f.name for f in fields(GCTNetConfig)}
+    if "channels" in config and set(config) <= model_fields:
+        return ("a model config without 'fundamental'", False)
+    return None
+
+
 def strip_data_parallel(state: dict) -> dict:
     """Remove the ``module.`` prefix that torch.nn.DataParallel adds to every key."""
     prefixed = [k for k in state if k.startswith(DATA_PARALLEL_PREFIX)]
@@ -261,16 +311,31 @@ def validate(state: dict, config: GCTNetConfig) -> None:
         )
 
 
-def convert(src: Path, dst: Path, dtype: str = "f32") -> Summary:
-    """Validate ``src`` and write ``dst`` (atomically: a temp file renamed into place)."""
+def convert(
+    src: Path, dst: Path, dtype: str = "f32", fundamental: bool = False
+) -> Summary:
+    """Validate ``src`` and write ``dst`` (atomically: a temp file renamed into place).
+
+    ``fundamental`` marks a checkpoint trained in fundamental-matrix mode that does not
+    say so itself; a checkpoint whose stored config says E mode is refused with it.
+    """
     src, dst = Path(src), Path(dst)
     if dtype not in DTYPES:
         raise ConversionError(
             f"unknown dtype {dtype!r}; choose one of {sorted(DTYPES)}"
         )
-    state, extra = split_checkpoint(load_checkpoint(src), src)
+    obj = load_checkpoint(src)
+    stored = stored_mode(obj, src)
+    if fundamental and stored is not None and not stored[1]:
+        raise ConversionError(
+            f"{src}: --fundamental given, but the checkpoint's config says E mode "
+            f"({stored[0]}); drop --fundamental, or convert the checkpoint that was "
+            "trained in fundamental-matrix mode"
+        )
+    state, extra = split_checkpoint(obj, src)
     state = strip_data_parallel(state)
     config = infer_config(state)
+    config.fundamental = fundamental or (stored is not None and stored[1])
     validate(state, config)
 
     target = DTYPES[dtype]
@@ -342,7 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
             "The checkpoint is loaded with torch.load(weights_only=True): it cannot run code.\n"
             "num_batches_tracked is dropped; every other tensor keeps its checkpoint name.\n"
             "The output's metadata records the architecture, the dtype, the source file's\n"
-            "sha256 and, when present, its epoch and best_acc."
+            "sha256, whether it was trained in fundamental-matrix mode and, when present,\n"
+            "its epoch and best_acc."
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -357,13 +423,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="storage precision of the output tensors (default: f32, lossless for "
         "float32 checkpoints; f16/bf16 halve the file)",
     )
+    p.add_argument(
+        "--fundamental",
+        action="store_true",
+        help="the checkpoint was trained in fundamental-matrix mode (OANet's "
+        "--use_fundamental): its input is pixels normalised per image, its eight-point "
+        "output F_n. Read from the checkpoint's stored config when it has one; an error "
+        "if that config says E mode",
+    )
     return p
 
 
 def main(argv: Optional[list] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        summary = convert(args.checkpoint, args.output, args.dtype)
+        summary = convert(args.checkpoint, args.output, args.dtype, args.fundamental)
     except ConversionError as e:
         print(f"convert.py: error: {e}", file=sys.stderr)
         return 1

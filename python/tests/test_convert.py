@@ -256,3 +256,120 @@ def test_command_line_help_and_exit_codes(tmp_path, state):
     assert res.returncode == 0 and res.stdout.startswith(f"wrote {out}:")
     res = subprocess.run([sys.executable, script, src], capture_output=True, text=True)
     assert res.returncode == 2 and "-o" in res.stderr
+
+
+def converted_config(path):
+    with safe_open(str(path), framework="pt") as f:
+        return json.loads(f.metadata()["config"])
+
+
+# An OANet-style training config (the command-line options as a dict), E mode.
+OANET_OPTIONS = {"net_depth": 12, "clusters": 500, "use_ratio": 0, "use_mutual": 0}
+
+
+def test_e_mode_is_the_absence_of_the_fundamental_key(tmp_path, state, capsys):
+    # Files converted before the key existed lack it; E-mode files still do, so an
+    # E-mode checkpoint converts to the bytes it always did.
+    src = save_authors(tmp_path / "model_best.pth", state)
+    out = tmp_path / "e.safetensors"
+    rc, stdout, _ = run_main(capsys, src, "-o", out)
+    assert rc == 0 and "fundamental" not in stdout
+    assert "fundamental" not in converted_config(out)
+    assert GCTNetConfig.from_dict(converted_config(out)).fundamental is False
+
+
+def test_fundamental_flag_for_a_checkpoint_without_config(tmp_path, state, capsys):
+    src = save_authors(tmp_path / "model_best.pth", state)
+    out = tmp_path / "f.safetensors"
+    rc, stdout, err = run_main(capsys, src, "-o", out, "--fundamental")
+    assert rc == 0, err
+    assert "fundamental-matrix mode" in stdout
+    assert converted_config(out) == {**GCTNetConfig().to_dict(), "fundamental": True}
+    assert GCTNetConfig.from_dict(converted_config(out)) == GCTNetConfig(
+        fundamental=True
+    )
+    # The tensors are those of the E-mode conversion: only the metadata differs.
+    e = tmp_path / "e.safetensors"
+    assert run_main(capsys, src, "-o", e)[0] == 0
+    a, b = load_file(str(out)), load_file(str(e))
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        {**GCTNetConfig().to_dict(), "fundamental": True},  # our training code's
+        {**OANET_OPTIONS, "use_fundamental": True},  # OANet-style options
+        {**OANET_OPTIONS, "use_fundamental": 1},
+    ],
+    ids=["ours", "oanet", "oanet-int"],
+)
+def test_fundamental_mode_is_read_from_the_stored_config(
+    tmp_path, state, capsys, config
+):
+    src = save_authors(tmp_path / "model_best.pth", state, config=config)
+    for argv in ([], ["--fundamental"]):  # the flag agrees, so it changes nothing
+        out = tmp_path / f"out{len(argv)}.safetensors"
+        rc, _, err = run_main(capsys, src, "-o", out, *argv)
+        assert rc == 0, err
+        assert converted_config(out)["fundamental"] is True
+
+
+@pytest.mark.parametrize(
+    "config, says",
+    [
+        ({**OANET_OPTIONS, "use_fundamental": False}, "'use_fundamental' = False"),
+        ({**GCTNetConfig().to_dict(), "fundamental": False}, "'fundamental' = False"),
+        (GCTNetConfig().to_dict(), "a model config without 'fundamental'"),
+    ],
+    ids=["oanet", "ours-explicit", "ours-implicit"],
+)
+def test_flag_against_a_stored_e_mode_config_is_an_error(
+    tmp_path, state, capsys, config, says
+):
+    src = save_authors(tmp_path / "model_best.pth", state, config=config)
+    out = tmp_path / "out.safetensors"
+    rc, stdout, err = run_main(capsys, src, "-o", out, "--fundamental")
+    assert rc == 1 and stdout == ""
+    assert "--fundamental" in err and f"config says E mode ({says})" in err
+    assert_no_output(tmp_path, out)
+    # Without the flag the stored config is simply followed.
+    assert run_main(capsys, src, "-o", out)[0] == 0
+    assert "fundamental" not in converted_config(out)
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ({"use_fundamental": "yes"}, "config 'use_fundamental' is 'yes', expected"),
+        ({"fundamental": 2}, "config 'fundamental' is 2, expected true or false"),
+        (
+            {"fundamental": True, "use_fundamental": False},
+            "config 'fundamental' = True but 'use_fundamental' = False",
+        ),
+    ],
+    ids=["string", "int", "disagree"],
+)
+def test_unreadable_stored_mode_is_refused(tmp_path, state, capsys, config, message):
+    src = save_authors(tmp_path / "model_best.pth", state, config=config)
+    out = tmp_path / "out.safetensors"
+    rc, _, err = run_main(capsys, src, "-o", out)
+    assert rc == 1 and message in err
+    assert_no_output(tmp_path, out)
+
+
+def test_fundamental_on_the_command_line(tmp_path, state):
+    script = REPO / "convert" / "convert.py"
+    res = subprocess.run(
+        [sys.executable, script, "--help"], capture_output=True, text=True
+    )
+    assert "--fundamental" in res.stdout
+    src = save_authors(tmp_path / "model_best.pth", state)
+    out = tmp_path / "cli.safetensors"
+    res = subprocess.run(
+        [sys.executable, script, src, "-o", out, "--fundamental"],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr
+    assert converted_config(out)["fundamental"] is True
