@@ -396,6 +396,9 @@ pub enum GeometryStage {
     Robust,
     /// The pose recovered from the network's essential matrix.
     Pose,
+    /// The network's `F_n` taken back to pixels in fundamental-matrix mode
+    /// (docs/architecture.md, "Fundamental-matrix mode").
+    Unnormalisation,
 }
 
 impl std::fmt::Display for GeometryStage {
@@ -404,6 +407,9 @@ impl std::fmt::Display for GeometryStage {
             GeometryStage::EightPoint => "the network's weighted eight-point step",
             GeometryStage::Robust => "robust estimation",
             GeometryStage::Pose => "the pose recovery from the network's essential matrix",
+            GeometryStage::Unnormalisation => {
+                "taking the network's fundamental matrix back to pixels (T2^T F_n T1)"
+            }
         })
     }
 }

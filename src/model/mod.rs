@@ -14,7 +14,9 @@
 //! the checkpoint's key paths (`keys`), batch-norm folding (`batch_norm`), parameters
 //! read on the host (`host`), the constants (`constants`), the output types
 //! ([`ForwardOutput`], [`DsOutput`]), the geometric step after the network
-//! (`geometric_step`), and the inspection path ([`Trace`]). Nothing here imports from
+//! (`geometric_step`), what surrounds the network in fundamental-matrix mode
+//! ([`normalise_pixel_pairs`], [`unnormalise_fundamental`]), and the inspection path
+//! ([`Trace`]). Nothing here imports from
 //! either backend; the backends import from here, and from `crate::error` and
 //! `crate::geometry`.
 //!
@@ -27,6 +29,7 @@ mod batch_norm;
 pub mod candle;
 mod config;
 pub(crate) mod constants;
+mod fundamental;
 pub mod fused;
 mod geometric_step;
 mod host;
@@ -37,6 +40,9 @@ mod trace;
 
 pub use config::{Config, MAX_CONFIG_COUNT, MAX_POINTS};
 pub use constants::{MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
+pub use fundamental::{
+    normalise_pixel_pairs, unnormalise_fundamental, ImageTransforms, NormalisedPair,
+};
 pub use fused::kernels::{amx_available, keep_freed_memory, Bf16Kernel, Terms};
 pub use fused::GctNet;
 pub use input::degeneracy;
