@@ -25,6 +25,7 @@ MANIFEST = TESTDATA / "golden" / "manifest.json"
 F32 = TESTDATA / "fixture" / "gctnet-random.safetensors"
 F16 = TESTDATA / "fixture" / "gctnet-random-f16.safetensors"
 CHOICES = make_golden.DISCRETE_CHOICES
+FUNDAMENTAL = make_golden.FUNDAMENTAL_SET
 
 pytestmark = pytest.mark.skipif(
     not MANIFEST.exists(), reason="run convert/make_golden.py"
@@ -165,6 +166,11 @@ def test_freshness_weights_and_inputs_regenerate_bit_for_bit(manifest):
         for p in ("f32", "f64"):
             g = np.load(TESTDATA / "golden" / p / name / "x.npy")
             assert np.array_equal(g, x.astype(g.dtype)), (p, name)
+    f_inputs, f_truth = make_golden.make_fundamental_inputs(manifest["seed"])
+    for name, want in f_inputs.items():
+        g = np.load(TESTDATA / "golden" / "f64" / FUNDAMENTAL / f"{name}.npy")
+        assert np.array_equal(g, want), name
+    assert manifest["fundamental_sets"][FUNDAMENTAL]["scenes"] == f_truth
 
 
 @pytest.mark.parametrize("set_name", ["b2_n256", "b1_n2000"])
@@ -295,3 +301,53 @@ def test_freshness_sensitivity_runs_are_the_manifests_draws(manifest):
             assert v == pytest.approx(
                 np.percentile([r[k] for r in sens["per_seed"]], pct)
             )
+
+
+def test_fundamental_set_names_and_inputs(manifest):
+    """The fundamental-matrix-mode set: every layer of the other full set, F_n in E's
+    place, and the pixel input, transforms and F; the normalised input is the
+    transforms applied to the pixels, with the centroid at the origin and mean distance
+    sqrt(2); F is T2^T F_n T1 at unit norm; and the pixels agree with the scene's own
+    ground-truth F, so the intrinsics were applied as recorded."""
+    names = {e["name"] for e in manifest["files"] if e["set"] == FUNDAMENTAL}
+    full = {e["name"] for e in manifest["files"] if e["set"] == "b2_n256"}
+    assert names == (full - {"E"}) | {"F_n", "x_px", "T1", "T2", "F"}
+    assert {e["precision"] for e in manifest["files"] if e["set"] == FUNDAMENTAL} == {
+        "f64"
+    }
+    g = {k: v.numpy() for k, v in golden("f64", FUNDAMENTAL).items()}
+    px, x = g["x_px"][:, 0], g["x"][:, 0]
+    for b, scene in enumerate(manifest["fundamental_sets"][FUNDAMENTAL]["scenes"]):
+        for t, cols in ((g["T1"][b], slice(0, 2)), (g["T2"][b], slice(2, 4))):
+            moved = np.c_[px[b, :, cols], np.ones(len(px[b]))] @ t.T
+            assert np.abs(moved[:, :2] - x[b, :, cols]).max() < 1e-13
+            assert np.abs(x[b, :, cols].mean(axis=0)).max() < 1e-13
+            spread = np.linalg.norm(x[b, :, cols], axis=1).mean()
+            assert abs(spread - np.sqrt(2)) < 1e-13
+        f = g["T2"][b].T @ g["F_n"][b].reshape(3, 3) @ g["T1"][b]
+        f /= np.linalg.norm(f)
+        assert np.abs(f.reshape(9) - g["F"][b]).max() < 1e-13
+        # Sampson distance in pixels to the ground-truth F: the inliers (1 px noise at
+        # focal length 500, here at focal lengths up to 1000) lie within a few pixels.
+        f_gt = np.asarray(scene["F_gt"]).reshape(3, 3)
+        h1 = np.c_[px[b, :, 0:2], np.ones(len(px[b]))]
+        h2 = np.c_[px[b, :, 2:4], np.ones(len(px[b]))]
+        l2, l1 = h1 @ f_gt.T, h2 @ f_gt
+        r = (h2 * l2).sum(axis=1)
+        sampson = r**2 / (l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2)
+        assert (np.sqrt(sampson) < 8.0).sum() >= scene["inliers"]
+        assert px[b].std(axis=0).min() > 50  # spread over pixels, not normalised
+
+
+def test_freshness_fundamental_goldens_are_what_the_reference_computes(model64):
+    g = golden("f64", FUNDAMENTAL)
+    inputs = {k: g[k].numpy() for k in ("x_px", "T1", "T2", "x")}
+    trace = make_golden.fundamental_trace(model64, inputs)
+    for name, want in g.items():
+        if want.dtype == torch.int64:
+            assert torch.equal(trace[name], want), name
+        elif name in ("F_n", "F"):
+            s = 1.0 if float((trace[name] * want).sum()) > 0 else -1.0
+            assert rel(s * trace[name], want) < 1e-9, name
+        else:
+            assert rel(trace[name], want) < 1e-9, name
