@@ -339,7 +339,10 @@ pub struct NetworkOutput {
     pub probability: Vec<f64>,
     /// The network's essential matrix (weighted eight-point on its last weights, unit
     /// Frobenius norm, arbitrary sign, `x2^T E x1 = 0`); `None` where the head gave every
-    /// correspondence it saw zero weight.
+    /// correspondence it saw zero weight. For a checkpoint trained in fundamental-matrix
+    /// mode this is its `F_n` in the images' normalising frames (in pixels:
+    /// [`FundamentalOutcome::network`]), and the epipolar distances and decisions are
+    /// measured in those frames.
     pub essential: Option<Matrix3<f64>>,
     /// Per correspondence: symmetric epipolar distance to [`NetworkOutput::essential`]
     /// (`None` where there is none).
@@ -389,6 +392,10 @@ pub struct FundamentalOutcome {
     /// The pose recovered from `essential` on the camera-normalised correspondences and
     /// F's inliers ([`geometry::recover_pose`]).
     pub pose: RecoveredPose,
+    /// The network's own F in pixels (`T2^T F_n T1`, unit norm) where the checkpoint was
+    /// trained in fundamental-matrix mode ([`Config::fundamental`]); `None` otherwise, or
+    /// where its eight-point step had no weight.
+    pub network: Option<Matrix3<f64>>,
 }
 
 impl FundamentalOutcome {
@@ -409,6 +416,7 @@ impl FundamentalOutcome {
             estimate,
             essential,
             pose,
+            network: None,
         })
     }
 }
@@ -900,6 +908,7 @@ impl Pruner {
                 reason: "order the samples of the guided robust pose (PoseFrom::Robust) only",
             });
         }
+        self.check_essential_mode()?;
         let x = Self::input_tensor(std::slice::from_ref(&corr))?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
@@ -943,8 +952,15 @@ impl Pruner {
             }
             .into());
         }
-        let corr = geometry::normalize_correspondences(&px, k1, k2);
-        let x = Self::input_tensor(std::slice::from_ref(&corr))?;
+        // A network trained in F mode sees each image's normalising frame (its training
+        // input); one trained in E mode the matches normalised with the intrinsics.
+        let (input, transforms) = if self.net.config().fundamental {
+            let pair = model::normalise_pixel_pairs(std::slice::from_ref(&px))?.remove(0);
+            (pair.correspondences, Some(pair.transforms))
+        } else {
+            (geometry::normalize_correspondences(&px, k1, k2), None)
+        };
+        let x = Self::input_tensor(std::slice::from_ref(&input))?;
         let geometry_err = |stage| {
             move |source| Error::Geometry {
                 pair: 0,
@@ -954,7 +970,11 @@ impl Pruner {
         };
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
-            let network = self.network_output(&out, 0, &corr)?;
+            let network = self.network_output(&out, 0, &input)?;
+            let network_fundamental = match transforms {
+                Some(t) => model::unnormalise_fundamental(&[network.essential], &[t])?.remove(0),
+                None => None,
+            };
             let network_scores;
             let guide = match scores {
                 Some(s) => s,
@@ -965,8 +985,9 @@ impl Pruner {
             };
             let estimate = robust_fundamental(&px, Some(guide), &self.options.fundamental)
                 .map_err(geometry_err(GeometryStage::Robust))?;
-            let fundamental = FundamentalOutcome::new(estimate, &px, k1, k2)
+            let mut fundamental = FundamentalOutcome::new(estimate, &px, k1, k2)
                 .map_err(geometry_err(GeometryStage::Pose))?;
+            fundamental.network = network_fundamental;
             Ok(Pruned {
                 network,
                 robust: None,
@@ -1009,6 +1030,7 @@ impl Pruner {
             }
             .into());
         }
+        self.check_essential_mode()?;
         let x = Self::input_tensor(pairs)?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
@@ -1016,6 +1038,19 @@ impl Pruner {
                 .map(|b| self.decide(&out, b, &pairs[b]))
                 .collect()
         })
+    }
+
+    /// An error unless the network takes camera-normalised input (E mode): a checkpoint
+    /// trained in fundamental-matrix mode takes pixels ([`Pruner::prune_fundamental`]).
+    fn check_essential_mode(&self) -> Result<()> {
+        if self.net.config().fundamental {
+            return Err(Error::Unsupported(Unsupported::ModelMismatch {
+                trained: "fundamental",
+                asked: "it takes pixel matches: call prune_fundamental (gct-infer: --pixels \
+                        --model fundamental)",
+            }));
+        }
+        Ok(())
     }
 
     /// The network's input `[B, N, 4]` of pairs of equal size. Built on the host: the

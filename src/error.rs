@@ -380,6 +380,15 @@ pub enum Unsupported {
     /// No weights given, in a build without the bundled ones.
     #[error("no weights given, and this build has no bundled weights (feature `bundled-weights`)")]
     NoBundledWeights,
+    /// Camera-normalised matches given to a network trained in fundamental-matrix mode
+    /// (or pixels to one trained on camera-normalised coordinates).
+    #[error("these weights were trained in {trained} mode; {asked}")]
+    ModelMismatch {
+        /// The checkpoint's mode, `essential` or `fundamental` (`Config::fundamental`).
+        trained: &'static str,
+        /// What was asked of it, and what to call instead.
+        asked: &'static str,
+    },
 }
 
 /// `Result` with the library's [`Error`].

@@ -599,3 +599,44 @@ fn the_fundamental_matrix_of_pixels_does_not_depend_on_the_intrinsics_guess() {
         other => panic!("expected InvalidOption, got {other:?}"),
     }
 }
+
+#[test]
+fn a_checkpoint_trained_in_fundamental_mode_takes_pixels_and_gives_its_own_f() {
+    let bytes = common::rewrite_fixture(|_, m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).expect("config");
+        cfg["fundamental"] = serde_json::json!(true);
+        m.insert("config".into(), cfg.to_string());
+    });
+    let weights = Weights::from_bytes(bytes, "fundamental-mode.safetensors").expect("weights");
+    let pruner = Pruner::builder()
+        .weights(weights)
+        .precision(Precision::F64)
+        .build()
+        .expect("builds");
+    // The f64 golden of fundamental-matrix mode: pixels in, the authors' F out.
+    let golden = common::Golden::new("f64", "b1_n512_fundamental");
+    let px: Vec<[f64; 4]> = golden
+        .array("x_px")
+        .to_f64()
+        .chunks_exact(4)
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect();
+    let f_golden = golden.array("F").to_f64();
+    // The intrinsics do not reach this network (its input is each image's own frame).
+    let k = Intrinsics::new(700.0, 700.0, 320.0, 240.0);
+    let pruned = pruner
+        .prune_fundamental(&px, &k, &k, None)
+        .expect("prunes pixels");
+    let f = pruned.fundamental.as_ref().expect("F");
+    let network = f.network.expect("the network's own F");
+    let err = common::rel_err_up_to_sign(network.transpose().as_slice(), &f_golden);
+    println!("the network's F against the golden's: {err:.1e}");
+    assert!(err < 1e-9, "{err:e}");
+    match pruner.prune(&px) {
+        Err(Error::Unsupported(gctnet::Unsupported::ModelMismatch {
+            trained: "fundamental",
+            ..
+        })) => {}
+        other => panic!("expected ModelMismatch, got {other:?}"),
+    }
+}

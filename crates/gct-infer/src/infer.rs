@@ -7,11 +7,13 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
-use gctnet::geometry::{robust_essential, Intrinsics, RobustOptions};
+use gctnet::geometry::{
+    robust_essential, robust_fundamental, Correspondence, Intrinsics, RobustOptions,
+};
 use gctnet::io::read_correspondences;
-use gctnet::{InputError, PoseFrom, Pruner};
+use gctnet::{EpipolarModel, FundamentalOutcome, InputError, PoseFrom, Pruner};
 
-use crate::args::{load, CameraArgs, ModelArgs, RobustArgs};
+use crate::args::{load, CameraArgs, EpipolarArgs, ModelArgs, RobustArgs};
 use crate::{one_line, output, progress};
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -48,11 +50,14 @@ pub(crate) struct InferArgs {
     pub(crate) inputs: Vec<PathBuf>,
     #[command(flatten)]
     pub(crate) model: ModelArgs,
-    /// Inputs are pixel coordinates; normalise them with --k1/--k2 or --intrinsics.
+    /// Inputs are pixel coordinates: normalised with --k1/--k2 or --intrinsics, or,
+    /// without them, the fundamental matrix of uncalibrated images (--model).
     #[arg(long)]
     pub(crate) pixels: bool,
     #[command(flatten)]
     pub(crate) cameras: CameraArgs,
+    #[command(flatten)]
+    pub(crate) epipolar: EpipolarArgs,
     /// Inlier threshold on the symmetric epipolar distance.
     #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true)]
     pub(crate) threshold: f64,
@@ -78,16 +83,42 @@ pub(crate) struct InferArgs {
     pub(crate) quiet: bool,
 }
 
-pub(crate) fn intrinsics(args: &InferArgs) -> Result<Option<(Intrinsics, Intrinsics)>> {
+/// The intrinsics given and the model they and `--model` ask for, or a usage error.
+pub(crate) fn intrinsics(
+    args: &InferArgs,
+) -> Result<(Option<(Intrinsics, Intrinsics)>, EpipolarModel)> {
     let given = args.cameras.given()?;
-    match (args.pixels, given) {
-        (true, Some(k)) => Ok(Some(k)),
-        (true, None) => usage!("--pixels needs --k1 and --k2, or --intrinsics K1K2.npy"),
-        (false, None) => Ok(None),
-        (false, Some(_)) => {
+    let model = args.epipolar.model(given.is_some() || !args.pixels);
+    match (args.pixels, given, model) {
+        (false, Some(_), _) => {
             usage!("--k1/--k2 and --intrinsics apply to pixel coordinates: add --pixels")
         }
+        (false, None, EpipolarModel::Fundamental) => {
+            usage!("--model fundamental estimates F from pixel coordinates: add --pixels")
+        }
+        (true, None, EpipolarModel::Essential) => usage!(
+            "--pixels --model essential needs --k1 and --k2, or --intrinsics K1K2.npy \
+             (without them: --model fundamental)"
+        ),
+        (_, k, model) => Ok((k, model)),
     }
+}
+
+/// The intrinsics a pair of pixel correspondences is taken with in F mode: the given
+/// ones, or guessed per image from the points' extent (the image is at least as large as
+/// the farthest point), with whether they were guessed.
+fn fundamental_intrinsics(
+    px: &[Correspondence],
+    given: Option<&(Intrinsics, Intrinsics)>,
+) -> ((Intrinsics, Intrinsics), bool) {
+    if let Some(k) = given {
+        return (*k, false);
+    }
+    let extent = |offset: usize| {
+        let far = |i: usize| px.iter().map(|p| p[offset + i]).fold(1.0_f64, f64::max);
+        Intrinsics::guess(far(0).ceil() as usize, far(1).ceil() as usize)
+    };
+    ((extent(0), extent(2)), true)
 }
 
 /// The files named, and the `.npy` files of named directories (sorted); a directory that
@@ -144,16 +175,66 @@ fn with_hint(e: gctnet::Error, args: &InferArgs) -> anyhow::Error {
     }
 }
 
+/// The fundamental matrix of each pixel pair of a file, with the network or without.
+fn fundamental_outcomes(
+    file: &Path,
+    pairs: &[Vec<Correspondence>],
+    given: Option<&(Intrinsics, Intrinsics)>,
+    pruner: Option<&Pruner>,
+    robust: &RobustOptions,
+) -> Result<Vec<(output::Outcome, bool)>> {
+    pairs
+        .iter()
+        .enumerate()
+        .map(|(p, px)| {
+            let ((k1, k2), guessed) = fundamental_intrinsics(px, given);
+            let context = || format!("{} pair {p}", file.display());
+            let outcome = match pruner {
+                Some(pruner) => output::Outcome::Network(Box::new(
+                    pruner
+                        .prune_fundamental(px, &k1, &k2, None)
+                        .with_context(context)?,
+                )),
+                None => {
+                    let estimate = robust_fundamental(px, None, robust).with_context(context)?;
+                    output::Outcome::FundamentalOnly(Box::new(
+                        FundamentalOutcome::new(estimate, px, &k1, &k2).with_context(context)?,
+                    ))
+                }
+            };
+            Ok((outcome, guessed))
+        })
+        .collect()
+}
+
 /// Reads, normalises and prunes one input file.
 fn infer_file(
     file: &Path,
     args: &InferArgs,
-    k: Option<&(Intrinsics, Intrinsics)>,
+    (k, model): (Option<&(Intrinsics, Intrinsics)>, EpipolarModel),
     pruner: Option<&Pruner>,
     robust: &RobustOptions,
     show_progress: bool,
 ) -> Result<Vec<output::PairOutput>> {
     let mut pairs = read_correspondences(file)?;
+    if model == EpipolarModel::Fundamental {
+        let start = Instant::now();
+        let outcomes = fundamental_outcomes(file, &pairs, k, pruner, robust)?;
+        let ms = start.elapsed().as_secs_f64() * 1e3 / pairs.len() as f64;
+        return Ok(outcomes
+            .into_iter()
+            .enumerate()
+            .map(|(p, (r, guessed))| output::PairOutput {
+                file: file.to_path_buf(),
+                pair: p,
+                time_ms: ms,
+                pose_from: "fundamental",
+                robust: Some(*robust),
+                guessed_intrinsics: guessed,
+                result: r,
+            })
+            .collect());
+    }
     if let Some((k1, k2)) = k {
         for p in &mut pairs {
             *p = gctnet::geometry::normalize_correspondences(p, k1, k2);
@@ -209,7 +290,7 @@ fn infer_file(
 /// Returns the results of those that succeeded and the failures.
 fn infer_all(
     args: &InferArgs,
-    k: Option<&(Intrinsics, Intrinsics)>,
+    k: (Option<&(Intrinsics, Intrinsics)>, EpipolarModel),
     pruner: Option<&Pruner>,
     robust: &RobustOptions,
 ) -> (Vec<output::PairOutput>, Vec<output::Failure>) {
@@ -281,14 +362,26 @@ pub(crate) fn run(args: &InferArgs) -> Result<()> {
             );
         }
     }
-    let robust = args.robust.options(args.seed)?;
+    let (k, model) = intrinsics(args)?;
+    if model == EpipolarModel::Fundamental && args.pose != PoseArg::Robust {
+        usage!(
+            "--model fundamental estimates F robustly; it cannot be combined with --pose {}",
+            args.pose.name()
+        );
+    }
+    let essential_robust = args.robust.options(args.seed)?;
+    let fundamental_robust = args.robust.fundamental_options(args.seed)?;
+    // The settings of the model estimated, as the outputs report them.
+    let robust = match model {
+        EpipolarModel::Fundamental => fundamental_robust,
+        _ => essential_robust,
+    };
     if args.no_network && args.pose != PoseArg::Robust {
         usage!(
             "--no-network estimates the pose robustly; it cannot be combined with --pose {}",
             args.pose.name()
         );
     }
-    let k = intrinsics(args)?;
     let pruner = if args.no_network {
         None
     } else {
@@ -296,15 +389,16 @@ pub(crate) fn run(args: &InferArgs) -> Result<()> {
             load(&args.model)?
                 .epipolar_threshold(args.threshold)
                 .pose(match args.pose {
-                    PoseArg::Robust => PoseFrom::Robust(robust),
-                    PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(robust),
+                    PoseArg::Robust => PoseFrom::Robust(essential_robust),
+                    PoseArg::Prefiltered => PoseFrom::RobustPrefiltered(essential_robust),
                     PoseArg::Evaluation => PoseFrom::Evaluation,
                     PoseArg::Inliers => PoseFrom::Inliers,
                 })
+                .fundamental_options(fundamental_robust)
                 .build()?,
         )
     };
-    let (results, failures) = infer_all(args, k.as_ref(), pruner.as_ref(), &robust);
+    let (results, failures) = infer_all(args, (k.as_ref(), model), pruner.as_ref(), &robust);
     if !results.is_empty() || failures.is_empty() {
         if let Some(path) = &args.output {
             output::write(path, &results, &failures)?;

@@ -12,16 +12,18 @@ use gctnet::candle_core::{Device, Tensor};
 use gctnet::geometry::{normalize_correspondences, Intrinsics, RobustOptions};
 use gctnet::io::{write_file, write_npz, Array, ArrayData};
 use gctnet::matching::{self, draw, image, GrayImage, ImageMatches, Keypoint, MatchOptions};
-use gctnet::{PoseFrom, Pruned};
+use gctnet::{EpipolarModel, PoseFrom, Pruned};
 use serde_json::{json, Value};
 
+use crate::args::EpipolarArgs;
 use crate::output::{self, PairOutput};
 use crate::{load, CameraArgs, ModelArgs, Usage};
 
 const EXAMPLE: &str = "Examples:
   gct-infer match testdata/motorcycle/left.png testdata/motorcycle/right.png --intrinsics testdata/motorcycle/K1K2.npy --draw matches.png
   gct-infer match a.jpg b.jpg --k1 1200,1200,640,360 --k2 1200,1200,640,360 --output result.json
-  gct-infer match a.jpg b.jpg --ratio 0.8 --draw matches.png   (intrinsics guessed)";
+  gct-infer match a.jpg b.jpg --ratio 0.8 --draw matches.png   (no intrinsics: the fundamental matrix)
+  gct-infer match a.jpg b.jpg --model essential   (E and the pose from a guessed focal)";
 
 /// Flags of `gct-infer match`.
 #[derive(Args, Debug)]
@@ -35,10 +37,13 @@ pub struct MatchArgs {
     image2: PathBuf,
     #[command(flatten)]
     model: ModelArgs,
-    /// The cameras (without intrinsics they are guessed: focal 1.2 x the larger image
-    /// side, principal point at the centre).
+    /// The cameras. Without intrinsics the default model is the fundamental matrix, and
+    /// the network's input is normalised with a guess (focal 1.2 x the larger image side,
+    /// principal point at the centre); --model essential estimates E with that guess.
     #[command(flatten)]
     cameras: CameraArgs,
+    #[command(flatten)]
+    epipolar: EpipolarArgs,
     /// Keypoints kept per image, the strongest by SIFT response.
     #[arg(long, value_name = "N", default_value_t = 2000)]
     max_keypoints: usize,
@@ -257,6 +262,13 @@ fn write_result(path: &Path, p: &PairOutput, x: &MatchExtras) -> Result<()> {
 }
 
 fn pose_caption(p: &PairOutput, pruned: &Pruned) -> String {
+    if p.guessed_intrinsics {
+        let planar = match &pruned.fundamental {
+            Some(f) if f.estimate.planar => " (planar: F not determined)",
+            _ => "",
+        };
+        return format!("fundamental matrix{planar}; no intrinsics, so no pose");
+    }
     match pruned.pose() {
         Some(pose) => {
             let rot = gctnet::nalgebra::Rotation3::from_matrix_unchecked(pose.pose.r);
@@ -278,7 +290,11 @@ fn pose_caption(p: &PairOutput, pruned: &Pruned) -> String {
 pub fn run(args: &MatchArgs) -> Result<()> {
     let options = check_flags(args)?;
     let given = args.cameras.given()?;
-    let (pose_from, pose_name) = pose_from();
+    let model = args.epipolar.model(given.is_some());
+    let (pose_from, pose_name) = match model {
+        EpipolarModel::Fundamental => (pose_from().0, "fundamental"),
+        _ => pose_from(),
+    };
     let pruner = load(&args.model)?
         .epipolar_threshold(args.threshold)
         .pose(pose_from)
@@ -322,27 +338,37 @@ pub fn run(args: &MatchArgs) -> Result<()> {
             pruner.min_points()
         );
     }
-    let out = timing.time("network", || {
-        let x = Tensor::from_vec(
-            corr.iter().flatten().copied().collect::<Vec<f64>>(),
-            (1, corr.len(), 4),
-            &Device::Cpu,
-        )?;
-        Ok(pruner.forward(&x)?)
-    })?;
-    let result = timing
-        .time("pose", || Ok(pruner.decide(&out, 0, &corr)?))
-        .with_context(|| pair_name.clone())?;
+    let result = match model {
+        EpipolarModel::Fundamental => timing
+            .time("network+fundamental", || {
+                Ok(pruner.prune_fundamental(&pixels, &k.0, &k.1, None)?)
+            })
+            .with_context(|| pair_name.clone())?,
+        _ => {
+            let out = timing.time("network", || {
+                let x = Tensor::from_vec(
+                    corr.iter().flatten().copied().collect::<Vec<f64>>(),
+                    (1, corr.len(), 4),
+                    &Device::Cpu,
+                )?;
+                Ok(pruner.forward(&x)?)
+            })?;
+            timing
+                .time("pose", || Ok(pruner.decide(&out, 0, &corr)?))
+                .with_context(|| pair_name.clone())?
+        }
+    };
     let p = PairOutput {
         file: PathBuf::from(&pair_name),
         pair: 0,
-        time_ms: timing.ms("network") + timing.ms("pose"),
+        time_ms: timing.ms("network") + timing.ms("pose") + timing.ms("network+fundamental"),
         pose_from: pose_name,
-        robust: match pose_from {
-            PoseFrom::Robust(o) | PoseFrom::RobustPrefiltered(o) => Some(o),
+        robust: match (model, pose_from) {
+            (EpipolarModel::Fundamental, _) => Some(pruner.options().fundamental),
+            (_, PoseFrom::Robust(o) | PoseFrom::RobustPrefiltered(o)) => Some(o),
             _ => None,
         },
-        guessed_intrinsics: guessed,
+        guessed_intrinsics: guessed && model == EpipolarModel::Fundamental,
         result: output::Outcome::Network(Box::new(result.clone())),
     };
     if let Some(path) = &args.draw {
@@ -363,7 +389,11 @@ pub fn run(args: &MatchArgs) -> Result<()> {
                 mask.len(),
                 shown(true, density.max_accepted),
                 shown(false, density.max_rejected),
-                if guessed { ", intrinsics GUESSED" } else { "" }
+                if guessed && !p.guessed_intrinsics {
+                    ", intrinsics GUESSED"
+                } else {
+                    ""
+                }
             ),
             pose_caption(&p, &result),
         ];
@@ -438,7 +468,13 @@ fn summary(p: &PairOutput, x: &MatchExtras, pruner: &gctnet::Pruner) -> String {
             None => "nearest neighbour, no ratio test".into(),
         }
     );
-    if x.guessed {
+    if p.guessed_intrinsics {
+        let _ = writeln!(
+            s,
+            "intrinsics: none given, so the fundamental matrix (pixels) and no pose; give \
+             --k1/--k2 or --intrinsics for E = K2^T F K1 and the pose"
+        );
+    } else if x.guessed {
         let _ = writeln!(
             s,
             "intrinsics: GUESSED (focal 1.2 x the larger image side, principal point at the \

@@ -267,7 +267,10 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
         put("robust_score", f64s(vec![1], vec![est.score]));
     }
     if let Some(f) = p.fundamental() {
-        put("fundamental", f64s(vec![3, 3], flat(&f.estimate.fundamental)));
+        put(
+            "fundamental",
+            f64s(vec![3, 3], flat(&f.estimate.fundamental)),
+        );
         put("planar", bools(&[f.estimate.planar]));
         put("plane_inliers", i64s(&[f.estimate.plane_inliers]));
     }
@@ -387,7 +390,19 @@ fn pose_line(s: &mut String, pose_from: &str, pose: Option<&RecoveredPose>) {
 /// F mode's lines of the summary: F, the planar warning, then E and the pose where the
 /// intrinsics were given.
 fn fundamental_lines(s: &mut String, p: &PairOutput, f: &FundamentalOutcome) {
-    essential_lines(s, "  F =", &f.estimate.fundamental);
+    let fm = &f.estimate.fundamental;
+    let pad = " ".repeat("  F =".len());
+    for i in 0..3 {
+        // F's entries in pixels span orders of magnitude: scientific notation.
+        let _ = writeln!(
+            s,
+            "{} [{:+.6e} {:+.6e} {:+.6e}]",
+            if i == 0 { "  F =" } else { &pad },
+            fm[(i, 0)],
+            fm[(i, 1)],
+            fm[(i, 2)]
+        );
+    }
     if f.estimate.planar {
         let _ = writeln!(
             s,

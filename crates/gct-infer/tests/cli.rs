@@ -282,9 +282,24 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
     // Usage errors: exit code 2.
     fails(&[pairs, "--bogus"], 2, "unexpected argument '--bogus'");
     fails(
-        &[pairs, "--pixels"],
+        &[pairs, "--pixels", "--model", "essential"],
         2,
-        "--pixels needs --k1 and --k2, or --intrinsics K1K2.npy",
+        "--pixels --model essential needs --k1 and --k2, or --intrinsics K1K2.npy",
+    );
+    fails(
+        &[pairs, "--model", "fundamental"],
+        2,
+        "--model fundamental estimates F from pixel coordinates: add --pixels",
+    );
+    fails(
+        &[pairs, "--pixels", "--pose", "evaluation"],
+        2,
+        "--model fundamental estimates F robustly; it cannot be combined with --pose evaluation",
+    );
+    fails(
+        &[pairs, "--pixels", "--fundamental-threshold", "0"],
+        2,
+        "--fundamental-threshold must be a positive number, got 0",
     );
     fails(
         &[pairs, "--k1", "1,1,0,0", "--k2", "1,1,0,0"],
@@ -1026,28 +1041,46 @@ fn outputs_are_the_documented_fields() {
     let s = Scratch::new();
     let pairs = common::testdata().join("motorcycle/pairs.npy");
     let pairs = pairs.to_str().unwrap();
+    let pixels = common::testdata().join("motorcycle/pairs_px.npy");
+    let pixels = pixels.to_str().unwrap();
     let w = fixture_weights();
-    let modes: [(&str, &[&str], &[&str]); 3] = [
+    let modes: [(&str, &[&str], &[&str]); 5] = [
         (
             "evaluation",
-            &["--weights", &w, "--pose", "evaluation"],
+            &[pairs, "--weights", &w, "--pose", "evaluation"],
             &["always", "network"],
         ),
         (
             "robust",
-            &["--weights", &w],
+            &[pairs, "--weights", &w],
             &["always", "network", "robust", "robust + network"],
         ),
         (
             "no-network",
-            &["--no-network"],
+            &[pairs, "--no-network"],
             &["always", "robust", "no network"],
+        ),
+        (
+            "fundamental",
+            &[pixels, "--pixels", "--weights", &w],
+            &[
+                "always",
+                "network",
+                "robust",
+                "robust + network",
+                "fundamental",
+            ],
+        ),
+        (
+            "fundamental-no-network",
+            &[pixels, "--pixels", "--no-network"],
+            &["always", "robust", "no network", "fundamental"],
         ),
     ];
     for (mode, args, present) in modes {
         let (json, npz) = common::expected_fields("output-fields", present, &[]);
         let npz_file = s.path(&format!("{mode}.npz"));
-        let v = json_of(&[&[pairs, "--output", npz_file.to_str().unwrap()][..], args].concat());
+        let v = json_of(&[&["--output", npz_file.to_str().unwrap()][..], args].concat());
         let r = &v["results"][0];
         assert!(r["pose"].is_object(), "{mode}: the test needs a pose");
         assert_eq!(common::json_field_names(r), json, "{mode}: JSON fields");

@@ -358,6 +358,8 @@ fn other_sizes_depths_and_channels_run() {
         &left16,
         &crop,
         &[
+            "--model",
+            "essential",
             "--output",
             json.to_str().unwrap(),
             "--draw",
@@ -402,12 +404,69 @@ fn other_sizes_depths_and_channels_run() {
     assert_eq!(drawn.width(), 200 + 180);
     assert!(drawn.height() > 160);
 
-    let o = run_match(&left16, &crop, &["--output", npz.to_str().unwrap(), "-q"]);
+    let o = run_match(
+        &left16,
+        &crop,
+        &[
+            "--model",
+            "essential",
+            "--output",
+            npz.to_str().unwrap(),
+            "-q",
+        ],
+    );
     assert!(o.status.success(), "stderr: {}", stderr(&o));
     let (_, mut want_npz) = common::expected_fields("output-fields", &present, &[]);
     let (_, match_npz) = common::expected_fields("match-fields", &["always"], &stages[..5]);
     want_npz.extend(match_npz);
     assert_eq!(common::npz_names(&npz), want_npz, "match NPZ fields");
+
+    // Without intrinsics the default is the fundamental matrix: the summary says so and
+    // prints no pose; the files hold F, and E and the pose of the guess, marked guessed.
+    let f_json = tmp("crop-f.json");
+    let f_npz = tmp("crop-f.npz");
+    let o = run_match(&left16, &crop, &["--output", f_json.to_str().unwrap()]);
+    assert!(o.status.success(), "stderr: {}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        out.contains("intrinsics: none given, so the fundamental matrix") && out.contains("F ="),
+        "stdout: {out}"
+    );
+    assert!(
+        !out.contains("pose ("),
+        "a pose printed without intrinsics: {out}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&f_json).unwrap()).unwrap();
+    let r = &v["results"][0];
+    assert_eq!(r["model"], "fundamental");
+    assert_eq!(r["intrinsics"], "guessed");
+    let present = [
+        "always",
+        "network",
+        "robust",
+        "robust + network",
+        "fundamental",
+    ];
+    let stages = ["decode", "detect", "match", "network+fundamental"];
+    let (mut want_json, _) = common::expected_fields("output-fields", &present, &[]);
+    let (match_json, _) = common::expected_fields("match-fields", &["always"], &stages);
+    want_json.extend(match_json);
+    assert_eq!(
+        common::json_field_names(r),
+        want_json,
+        "match JSON fields, F mode"
+    );
+    let o = run_match(&left16, &crop, &["--output", f_npz.to_str().unwrap(), "-q"]);
+    assert!(o.status.success(), "stderr: {}", stderr(&o));
+    let (_, mut want_npz) = common::expected_fields("output-fields", &present, &[]);
+    let (_, match_npz) = common::expected_fields("match-fields", &["always"], &stages);
+    want_npz.extend(match_npz);
+    assert_eq!(
+        common::npz_names(&f_npz),
+        want_npz,
+        "match NPZ fields, F mode"
+    );
     let mut archive = npyz::npz::NpzArchive::open(&npz).unwrap();
     let shape = archive
         .by_name("matches")
