@@ -253,6 +253,8 @@ pub enum DatasetErrorKind {
     TooFewPoints,
     /// A coordinate, rotation or translation holds a NaN or an infinity.
     NonFinite,
+    /// A value outside what it may be: a camera matrix with a zero focal length or skew.
+    BadValue,
 }
 
 /// A defect in an evaluation data set (an OANet-format HDF5 file or a directory of

@@ -21,12 +21,12 @@
 
 use std::time::Instant;
 
-use crate::api::{Options, PoseFrom, Pruner};
+use crate::api::{FundamentalOutcome, Options, PoseFrom, Pruner};
 use crate::dataset::Pair;
 use crate::error::{DatasetErrorKind, Result};
 use crate::geometry::{
-    map_at, median, pose_auc, pose_error, precision_recall_f1, robust_essential, Pose, Prf,
-    RobustOptions, FAILED_POSE_ERROR,
+    map_at, median, pose_auc, pose_error, precision_recall_f1, robust_essential,
+    robust_fundamental, Correspondence, Pose, Prf, RobustOptions, FAILED_POSE_ERROR,
 };
 
 /// How a pose and an inlier decision are obtained from a pair's correspondences.
@@ -40,11 +40,20 @@ pub enum Method {
     NetworkRobust,
     /// Robust estimation on the raw correspondences, without the network.
     Robust,
+    /// The authors' evaluation of fundamental-matrix mode: the robust F of the pair in
+    /// pixels (`K [x, y, 1]` with the pair's intrinsics) guided by the network's scores,
+    /// then `E = K2^T F K1` and its pose.
+    NetworkFundamental,
+    /// As [`Method::NetworkFundamental`], without the network.
+    Fundamental,
 }
 
 impl Method {
-    /// Every method, in the order of reports: the default pose first.
+    /// The essential-matrix methods, in the order of reports: the default pose first.
     pub const ALL: [Method; 3] = [Method::NetworkRobust, Method::Network, Method::Robust];
+
+    /// The fundamental-matrix methods (pairs with intrinsics only).
+    pub const FUNDAMENTAL: [Method; 2] = [Method::NetworkFundamental, Method::Fundamental];
 
     /// The name used on the command line and as the JSON key.
     pub fn name(self) -> &'static str {
@@ -52,12 +61,17 @@ impl Method {
             Method::Network => "network",
             Method::NetworkRobust => "network+robust",
             Method::Robust => "robust",
+            Method::NetworkFundamental => "network+fundamental",
+            Method::Fundamental => "fundamental",
         }
     }
 
     /// The method of a name, as [`Method::name`] spells it.
     pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|m| m.name() == name)
+        Self::ALL
+            .into_iter()
+            .chain(Self::FUNDAMENTAL)
+            .find(|m| m.name() == name)
     }
 
     /// Whether its result depends on a random seed (so it is run once per seed).
@@ -81,12 +95,14 @@ pub struct Estimate {
     pub inlier_mask: Vec<bool>,
 }
 
-/// Runs one method on one pair: the single place where methods differ.
+/// Runs one method on one pair: the single place where methods differ. `robust` sets
+/// the essential-matrix search, `fundamental` the fundamental-matrix one (threshold in
+/// pixels), each with `seed`.
 pub fn estimate(
     pruner: &Pruner,
     method: Method,
     pair: &Pair,
-    robust: &RobustOptions,
+    (robust, fundamental): (&RobustOptions, &RobustOptions),
     seed: u64,
 ) -> Result<Estimate> {
     let mut opts = *robust;
@@ -120,6 +136,56 @@ pub fn estimate(
             Ok(robust(Some(&scores)))
         }
         Method::Robust => Ok(robust(None)),
+        Method::NetworkFundamental | Method::Fundamental => {
+            let (k1, k2) = pair.intrinsics.ok_or_else(|| {
+                pair.error(
+                    "K1",
+                    DatasetErrorKind::Missing,
+                    format!("method {method} needs the cameras' intrinsics, and the pair has none"),
+                )
+            })?;
+            let px: Vec<Correspondence> = pair
+                .correspondences
+                .iter()
+                .map(|c| {
+                    let [u1, v1] = k1.denormalize([c[0], c[1]]);
+                    let [u2, v2] = k2.denormalize([c[2], c[3]]);
+                    [u1, v1, u2, v2]
+                })
+                .collect();
+            // The network's scores as `prune_fundamental` computes them: an E-mode
+            // network sees the camera-normalised matches, an F-mode one the pixels.
+            let scores = match method {
+                Method::Fundamental => None,
+                _ if pruner.network().config().fundamental => Some(
+                    pruner
+                        .prune_fundamental(&px, &k1, &k2, None)?
+                        .network
+                        .sampling_scores(),
+                ),
+                _ => Some(
+                    pruner
+                        .prune(&pair.correspondences)?
+                        .network
+                        .sampling_scores(),
+                ),
+            };
+            let mut opts = *fundamental;
+            opts.seed = seed;
+            let outcome = robust_fundamental(&px, scores.as_deref(), &opts)
+                .ok()
+                .and_then(|est| FundamentalOutcome::new(est, &px, &k1, &k2).ok());
+            Ok(match outcome {
+                Some(f) => Estimate {
+                    pose: Some(f.pose.pose),
+                    inlier_mask: f.estimate.inlier_mask,
+                },
+                None => Estimate {
+                    pose: None,
+                    inlier_mask: vec![false; pair.correspondences.len()],
+                },
+            })
+        }
     }
 }
 
@@ -289,6 +355,7 @@ pub struct Evaluator {
     methods: Vec<Method>,
     seeds: usize,
     robust: RobustOptions,
+    fundamental: RobustOptions,
 }
 
 impl Evaluator {
@@ -305,6 +372,7 @@ impl Evaluator {
             methods: methods.to_vec(),
             seeds: seeds.max(1),
             robust: RobustOptions::default(),
+            fundamental: RobustOptions::fundamental(),
         })
     }
 
@@ -312,6 +380,15 @@ impl Evaluator {
     /// replaced by each run's).
     pub fn with_robust_options(self, robust: RobustOptions) -> Self {
         Self { robust, ..self }
+    }
+
+    /// The same evaluator with the fundamental-matrix methods run with `fundamental`
+    /// (threshold in pixels; its seed is replaced by each run's).
+    pub fn with_fundamental_options(self, fundamental: RobustOptions) -> Self {
+        Self {
+            fundamental,
+            ..self
+        }
     }
 
     /// The methods, in the order given.
@@ -352,7 +429,13 @@ impl Evaluator {
         for &method in &self.methods {
             for seed in 0..self.runs(method) as u64 {
                 let start = Instant::now();
-                let est = estimate(&self.pruner, method, pair, &self.robust, seed)?;
+                let est = estimate(
+                    &self.pruner,
+                    method,
+                    pair,
+                    (&self.robust, &self.fundamental),
+                    seed,
+                )?;
                 let ms = start.elapsed().as_secs_f64() * 1e3;
                 let errors = est
                     .pose

@@ -34,7 +34,7 @@ def test_freshness_build_equals_the_committed_files(tmp_path):
     assert committed == fresh
     for f in sorted((TESTDATA / "synthetic_heldout").glob("*.npz"))[:3]:
         with np.load(f) as a, np.load(tmp_path / "synthetic_heldout" / f.name) as b:
-            for k in ("xs", "R", "t", "labels"):
+            for k in ("xs", "R", "t", "labels", "K1", "K2"):
                 np.testing.assert_array_equal(a[k], b[k])
 
 

@@ -1,10 +1,12 @@
 //! OANet-format HDF5 files, read in pure Rust with `hdf5-reader` (no libhdf5).
 //!
 //! Layout, as the OANet dump scripts write it with h5py: top-level groups `xs`, `ys`,
-//! `Rs`, `ts` (also `ratios`, `mutuals`, `cx1s`, `cy1s`, `cx2s`, `cy2s`, `f1s`, `f2s`,
-//! which evaluation does not need), each with one dataset per pair named `"0"` ..
-//! `"N-1"`: `xs[i]` `[1, n, 4]` camera-normalised, `ys[i]` `[n, 1]` the ground-truth
-//! symmetric epipolar distance, `Rs[i]` `[3, 3]`, `ts[i]` `[3, 1]`; float32 or float64.
+//! `Rs`, `ts` (also `ratios`, `mutuals`, which evaluation does not need, and `cx1s`,
+//! `cy1s`, `cx2s`, `cy2s`, `f1s`, `f2s`, the intrinsics, read where all six are
+//! present), each with one dataset per pair named `"0"` .. `"N-1"`: `xs[i]` `[1, n, 4]`
+//! camera-normalised, `ys[i]` `[n, 1]` the ground-truth symmetric epipolar distance,
+//! `Rs[i]` `[3, 3]`, `ts[i]` `[3, 1]`, the camera groups one value each (`f` one, or
+//! `fx, fy`); float32 or float64.
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +19,11 @@ use crate::error::{DatasetError, DatasetErrorKind};
 /// The groups evaluation reads, in the order of [`OanetFile::groups`].
 const GROUPS: [&str; 4] = ["xs", "ys", "Rs", "ts"];
 
+/// The groups of the cameras' intrinsics, read where the file holds all six: principal
+/// points and focal lengths (one value, or `fx, fy`) of each image, as the dump scripts
+/// of the fundamental-matrix mode write them.
+const CAMERA_GROUPS: [&str; 6] = ["cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s"];
+
 /// The reader caches the header of every dataset it opens and never evicts one, so the
 /// file is opened afresh after this many pairs: memory then stays flat however long the
 /// file is, at the cost of re-reading four group indexes now and then.
@@ -26,6 +33,8 @@ const REOPEN_EVERY: usize = 1024;
 pub struct OanetFile {
     path: PathBuf,
     groups: [Group; 4],
+    /// [`CAMERA_GROUPS`], where the file has every one of them.
+    cameras: Option<[Group; 6]>,
     len: usize,
     reads_since_open: usize,
 }
@@ -48,7 +57,7 @@ fn file_error(
     DatasetError::new(path, group, None, kind, reason)
 }
 
-fn open_groups(path: &Path) -> Result<[Group; 4], DatasetError> {
+fn open_groups(path: &Path) -> Result<([Group; 4], Option<[Group; 6]>), DatasetError> {
     let file = Hdf5File::open(path).map_err(|e| {
         file_error(
             path,
@@ -67,19 +76,26 @@ fn open_groups(path: &Path) -> Result<[Group; 4], DatasetError> {
             )
         })
     };
-    Ok([
-        open(GROUPS[0])?,
-        open(GROUPS[1])?,
-        open(GROUPS[2])?,
-        open(GROUPS[3])?,
-    ])
+    let cameras: Option<Vec<Group>> = CAMERA_GROUPS
+        .iter()
+        .map(|name| file.group(name).ok())
+        .collect();
+    Ok((
+        [
+            open(GROUPS[0])?,
+            open(GROUPS[1])?,
+            open(GROUPS[2])?,
+            open(GROUPS[3])?,
+        ],
+        cameras.and_then(|g| g.try_into().ok()),
+    ))
 }
 
 impl OanetFile {
     /// Opens the file and checks that the four groups exist with equally many pairs.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DatasetError> {
         let path = path.as_ref();
-        let groups = open_groups(path)?;
+        let (groups, cameras) = open_groups(path)?;
         let mut len = None;
         for (group, name) in groups.iter().zip(GROUPS) {
             let (_, datasets) = group.member_names().map_err(|e| {
@@ -109,6 +125,7 @@ impl OanetFile {
         Ok(Self {
             path: path.to_path_buf(),
             groups,
+            cameras,
             len: len.unwrap_or(0),
             reads_since_open: 0,
         })
@@ -132,12 +149,13 @@ impl OanetFile {
     /// Reads pair `index`: the datasets named `index` of `xs`, `ys`, `Rs` and `ts`.
     pub fn read(&mut self, index: usize) -> Result<Pair, DatasetError> {
         if self.reads_since_open >= REOPEN_EVERY {
-            self.groups = open_groups(&self.path)?;
+            (self.groups, self.cameras) = open_groups(&self.path)?;
             self.reads_since_open = 0;
         }
         self.reads_since_open += 1;
         let name = index.to_string();
-        let [xs, ys, rs, ts] = [0, 1, 2, 3].map(|g| self.dataset(g, &name));
+        let [xs, ys, rs, ts] =
+            [0, 1, 2, 3].map(|g| self.dataset(&self.groups[g], GROUPS[g], &name));
         let (xs_shape, xs) = xs?;
         let (ys_shape, ys) = ys?;
         let (r_shape, r) = rs?;
@@ -162,6 +180,41 @@ impl OanetFile {
         if !squeezed_eq(&t_shape, &[3]) {
             return Err(bad_shape("ts", &t_shape, "[3, 1]"));
         }
+        let k = match &self.cameras {
+            Some(groups) => {
+                let mut values = Vec::with_capacity(6);
+                for (group, group_name) in groups.iter().zip(CAMERA_GROUPS) {
+                    let (_, v) = self.dataset(group, group_name, &name)?;
+                    values.push((group_name, v));
+                }
+                let camera = |c: usize| -> Result<Vec<f64>, DatasetError> {
+                    let one = |(group, v): &(&str, Vec<f64>)| match v[..] {
+                        [x] => Ok(x),
+                        _ => Err(err(
+                            group,
+                            DatasetErrorKind::BadShape,
+                            format!("{} values, expected one", v.len()),
+                        )),
+                    };
+                    let (cx, cy) = (one(&values[2 * c])?, one(&values[2 * c + 1])?);
+                    let (group, f) = &values[4 + c];
+                    let (fx, fy) = match f[..] {
+                        [f] => (f, f),
+                        [fx, fy] => (fx, fy),
+                        _ => {
+                            return Err(err(
+                                group,
+                                DatasetErrorKind::BadShape,
+                                format!("{} values, expected f or fx, fy", f.len()),
+                            ))
+                        }
+                    };
+                    Ok(vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
+                };
+                Some(("f1s", camera(0)?, camera(1)?))
+            }
+            None => None,
+        };
         RawPair {
             file: &self.path,
             name: name.clone(),
@@ -169,17 +222,22 @@ impl OanetFile {
             labels: ("ys", labels),
             r: ("Rs", r),
             t: ("ts", t),
+            k,
         }
         .finish()
     }
 
-    /// Shape and values (as f64) of dataset `name` in group `GROUPS[g]`.
-    fn dataset(&self, g: usize, name: &str) -> Result<(Vec<usize>, Vec<f64>), DatasetError> {
-        let group = GROUPS[g];
+    /// Shape and values (as f64) of dataset `name` in `group` (called `group_name`).
+    fn dataset(
+        &self,
+        group: &Group,
+        group_name: &str,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<f64>), DatasetError> {
         let err = |kind, reason: String| {
-            DatasetError::new(&self.path, Some(group), Some(name), kind, reason)
+            DatasetError::new(&self.path, Some(group_name), Some(name), kind, reason)
         };
-        let ds = self.groups[g].dataset(name).map_err(|e| {
+        let ds = group.dataset(name).map_err(|e| {
             if is_not_found(&e) {
                 err(DatasetErrorKind::Missing, "no such dataset".to_owned())
             } else {

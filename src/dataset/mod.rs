@@ -22,7 +22,7 @@ pub use hdf5::OanetFile;
 pub use npz::NpzDir;
 
 use crate::error::{DatasetError, DatasetErrorKind};
-use crate::geometry::{Correspondence, Pose};
+use crate::geometry::{Correspondence, Intrinsics, Pose};
 
 /// A correspondence is a ground-truth inlier when its symmetric epipolar distance to the
 /// true E is below this (the authors' label rule, the threshold their training uses).
@@ -41,6 +41,10 @@ pub struct Pair {
     pub labels: Vec<bool>,
     /// The true relative pose, `X2 = R X1 + t` (`t` as stored, any length).
     pub gt: Pose,
+    /// The cameras' intrinsics `(K1, K2)` where the pair holds them (`.npz`: `K1`, `K2`;
+    /// HDF5: `cx1s`, `cy1s`, `cx2s`, `cy2s`, `f1s`, `f2s`), which the fundamental-matrix
+    /// methods of evaluation need: pixels are `K [x, y, 1]`.
+    pub intrinsics: Option<(Intrinsics, Intrinsics)>,
 }
 
 impl Pair {
@@ -110,6 +114,8 @@ struct RawPair<'a> {
     labels: (&'a str, Vec<bool>),
     r: (&'a str, Vec<f64>),
     t: (&'a str, Vec<f64>),
+    /// `(group, K1, K2)`, each `K` row-major, where the pair has intrinsics.
+    k: Option<(&'a str, Vec<f64>, Vec<f64>)>,
 }
 
 impl RawPair<'_> {
@@ -149,6 +155,21 @@ impl RawPair<'_> {
                 ));
             }
         }
+        let intrinsics = match &self.k {
+            None => None,
+            Some((group, k1, k2)) => {
+                let camera = |k: &[f64]| {
+                    Intrinsics::from_matrix(&nalgebra::Matrix3::from_row_slice(k)).map_err(|e| {
+                        self.error(
+                            group,
+                            DatasetErrorKind::BadValue,
+                            format!("not a camera matrix: {e}"),
+                        )
+                    })
+                };
+                Some((camera(k1)?, camera(k2)?))
+            }
+        };
         let r = nalgebra::Matrix3::from_row_slice(&self.r.1);
         let t = nalgebra::Vector3::from_column_slice(&self.t.1);
         Ok(Pair {
@@ -160,6 +181,7 @@ impl RawPair<'_> {
                 .collect(),
             labels: self.labels.1,
             gt: crate::geometry::Pose { r, t },
+            intrinsics,
         })
     }
 }

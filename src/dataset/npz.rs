@@ -1,6 +1,7 @@
 //! Directories of `.npz` pairs: `xs [N, 4]`, `R [3, 3]`, `t [3]`, and `labels [N]`
-//! (bool) or `ys [N]` (ground-truth symmetric epipolar distance). Files are taken in
-//! name order; each is read only when its pair is asked for.
+//! (bool) or `ys [N]` (ground-truth symmetric epipolar distance); optionally the
+//! intrinsics `K1`, `K2` `[3, 3]`. Files are taken in name order; each is read only when
+//! its pair is asked for.
 
 use std::path::{Path, PathBuf};
 
@@ -137,6 +138,26 @@ impl NpzDir {
                 ))
             }
         };
+        // K1 and K2 together or not at all: one camera's intrinsics give no pixels.
+        let k = match (get("K1"), get("K2")) {
+            (None, None) => None,
+            (Some(k1), Some(k2)) => {
+                for (key, a) in [("K1", k1), ("K2", k2)] {
+                    if !squeezed_eq(&a.shape, &[3, 3]) {
+                        return Err(bad_shape(key, a, "[3, 3]"));
+                    }
+                }
+                Some(("K1", floats("K1", k1)?, floats("K2", k2)?))
+            }
+            (k1, _) => {
+                let missing = if k1.is_none() { "K1" } else { "K2" };
+                return Err(err(
+                    Some(missing),
+                    DatasetErrorKind::Missing,
+                    "the intrinsics need both K1 and K2".to_owned(),
+                ));
+            }
+        };
         RawPair {
             file,
             name: name.clone(),
@@ -144,6 +165,7 @@ impl NpzDir {
             labels: (labels_key, labels),
             r: ("R", floats("R", r)?),
             t: ("t", floats("t", t)?),
+            k,
         }
         .finish()
     }

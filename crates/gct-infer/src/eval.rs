@@ -32,7 +32,9 @@ pub struct EvalArgs {
     #[command(flatten)]
     robust: RobustArgs,
     /// Comma-separated methods, reported in this order: network+robust (the default
-    /// pose of `gct-infer`), network (the authors' evaluation pose), robust (no network).
+    /// pose of `gct-infer`), network (the authors' evaluation pose), robust (no network);
+    /// for pairs with intrinsics also network+fundamental and fundamental (the robust F
+    /// in pixels, then E = K2^T F K1 and its pose: the authors' F-mode evaluation).
     #[arg(
         long,
         value_delimiter = ',',
@@ -155,7 +157,11 @@ fn parse_methods(names: &[String]) -> Result<Vec<Method>> {
     let mut methods = Vec::new();
     for name in names {
         let Some(m) = Method::from_name(name.trim()) else {
-            let all: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            let all: Vec<&str> = Method::ALL
+                .iter()
+                .chain(&Method::FUNDAMENTAL)
+                .map(|m| m.name())
+                .collect();
             return Err(usage(format!(
                 "--methods: unknown method `{name}` (choose from {})",
                 all.join(", ")
@@ -211,21 +217,21 @@ fn table(data: &[PathBuf], pairs: usize, skipped: usize, summaries: &[MethodSumm
     out += "\n\n";
     out +=
         &format!(
-        "{:<16} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>9} {:>9} {:>8} {:>8}\n",
+        "{:<20} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>9} {:>9} {:>8} {:>8}\n",
         "method", "mAP@5", "mAP@10", "mAP@20", "AUC@5", "AUC@10", "AUC@20", "P", "R", "F1",
         "med err_q", "med err_t", "failures", "ms/pair"
     );
     for s in summaries {
         let m = &s.mean;
         out += &format!(
-            "{:<16} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>8.2}° {:>8.2}° {:>8} {:>8.1}\n",
+            "{:<20} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>8.2}° {:>8.2}° {:>8} {:>8.1}\n",
             s.method.name(), m.map5, m.map10, m.map20, m.auc5, m.auc10, m.auc20,
             m.precision, m.recall, m.f1, m.median_err_q, m.median_err_t, m.failures, m.ms_per_pair
         );
         if s.seeds > 1 {
             let d = &s.std;
             out += &format!(
-                "{:<16} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>8.2}° {:>8.2}° {:>8.1} {:>8.1}\n",
+                "{:<20} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>8.2}° {:>8.2}° {:>8.1} {:>8.1}\n",
                 format!("  ± ({} seeds)", s.seeds), d.map5, d.map10, d.map20, d.auc5, d.auc10,
                 d.auc20, d.precision, d.recall, d.f1, d.median_err_q, d.median_err_t,
                 d.failures, d.ms_per_pair
@@ -267,7 +273,8 @@ pub fn run(args: &EvalArgs) -> Result<()> {
         datasets.push(Dataset::open(path)?);
     }
     let evaluator = Evaluator::new(load(&args.model)?.build()?, &methods, args.seeds)?
-        .with_robust_options(args.robust.options(0)?);
+        .with_robust_options(args.robust.options(0)?)
+        .with_fundamental_options(args.robust.fundamental_options(0)?);
     let counts: Vec<usize> = datasets
         .iter()
         .map(|d| args.limit.map_or(d.len(), |k| k.min(d.len())))

@@ -513,3 +513,132 @@ fn reading_a_large_hdf5_file_keeps_memory_flat() {
         peak - first
     );
 }
+
+#[test]
+fn pairs_carry_their_intrinsics_and_the_fundamental_methods_need_them() {
+    // The bundled real set: the chessboards' K are the calibration's, Motorcycle's its
+    // own file's.
+    let cal: Value = serde_json::from_str(
+        &std::fs::read_to_string(common::testdata().join("stereo_pairs/calibration.json")).unwrap(),
+    )
+    .unwrap();
+    let k = |v: &Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+            .collect()
+    };
+    let row_major = |i: &gctnet::Intrinsics| -> Vec<f64> {
+        i.to_matrix().transpose().iter().copied().collect()
+    };
+    let mut data = Dataset::open(common::testdata().join("stereo_pairs")).unwrap();
+    for i in 0..data.len() {
+        let pair = data.read(i).unwrap();
+        let (k1, k2) = pair.intrinsics.expect("the bundled pairs have intrinsics");
+        if pair.name.starts_with("chessboard") {
+            assert_eq!(
+                row_major(&k1),
+                k(&cal["calibration"]["K1"]),
+                "{}",
+                pair.name
+            );
+            assert_eq!(
+                row_major(&k2),
+                k(&cal["calibration"]["K2"]),
+                "{}",
+                pair.name
+            );
+        } else {
+            assert_eq!(k1.fx, 994.978, "{}", pair.name);
+        }
+    }
+    // The HDF5 layouts hold them as cx, cy and f per image: both layouts read alike,
+    // and the pixels K [x, y, 1] of the synthetic pairs lie in a camera's image.
+    for i in 0..4 {
+        let read = |file: &str| {
+            OanetFile::open(oanet(file))
+                .unwrap()
+                .read(i)
+                .unwrap()
+                .intrinsics
+                .expect("the fixture has the camera groups")
+        };
+        let (a, b) = (
+            read("synthetic-default.hdf5"),
+            read("synthetic-latest.hdf5"),
+        );
+        assert_eq!(a, b);
+        let pair = OanetFile::open(oanet("synthetic-default.hdf5"))
+            .unwrap()
+            .read(i)
+            .unwrap();
+        for c in &pair.correspondences {
+            let [u, v] = a.0.denormalize([c[0], c[1]]);
+            assert!((-1.0..4000.0).contains(&u) && (-1.0..4000.0).contains(&v));
+        }
+    }
+    // A pair without intrinsics: the E methods run, the F methods name what is missing;
+    // one of two K is an error of the reader.
+    let dir = tmp_dir("no-k");
+    let mut arrays = read_npz(common::testdata().join("stereo_pairs/chessboard_01.npz")).unwrap();
+    arrays.retain(|(k, _)| k != "K1" && k != "K2");
+    write_npz(dir.join("pair.npz"), &arrays).unwrap();
+    let dir = dir.to_str().unwrap();
+    eval_json(&[dir, "--methods", "robust"]);
+    let (code, err) = eval_fails(&[dir, "--methods", "fundamental"]);
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("pair.npz") && err.contains("`K1`") && err.contains("intrinsics"),
+        "{err}"
+    );
+    let one = tmp_dir("one-k");
+    let mut arrays = read_npz(common::testdata().join("stereo_pairs/chessboard_01.npz")).unwrap();
+    arrays.retain(|(k, _)| k != "K2");
+    write_npz(one.join("pair.npz"), &arrays).unwrap();
+    let e = NpzDir::open(&one).unwrap().read(0).unwrap_err();
+    assert_eq!(
+        (e.kind, e.group.as_deref()),
+        (DatasetErrorKind::Missing, Some("K2"))
+    );
+    let bad = tmp_dir("bad-k");
+    let mut arrays = read_npz(common::testdata().join("stereo_pairs/chessboard_01.npz")).unwrap();
+    for (k, a) in &mut arrays {
+        if k == "K1" {
+            a.data = ArrayData::F64(vec![0.0, 0.0, 320.0, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0]);
+        }
+    }
+    write_npz(bad.join("pair.npz"), &arrays).unwrap();
+    let e = NpzDir::open(&bad).unwrap().read(0).unwrap_err();
+    assert_eq!(
+        (e.kind, e.group.as_deref()),
+        (DatasetErrorKind::BadValue, Some("K1"))
+    );
+}
+
+#[test]
+fn cli_reports_the_fundamental_methods_beside_the_essential_ones() {
+    // Synthetic scenes in depth: the chessboards of the real set are planar, where F is
+    // not determined.
+    let dir = common::testdata().join("synthetic_heldout");
+    let v = eval_json(&[
+        dir.to_str().unwrap(),
+        "--limit",
+        "4",
+        "--methods",
+        "network+robust,network+fundamental,fundamental",
+    ]);
+    assert_eq!(v["pairs"], 4);
+    let methods = v["methods"].as_object().unwrap();
+    let names: Vec<&str> = methods.keys().map(|k| k.as_str()).collect();
+    for m in ["network+robust", "network+fundamental", "fundamental"] {
+        assert!(names.contains(&m), "{names:?}");
+        assert_eq!(methods[m]["failures"], 0, "{m}");
+        // The pose from F with the true K: within a few degrees.
+        assert!(
+            methods[m]["median_err_q"].as_f64().unwrap() < 2.0,
+            "{m}: {}",
+            methods[m]
+        );
+    }
+}
