@@ -33,8 +33,8 @@ const REOPEN_EVERY: usize = 1024;
 pub struct OanetFile {
     path: PathBuf,
     groups: [Group; 4],
-    /// [`CAMERA_GROUPS`], where the file has every one of them.
-    cameras: Option<[Group; 6]>,
+    /// [`CAMERA_GROUPS`], where the file has every one of them (boxed: a group is large).
+    cameras: Option<Box<[Group; 6]>>,
     len: usize,
     reads_since_open: usize,
 }
@@ -57,7 +57,9 @@ fn file_error(
     DatasetError::new(path, group, None, kind, reason)
 }
 
-fn open_groups(path: &Path) -> Result<([Group; 4], Option<[Group; 6]>), DatasetError> {
+type CameraGroups = Option<Box<[Group; 6]>>;
+
+fn open_groups(path: &Path) -> Result<([Group; 4], CameraGroups), DatasetError> {
     let file = Hdf5File::open(path).map_err(|e| {
         file_error(
             path,
@@ -87,7 +89,7 @@ fn open_groups(path: &Path) -> Result<([Group; 4], Option<[Group; 6]>), DatasetE
             open(GROUPS[2])?,
             open(GROUPS[3])?,
         ],
-        cameras.and_then(|g| g.try_into().ok()),
+        cameras.and_then(|g| <[Group; 6]>::try_from(g).ok().map(Box::new)),
     ))
 }
 

@@ -114,11 +114,9 @@ fn fundamental_intrinsics(
     if let Some(k) = given {
         return (*k, false);
     }
-    let extent = |offset: usize| {
-        let far = |i: usize| px.iter().map(|p| p[offset + i]).fold(1.0_f64, f64::max);
-        Intrinsics::guess(far(0).ceil() as usize, far(1).ceil() as usize)
-    };
-    ((extent(0), extent(2)), true)
+    let image =
+        |offset: usize| Intrinsics::guess_for_points(px.iter().map(|p| [p[offset], p[offset + 1]]));
+    ((image(0), image(2)), true)
 }
 
 /// The files named, and the `.npy` files of named directories (sorted); a directory that

@@ -32,6 +32,15 @@ impl Intrinsics {
         Self::new(f, f, width as f64 / 2.0, height as f64 / 2.0)
     }
 
+    /// [`Intrinsics::guess`] for an image of unknown size that holds `points` (pixels):
+    /// at least as large as the farthest coordinate, at least 1 x 1.
+    pub fn guess_for_points(points: impl IntoIterator<Item = [f64; 2]>) -> Self {
+        let (w, h) = points
+            .into_iter()
+            .fold((1.0_f64, 1.0_f64), |(w, h), p| (w.max(p[0]), h.max(p[1])));
+        Self::guess(w.ceil() as usize, h.ceil() as usize)
+    }
+
     /// From a 3x3 `K`. Rejects non-finite entries, a zero or negative focal length, a
     /// non-zero skew or lower part, and a last row other than `[0, 0, 1]`: those are
     /// not representable here, and silently dropping them would shift every point.

@@ -81,6 +81,9 @@ impl PyDataset {
 }
 
 /// One pair of an evaluation set.
+/// `(K1, K2)` as NumPy arrays.
+type CameraPair<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>);
+
 #[pyclass(name = "Pair", module = "gctnet", frozen)]
 pub struct PyPair {
     inner: dataset::Pair,
@@ -123,6 +126,19 @@ impl PyPair {
     #[getter]
     fn t<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
         arrays::from_vector3(py, &self.inner.gt.t)
+    }
+
+    /// The cameras' intrinsics `(K1, K2)` as 3x3 arrays where the pair holds them
+    /// (`.npz` `K1`, `K2`; HDF5 camera groups), None otherwise.
+    #[getter]
+    #[allow(non_snake_case)]
+    fn K<'py>(&self, py: Python<'py>) -> Option<CameraPair<'py>> {
+        self.inner.intrinsics.map(|(k1, k2)| {
+            (
+                arrays::from_matrix3(py, &k1.to_matrix()),
+                arrays::from_matrix3(py, &k2.to_matrix()),
+            )
+        })
     }
 
     fn __len__(&self) -> usize {

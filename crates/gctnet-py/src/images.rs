@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 
 use gctnet::geometry::Intrinsics;
 use gctnet::matching::{self, GrayImage, Keypoint, MatchOptions};
-use gctnet::Pruner;
+use gctnet::{EpipolarModel, Pruner};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2};
 use pyo3::prelude::*;
@@ -132,11 +132,13 @@ impl PyImageMatches {
 /// Detects SIFT keypoints in two images (PNG or JPEG), matches them by nearest
 /// neighbour and prunes the matches, as `gct-infer match` does. `K1`, `K2`: 3x3
 /// intrinsics or `(fx, fy, cx, cy)`; without them both are guessed (focal 1.2 x the
-/// larger side) and `intrinsics_guessed` says so. `pruner`: a `Pruner` (default: the
-/// bundled weights with every default). `ratio`: Lowe's ratio test (None: none, as the
-/// network was trained).
+/// larger side) and `intrinsics_guessed` says so. `model`: "essential" (E and the pose,
+/// the default with intrinsics) or "fundamental" (F of the pixels, the default without:
+/// `pruned.fundamental`; E and the pose then come from the guess). `pruner`: a `Pruner`
+/// (default: the bundled weights with every default). `ratio`: Lowe's ratio test (None:
+/// none, as the network was trained).
 #[pyfunction]
-#[pyo3(signature = (path1, path2, K1=None, K2=None, *, pruner=None, max_keypoints=2000, ratio=None, contrast_threshold=1e-5, upsample=true))]
+#[pyo3(signature = (path1, path2, K1=None, K2=None, *, model=None, pruner=None, max_keypoints=2000, ratio=None, contrast_threshold=1e-5, upsample=true))]
 #[allow(non_snake_case, clippy::too_many_arguments)]
 pub fn match_images(
     py: Python<'_>,
@@ -144,6 +146,7 @@ pub fn match_images(
     path2: PathBuf,
     K1: Option<&Bound<'_, PyAny>>,
     K2: Option<&Bound<'_, PyAny>>,
+    model: Option<&str>,
     pruner: Option<&Bound<'_, PyPruner>>,
     max_keypoints: usize,
     ratio: Option<f32>,
@@ -159,6 +162,11 @@ pub fn match_images(
                 "K1 and K2 go together: give both, or neither to guess both",
             ))
         }
+    };
+    let model = match model {
+        Some(name) => name.parse::<EpipolarModel>().or_raise()?,
+        None if given.is_some() => EpipolarModel::Essential,
+        None => EpipolarModel::Fundamental,
     };
     let options = MatchOptions {
         max_keypoints,
@@ -180,7 +188,14 @@ pub fn match_images(
                     matching::guess_intrinsics(img2.width(), img2.height()),
                 ]
             });
-            let (matches, pruned) = pruner.prune_images(&img1, &img2, &k[0], &k[1], &options)?;
+            let (matches, pruned) = match model {
+                EpipolarModel::Fundamental => {
+                    let matches = matching::detect_and_match(&img1, &img2, &options)?;
+                    let pruned = pruner.prune_fundamental(&matches.pixels(), &k[0], &k[1], None)?;
+                    (matches, pruned)
+                }
+                _ => pruner.prune_images(&img1, &img2, &k[0], &k[1], &options)?,
+            };
             Ok((matches, k, pruned))
         })
         .or_raise()?;

@@ -23,10 +23,12 @@ fn _gctnet(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<pruner::PyPruner>()?;
     m.add_class::<pruner::PyPruned>()?;
     m.add_class::<robust::PyRobustEstimate>()?;
+    m.add_class::<robust::PyRobustFundamental>()?;
     m.add_class::<images::PyImageMatches>()?;
     m.add_class::<eval::PyDataset>()?;
     m.add_class::<eval::PyPair>()?;
     m.add_function(wrap_pyfunction!(robust::robust_essential, m)?)?;
+    m.add_function(wrap_pyfunction!(robust::robust_fundamental, m)?)?;
     m.add_function(wrap_pyfunction!(images::match_images, m)?)?;
     m.add_function(wrap_pyfunction!(eval::pose_error, m)?)?;
     m.add_function(wrap_pyfunction!(eval::precision_recall_f1, m)?)?;

@@ -4,14 +4,14 @@
 use std::path::PathBuf;
 
 use gctnet::model::Bf16Kernel;
-use gctnet::{Backend, PoseFrom, Precision, Pruned, Pruner, Weights};
+use gctnet::{Backend, Intrinsics, PoseFrom, Precision, Pruned, Pruner, Weights};
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyTuple};
 
 use crate::arrays;
 use crate::errors::{raise, Kind, OrRaise};
-use crate::robust::{self, PyRobustEstimate};
+use crate::robust::{self, PyRobustEstimate, PyRobustFundamental};
 
 /// The pose methods by their command-line names (`gct-infer --pose`).
 const POSE_NAMES: &str = "robust, prefiltered, evaluation or inliers";
@@ -80,7 +80,7 @@ pub struct PyPruner {
 #[pymethods]
 impl PyPruner {
     #[new]
-    #[pyo3(signature = (weights=None, backend="fused", precision="f32", threads=None, *, pose="robust", epipolar_threshold=1e-4, robust=None, bf16_kernel=None))]
+    #[pyo3(signature = (weights=None, backend="fused", precision="f32", threads=None, *, pose="robust", epipolar_threshold=1e-4, robust=None, fundamental=None, bf16_kernel=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -91,6 +91,7 @@ impl PyPruner {
         pose: &str,
         epipolar_threshold: f64,
         robust: Option<&Bound<'_, PyDict>>,
+        fundamental: Option<&Bound<'_, PyDict>>,
         bf16_kernel: Option<&str>,
     ) -> PyResult<Self> {
         let robust = robust::options(robust)?;
@@ -98,6 +99,7 @@ impl PyPruner {
             .backend(backend.parse::<Backend>().or_raise()?)
             .precision(precision.parse::<Precision>().or_raise()?)
             .pose(pose_from(pose, robust)?)
+            .fundamental_options(robust::fundamental_options(fundamental)?)
             .epipolar_threshold(epipolar_threshold);
         if let Some(w) = weights {
             builder = match w.cast::<PyBytes>() {
@@ -158,6 +160,47 @@ impl PyPruner {
         let k2 = arrays::intrinsics(K2, "K2")?;
         let corr = gctnet::geometry::normalize_correspondences(&px, &k1, &k2);
         self.prune_rows(py, corr, scores)
+    }
+
+    /// Prunes pixel matches `px` `[N, 4]` of uncalibrated images and estimates their
+    /// fundamental matrix (robust, in pixels, guided by the network). `K1`, `K2` (3x3 or
+    /// `(fx, fy, cx, cy)`), where known, normalise the network's input and give
+    /// `E = K2^T F K1` and the pose; without them both are guessed from the points'
+    /// extent (focal 1.2 x the larger side), which only the network's input and the
+    /// guessed E and pose depend on, not F. `scores` orders the samples in place of the
+    /// network's. The result's `fundamental` holds F, its inliers and the planar flag.
+    #[pyo3(signature = (px, K1=None, K2=None, scores=None))]
+    #[allow(non_snake_case)]
+    fn prune_fundamental(
+        &self,
+        py: Python<'_>,
+        px: &Bound<'_, PyAny>,
+        K1: Option<&Bound<'_, PyAny>>,
+        K2: Option<&Bound<'_, PyAny>>,
+        scores: Option<&Bound<'_, PyAny>>,
+    ) -> PyResult<PyPruned> {
+        let px = arrays::correspondences(px, "px")?;
+        let camera = |k: Option<&Bound<'_, PyAny>>, what: &str, offset: usize| match k {
+            Some(k) => arrays::intrinsics(k, what),
+            None => Ok(Intrinsics::guess_for_points(
+                px.iter().map(|p| [p[offset], p[offset + 1]]),
+            )),
+        };
+        if K1.is_some() != K2.is_some() {
+            return Err(raise(
+                Kind::InvalidOption,
+                "K1 and K2: give both or neither".to_string(),
+            ));
+        }
+        let (k1, k2) = (camera(K1, "K1", 0)?, camera(K2, "K2", 2)?);
+        let scores = scores.map(|s| arrays::scores(s, px.len())).transpose()?;
+        let inner = py
+            .detach(|| {
+                self.inner
+                    .prune_fundamental(&px, &k1, &k2, scores.as_deref())
+            })
+            .or_raise()?;
+        Ok(PyPruned { inner })
     }
 
     /// Prunes several pairs: a `[B, N, 4]` array (one batched forward pass), or a list
@@ -396,10 +439,43 @@ impl PyPruned {
             .map(|inner| PyRobustEstimate { inner })
     }
 
-    /// The pose method: "robust", "prefiltered", "evaluation" or "inliers".
+    /// The pose method: "robust", "prefiltered", "evaluation" or "inliers"; "fundamental"
+    /// for `prune_fundamental`.
     #[getter]
     fn pose_from(&self) -> &'static str {
-        pose_name(&self.inner.pose_from)
+        match self.inner.fundamental {
+            Some(_) => "fundamental",
+            None => pose_name(&self.inner.pose_from),
+        }
+    }
+
+    /// "essential", or "fundamental" for `prune_fundamental`.
+    #[getter]
+    fn model(&self) -> &'static str {
+        self.inner.model().name()
+    }
+
+    /// The robust fundamental matrix (F in pixels, inliers, planar flag, iterations,
+    /// score) from `prune_fundamental`; None otherwise.
+    #[getter]
+    fn fundamental(&self) -> Option<PyRobustFundamental> {
+        self.inner
+            .fundamental
+            .as_ref()
+            .map(|f| PyRobustFundamental {
+                inner: f.estimate.clone(),
+            })
+    }
+
+    /// The network's own F in pixels `[3, 3]`, for a checkpoint trained in
+    /// fundamental-matrix mode under `prune_fundamental`; None otherwise.
+    #[getter]
+    fn network_fundamental<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<f64>>> {
+        self.inner
+            .fundamental
+            .as_ref()
+            .and_then(|f| f.network)
+            .map(|m| arrays::from_matrix3(py, &m))
     }
 
     fn __len__(&self) -> usize {

@@ -1,8 +1,8 @@
-//! `gctnet.robust_essential` and its result: the robust stage on its own
-//! (gctnet_geometry's `robust_essential`).
+//! `gctnet.robust_essential`, `gctnet.robust_fundamental` and their results: the robust
+//! stage on its own (gctnet_geometry's `robust_essential`, `robust_fundamental`).
 
 use gctnet::geometry::GeometryError;
-use gctnet::{RobustEstimate, RobustOptions};
+use gctnet::{RobustEstimate, RobustFundamental, RobustOptions};
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -22,11 +22,22 @@ pub const OPTION_NAMES: [&str; 8] = [
     "cheirality",
 ];
 
-/// `RobustOptions::default()` with the entries of `options` set; an unknown name or a
-/// value of the wrong type is an `InvalidOptionError`, one out of range too (checked by
-/// the library).
+/// `RobustOptions::default()` (E's) with the entries of `options` set; an unknown name
+/// or a value of the wrong type is an `InvalidOptionError`, one out of range too (checked
+/// by the library).
 pub fn options(options: Option<&Bound<'_, PyDict>>) -> PyResult<RobustOptions> {
-    let mut opts = RobustOptions::default();
+    options_on(RobustOptions::default(), options)
+}
+
+/// As [`options`] on `RobustOptions::fundamental()` (threshold in pixels).
+pub fn fundamental_options(options: Option<&Bound<'_, PyDict>>) -> PyResult<RobustOptions> {
+    options_on(RobustOptions::fundamental(), options)
+}
+
+fn options_on(
+    mut opts: RobustOptions,
+    options: Option<&Bound<'_, PyDict>>,
+) -> PyResult<RobustOptions> {
     let Some(options) = options else {
         return Ok(opts);
     };
@@ -164,18 +175,120 @@ pub fn robust_essential(
     let opts = self::options(options)?;
     let est = py
         .detach(|| gctnet::robust_essential(&corr, scores.as_deref(), &opts))
-        .map_err(|e| {
-            // Unusable input is the caller's error; a search without a model is the
-            // geometry's.
-            let kind = match e {
-                GeometryError::TooFewPoints { .. }
-                | GeometryError::LengthMismatch { .. }
-                | GeometryError::NonFinite { .. }
-                | GeometryError::NegativeWeight { .. } => Kind::Input,
-                GeometryError::InvalidOption { .. } => Kind::InvalidOption,
-                _ => Kind::Geometry,
-            };
-            raise(kind, format!("robust estimation: {e}"))
-        })?;
+        .map_err(search_error)?;
     Ok(PyRobustEstimate { inner: est })
+}
+
+/// A robust search's error as the Python exception it is: unusable input is the
+/// caller's error, a search without a model the geometry's.
+fn search_error(e: GeometryError) -> PyErr {
+    let kind = match e {
+        GeometryError::TooFewPoints { .. }
+        | GeometryError::LengthMismatch { .. }
+        | GeometryError::NonFinite { .. }
+        | GeometryError::NegativeWeight { .. } => Kind::Input,
+        GeometryError::InvalidOption { .. } => Kind::InvalidOption,
+        _ => Kind::Geometry,
+    };
+    raise(kind, format!("robust estimation: {e}"))
+}
+
+/// The robust fundamental matrix of pixel correspondences.
+#[pyclass(name = "RobustFundamental", module = "gctnet", frozen)]
+pub struct PyRobustFundamental {
+    pub inner: RobustFundamental,
+}
+
+#[pymethods]
+impl PyRobustFundamental {
+    /// The fundamental matrix `[3, 3]` on pixels, rank 2, unit Frobenius norm,
+    /// `x2^T F x1 = 0` with `x = (u, v, 1)`.
+    #[getter]
+    fn fundamental<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
+        arrays::from_matrix3(py, &self.inner.fundamental)
+    }
+
+    /// Per correspondence: squared Sampson error to `fundamental` (pixels) within the
+    /// threshold.
+    #[getter]
+    fn inlier_mask<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_slice(py, &self.inner.inlier_mask)
+    }
+
+    /// The count of `inlier_mask`.
+    #[getter]
+    fn num_inliers(&self) -> usize {
+        self.inner.num_inliers
+    }
+
+    /// True where the inliers lie on one plane (fewer than 5 % and fewer than 7 off
+    /// it): F, and any pose from it, is then not determined by them.
+    #[getter]
+    fn planar(&self) -> bool {
+        self.inner.planar
+    }
+
+    /// How many inliers one homography explains.
+    #[getter]
+    fn plane_inliers(&self) -> usize {
+        self.inner.plane_inliers
+    }
+
+    /// How many minimal samples were drawn.
+    #[getter]
+    fn iterations(&self) -> usize {
+        self.inner.iterations
+    }
+
+    /// MSAC's `sum min(d, threshold^2)` over all correspondences, pixels squared.
+    #[getter]
+    fn score(&self) -> f64 {
+        self.inner.score
+    }
+
+    /// `E = K2^T F K1` (unit norm) for the intrinsics `K1`, `K2` (3x3 or
+    /// `(fx, fy, cx, cy)`).
+    #[allow(non_snake_case)]
+    fn essential<'py>(
+        &self,
+        py: Python<'py>,
+        K1: &Bound<'_, PyAny>,
+        K2: &Bound<'_, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray2<f64>>> {
+        let (k1, k2) = (arrays::intrinsics(K1, "K1")?, arrays::intrinsics(K2, "K2")?);
+        Ok(arrays::from_matrix3(py, &self.inner.essential(&k1, &k2)))
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "RobustFundamental(num_inliers={}, planar={}, iterations={}, score={:e})",
+            self.inner.num_inliers,
+            if self.inner.planar { "True" } else { "False" },
+            self.inner.iterations,
+            self.inner.score
+        )
+    }
+}
+
+/// Robust fundamental matrix of pixel correspondences `px` `[N, 4]` (rows
+/// `(u1, v1, u2, v2)`): LO-RANSAC on the seven-point solver with DEGENSAC's plane test,
+/// without the network. `scores` orders the samples as for `robust_essential`. Options
+/// as for `robust_essential`, with `sampson_threshold=1.0` in pixels by default. Raises
+/// `InputError` for unusable input and `GeometryError` when no model is found (exactly
+/// planar input among them).
+#[pyfunction]
+#[pyo3(signature = (px, scores=None, **options))]
+pub fn robust_fundamental(
+    py: Python<'_>,
+    px: &Bound<'_, PyAny>,
+    scores: Option<&Bound<'_, PyAny>>,
+    options: Option<&Bound<'_, PyDict>>,
+) -> PyResult<PyRobustFundamental> {
+    let corr = arrays::correspondences(px, "px")?;
+    let scores = scores.map(|s| arrays::scores(s, corr.len())).transpose()?;
+    let opts = fundamental_options(options)?;
+    let est = py
+        .detach(|| gctnet::robust_fundamental(&corr, scores.as_deref(), &opts))
+        .map_err(search_error)?;
+    Ok(PyRobustFundamental { inner: est })
 }

@@ -119,3 +119,16 @@ def test_match_images_without_intrinsics_says_they_were_guessed(tmp_path):
     assert got.intrinsics_guessed
     assert got.K1[0, 0] == 1.2 * 640 and got.K1[0, 2] == 320
     assert len(got) == len(got.pruned) == 500
+    # Without intrinsics the default is the fundamental matrix, as for `gct-infer match`.
+    assert got.pruned.model == "fundamental"
+    run_cli(
+        "match", left, right, "--max-keypoints", 500, "--output", tmp_path / "f.npz"
+    )
+    with np.load(tmp_path / "f.npz") as cli:
+        assert np.array_equal(got.pixels, cli["correspondences_px"])
+        assert np.array_equal(got.pruned.fundamental.fundamental, cli["fundamental"])
+        assert np.array_equal(got.pruned.inlier_mask, cli["inlier_mask"])
+    e = gctnet.match_images(left, right, max_keypoints=500, model="essential")
+    assert e.pruned.model == "essential" and e.pruned.fundamental is None
+    with pytest.raises(gctnet.InvalidOptionError, match="model"):
+        gctnet.match_images(left, right, model="homography")

@@ -246,3 +246,81 @@ def test_weights_as_bytes_equal_weights_as_a_file(motorcycle):
     a = gctnet.Pruner(FIXTURE).prune(motorcycle)
     b = gctnet.Pruner(FIXTURE.read_bytes()).prune(motorcycle)
     assert np.array_equal(a.w1, b.w1)
+
+
+F_FIELDS = {
+    "fundamental": lambda p: p.fundamental.fundamental,
+    "planar": lambda p: p.fundamental.planar,
+    "plane_inliers": lambda p: p.fundamental.plane_inliers,
+    "inlier_mask": lambda p: p.inlier_mask,
+    "essential": lambda p: p.essential,
+    "R": lambda p: p.R,
+    "t": lambda p: p.t,
+    "robust_iterations": lambda p: p.fundamental.iterations,
+}
+
+
+@pytest.mark.parametrize("with_k", [True, False])
+def test_prune_fundamental_equals_the_cli(tmp_path, pruner, with_k):
+    px_file = TESTDATA / "motorcycle" / "pairs_px.npy"
+    k_file = TESTDATA / "motorcycle" / "K1K2.npy"
+    k = np.load(k_file)
+    flags = ["--intrinsics", k_file, "--model", "fundamental"] if with_k else []
+    run_cli(
+        px_file, "--pixels", *flags, "--threads", 2, "--output", tmp_path / "cli.npz"
+    )
+    px = np.load(px_file)
+    pruned = (
+        pruner.prune_fundamental(px, k[0], k[1])
+        if with_k
+        else (pruner.prune_fundamental(px))
+    )
+    assert pruned.model == "fundamental" and pruned.pose_from == "fundamental"
+    assert pruned.robust is None and pruned.network_fundamental is None
+    with np.load(tmp_path / "cli.npz") as cli:
+        for name, get in F_FIELDS.items():
+            ours = np.asarray(get(pruned))
+            assert np.array_equal(ours, cli[name].reshape(ours.shape)), name
+    # E is K2^T F K1 with the intrinsics given.
+    if with_k:
+        e = k[1].T @ pruned.fundamental.fundamental @ k[0]
+        assert np.allclose(pruned.essential, e / np.linalg.norm(e), atol=1e-12)
+        assert np.allclose(pruned.fundamental.essential(k[0], k[1]), pruned.essential)
+    with pytest.raises(gctnet.InvalidOptionError, match="K1 and K2"):
+        pruner.prune_fundamental(px, k[0])
+
+
+def test_robust_fundamental_equals_the_cli_and_agrees_with_opencv(tmp_path):
+    import cv2
+
+    px_file = TESTDATA / "motorcycle" / "pairs_px.npy"
+    run_cli(px_file, "--pixels", "--no-network", "--output", tmp_path / "cli.npz")
+    px = np.load(px_file)
+    est = gctnet.robust_fundamental(px)
+    with np.load(tmp_path / "cli.npz") as cli:
+        assert np.array_equal(est.fundamental, cli["fundamental"])
+        assert np.array_equal(est.inlier_mask, cli["inlier_mask"])
+    assert not est.planar and est.num_inliers == est.inlier_mask.sum()
+    # OpenCV's USAC_MAGSAC at the same 1 px finds nearly the same inliers.
+    _, mask = cv2.findFundamentalMat(
+        px[:, :2].copy(), px[:, 2:].copy(), cv2.USAC_MAGSAC, 1.0, 0.999, 10000
+    )
+    mask = mask.ravel().astype(bool)
+    agree = np.mean(mask == est.inlier_mask)
+    assert agree > 0.95, agree
+    loose = gctnet.robust_fundamental(px, sampson_threshold=3.0, seed=4)
+    assert loose.num_inliers > est.num_inliers
+    with pytest.raises(gctnet.InputError):
+        gctnet.robust_fundamental(px[:6])
+    with pytest.raises(gctnet.InvalidOptionError):
+        gctnet.robust_fundamental(px, sampson_threshold=-1.0)
+
+
+def test_pairs_carry_their_intrinsics():
+    import json
+
+    cal = json.loads((TESTDATA / "stereo_pairs" / "calibration.json").read_text())
+    data = gctnet.Dataset(TESTDATA / "stereo_pairs")
+    k1, k2 = data[0].K
+    assert np.array_equal(k1, np.array(cal["calibration"]["K1"]))
+    assert np.array_equal(k2, np.array(cal["calibration"]["K2"]))

@@ -7,7 +7,9 @@ Rust library (no PyTorch at run time).
     pruned.inlier_mask, pruned.R, pruned.t   # NumPy arrays
 
 `Pruner` runs the network and the robust stage (the same options and defaults as the
-Rust library and `gct-infer`); `robust_essential` is the robust stage alone;
+Rust library and `gct-infer`), `Pruner.prune_fundamental` the fundamental matrix of
+uncalibrated images' pixels; `robust_essential` and `robust_fundamental` are the robust
+stage alone;
 `match_images` detects and matches SIFT in two images and prunes the matches;
 `Dataset`, `pose_error` and `summarise` evaluate as `gct-infer eval` does; `gctnet.ray`
 runs a whole evaluation set on a Ray cluster. Errors are the classes of
@@ -24,11 +26,13 @@ from ._gctnet import (
     Pruned,
     Pruner,
     RobustEstimate,
+    RobustFundamental,
     __version__,
     match_images,
     pose_error,
     precision_recall_f1,
     robust_essential,
+    robust_fundamental,
     summarise,
 )
 from .errors import (
@@ -54,11 +58,13 @@ __all__ = [
     "Pruned",
     "Pruner",
     "RobustEstimate",
+    "RobustFundamental",
     "__version__",
     "match_images",
     "pose_error",
     "precision_recall_f1",
     "robust_essential",
+    "robust_fundamental",
     "summarise",
     "errors",
     *errors.__all__,

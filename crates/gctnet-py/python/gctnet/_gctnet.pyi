@@ -38,6 +38,25 @@ class RobustEstimate:
     @property
     def score(self) -> float: ...
 
+class RobustFundamental:
+    """The robust fundamental matrix of pixel correspondences."""
+
+    @property
+    def fundamental(self) -> F64: ...
+    @property
+    def inlier_mask(self) -> Bool: ...
+    @property
+    def num_inliers(self) -> int: ...
+    @property
+    def planar(self) -> bool: ...
+    @property
+    def plane_inliers(self) -> int: ...
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def score(self) -> float: ...
+    def essential(self, K1: ArrayLike, K2: ArrayLike) -> F64: ...
+
 class Pruned:
     """The outcome for one pair: the network's outputs, its decisions, and the pose of
     the pruner's pose method."""
@@ -80,6 +99,12 @@ class Pruned:
     def robust(self) -> Optional[RobustEstimate]: ...
     @property
     def pose_from(self) -> str: ...
+    @property
+    def model(self) -> str: ...
+    @property
+    def fundamental(self) -> Optional[RobustFundamental]: ...
+    @property
+    def network_fundamental(self) -> Optional[F64]: ...
     def __len__(self) -> int: ...
 
 class Pruner:
@@ -95,6 +120,7 @@ class Pruner:
         pose: str = "robust",
         epipolar_threshold: float = 1e-4,
         robust: Optional[dict] = None,
+        fundamental: Optional[dict] = None,
         bf16_kernel: Optional[str] = None,
     ) -> None: ...
     def prune(self, xs: ArrayLike, scores: Optional[ArrayLike] = None) -> Pruned: ...
@@ -103,6 +129,13 @@ class Pruner:
         px: ArrayLike,
         K1: ArrayLike,
         K2: ArrayLike,
+        scores: Optional[ArrayLike] = None,
+    ) -> Pruned: ...
+    def prune_fundamental(
+        self,
+        px: ArrayLike,
+        K1: Optional[ArrayLike] = None,
+        K2: Optional[ArrayLike] = None,
         scores: Optional[ArrayLike] = None,
     ) -> Pruned: ...
     def prune_batch(
@@ -136,6 +169,19 @@ def robust_essential(
     selection_factor: float = 1.0,
     cheirality: bool = True,
 ) -> RobustEstimate: ...
+def robust_fundamental(
+    px: ArrayLike,
+    scores: Optional[ArrayLike] = None,
+    *,
+    sampson_threshold: float = 1.0,
+    confidence: float = 0.9999,
+    min_iterations: int = 1000,
+    max_iterations: int = 100000,
+    seed: int = 0,
+    local_optimisation: bool = True,
+    selection_factor: float = 1.0,
+    cheirality: bool = True,
+) -> RobustFundamental: ...
 
 class ImageMatches:
     """Matches between two images and the pruner's decisions on them."""
@@ -168,6 +214,7 @@ def match_images(
     K1: Optional[ArrayLike] = None,
     K2: Optional[ArrayLike] = None,
     *,
+    model: Optional[str] = None,
     pruner: Optional[Pruner] = None,
     max_keypoints: int = 2000,
     ratio: Optional[float] = None,
@@ -190,6 +237,8 @@ class Pair:
     def R(self) -> F64: ...
     @property
     def t(self) -> F64: ...
+    @property
+    def K(self) -> Optional[Tuple[F64, F64]]: ...
     def __len__(self) -> int: ...
 
 class Dataset:
