@@ -126,41 +126,51 @@ fn fundamental_json(f: &FundamentalOutcome, v: &mut Value) {
     }
 }
 
+/// The fields of a result without the network (`--no-network`), E's or F's.
+fn alone_json(
+    p: &PairOutput,
+    (inlier_mask, num_inliers): (&[bool], usize),
+    essential: &Matrix3<f64>,
+    pose: &RecoveredPose,
+    robust: Option<Value>,
+) -> Value {
+    json!({
+        "file": p.file.display().to_string(),
+        "pair": p.pair,
+        "n": inlier_mask.len(),
+        "num_inliers": num_inliers,
+        "inlier_mask": inlier_mask,
+        "model": p.model(),
+        "essential": rows(essential),
+        "pose_from": p.pose_from,
+        "network": false,
+        "pose": pose_json(pose),
+        "robust": robust,
+        "time_ms": p.time_ms,
+    })
+}
+
 pub fn pair_json(p: &PairOutput) -> Value {
     let robust = p.robust.as_ref().map(|o| robust_json(o, p.robust_stats()));
     let r = match &p.result {
         Outcome::Network(r) => r,
         Outcome::RobustOnly(est) => {
-            return json!({
-                "file": p.file.display().to_string(),
-                "pair": p.pair,
-                "n": est.inlier_mask.len(),
-                "num_inliers": est.num_inliers,
-                "inlier_mask": est.inlier_mask,
-                "model": p.model(),
-                "essential": rows(&est.essential),
-                "pose_from": p.pose_from,
-                "network": false,
-                "pose": pose_json(&est.pose),
-                "robust": robust,
-                "time_ms": p.time_ms,
-            });
+            return alone_json(
+                p,
+                (&est.inlier_mask, est.num_inliers),
+                &est.essential,
+                &est.pose,
+                robust,
+            );
         }
         Outcome::FundamentalOnly(f) => {
-            let mut v = json!({
-                "file": p.file.display().to_string(),
-                "pair": p.pair,
-                "n": f.estimate.inlier_mask.len(),
-                "num_inliers": f.estimate.num_inliers,
-                "inlier_mask": f.estimate.inlier_mask,
-                "model": p.model(),
-                "essential": rows(&f.essential),
-                "pose_from": p.pose_from,
-                "network": false,
-                "pose": pose_json(&f.pose),
-                "robust": robust,
-                "time_ms": p.time_ms,
-            });
+            let mut v = alone_json(
+                p,
+                (&f.estimate.inlier_mask, f.estimate.num_inliers),
+                &f.essential,
+                &f.pose,
+                robust,
+            );
             fundamental_json(f, &mut v);
             return v;
         }
@@ -259,6 +269,21 @@ fn pose_arrays(pose: &RecoveredPose, put: &mut impl FnMut(&str, Array)) {
 }
 
 /// NPZ arrays of one pair, named `{prefix}{field}`.
+/// The arrays of a result without the network, E's or F's.
+fn alone_arrays(
+    p: &PairOutput,
+    (inlier_mask, num_inliers): (&[bool], usize),
+    essential: &Matrix3<f64>,
+    pose: &RecoveredPose,
+    put: &mut impl FnMut(&str, Array),
+) {
+    put("inlier_mask", bools(inlier_mask));
+    put("essential", f64s(vec![3, 3], flat(essential)));
+    put("num_inliers", i64s(&[num_inliers]));
+    put("time_ms", f64s(vec![1], vec![p.time_ms]));
+    pose_arrays(pose, put);
+}
+
 pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>) {
     let mut put = |name: &str, a: Array| out.push((format!("{prefix}{name}"), a));
     if let Some(est) = p.robust_stats() {
@@ -277,20 +302,12 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
     let r = match &p.result {
         Outcome::Network(r) => r,
         Outcome::RobustOnly(est) => {
-            put("inlier_mask", bools(&est.inlier_mask));
-            put("essential", f64s(vec![3, 3], flat(&est.essential)));
-            put("num_inliers", i64s(&[est.num_inliers]));
-            put("time_ms", f64s(vec![1], vec![p.time_ms]));
-            pose_arrays(&est.pose, &mut put);
-            return;
+            let (mask, e, pose) = (&est.inlier_mask, &est.essential, &est.pose);
+            return alone_arrays(p, (mask, est.num_inliers), e, pose, &mut put);
         }
         Outcome::FundamentalOnly(f) => {
-            put("inlier_mask", bools(&f.estimate.inlier_mask));
-            put("essential", f64s(vec![3, 3], flat(&f.essential)));
-            put("num_inliers", i64s(&[f.estimate.num_inliers]));
-            put("time_ms", f64s(vec![1], vec![p.time_ms]));
-            pose_arrays(&f.pose, &mut put);
-            return;
+            let (mask, e, pose) = (&f.estimate.inlier_mask, &f.essential, &f.pose);
+            return alone_arrays(p, (mask, f.estimate.num_inliers), e, pose, &mut put);
         }
     };
     let net = &r.network;

@@ -5,6 +5,7 @@
 #[path = "../../../tests/common/mod.rs"]
 mod common;
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -396,10 +397,11 @@ fn other_sizes_depths_and_channels_run() {
     // network, as `match` always runs).
     let present = ["always", "network", "robust", "robust + network"];
     let stages = ["decode", "detect", "match", "network", "pose", "draw"];
-    let (mut want_json, _) = common::expected_fields("output-fields", &present, &[]);
-    let (match_json, _) = common::expected_fields("match-fields", &["always"], &stages);
-    want_json.extend(match_json);
-    assert_eq!(common::json_field_names(r), want_json, "match JSON fields");
+    assert_eq!(
+        common::json_field_names(r),
+        match_fields(&present, &stages).0,
+        "match JSON fields"
+    );
     let drawn = gctnet::matching::image::open(&png).unwrap();
     assert_eq!(drawn.width(), 200 + 180);
     assert!(drawn.height() > 160);
@@ -416,10 +418,11 @@ fn other_sizes_depths_and_channels_run() {
         ],
     );
     assert!(o.status.success(), "stderr: {}", stderr(&o));
-    let (_, mut want_npz) = common::expected_fields("output-fields", &present, &[]);
-    let (_, match_npz) = common::expected_fields("match-fields", &["always"], &stages[..5]);
-    want_npz.extend(match_npz);
-    assert_eq!(common::npz_names(&npz), want_npz, "match NPZ fields");
+    assert_eq!(
+        common::npz_names(&npz),
+        match_fields(&present, &stages[..5]).1,
+        "match NPZ fields"
+    );
 
     // Without intrinsics the default is the fundamental matrix: the summary says so and
     // prints no pose; the files hold F, and E and the pose of the guess, marked guessed.
@@ -449,9 +452,7 @@ fn other_sizes_depths_and_channels_run() {
         "fundamental",
     ];
     let stages = ["decode", "detect", "match", "network+fundamental"];
-    let (mut want_json, _) = common::expected_fields("output-fields", &present, &[]);
-    let (match_json, _) = common::expected_fields("match-fields", &["always"], &stages);
-    want_json.extend(match_json);
+    let (want_json, want_npz) = match_fields(&present, &stages);
     assert_eq!(
         common::json_field_names(r),
         want_json,
@@ -459,9 +460,6 @@ fn other_sizes_depths_and_channels_run() {
     );
     let o = run_match(&left16, &crop, &["--output", f_npz.to_str().unwrap(), "-q"]);
     assert!(o.status.success(), "stderr: {}", stderr(&o));
-    let (_, mut want_npz) = common::expected_fields("output-fields", &present, &[]);
-    let (_, match_npz) = common::expected_fields("match-fields", &["always"], &stages);
-    want_npz.extend(match_npz);
     assert_eq!(
         common::npz_names(&f_npz),
         want_npz,
@@ -475,6 +473,16 @@ fn other_sizes_depths_and_channels_run() {
         .shape()
         .to_vec();
     assert_eq!(shape, vec![n as u64, 2]);
+}
+
+/// The JSON and NPZ names docs/cli.md lists for a `match` result: the output fields
+/// `present` in its mode and the match fields with the timing of `stages`.
+fn match_fields(present: &[&str], stages: &[&str]) -> (BTreeSet<String>, BTreeSet<String>) {
+    let (mut json, mut npz) = common::expected_fields("output-fields", present, &[]);
+    let (match_json, match_npz) = common::expected_fields("match-fields", &["always"], stages);
+    json.extend(match_json);
+    npz.extend(match_npz);
+    (json, npz)
 }
 
 #[test]

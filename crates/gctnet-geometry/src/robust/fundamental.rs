@@ -1,8 +1,8 @@
 //! The fundamental matrix of uncalibrated images by the same search as E: the
 //! seven-point solver on minimal samples, the oriented epipolar constraint on the
 //! sample, MSAC on the Sampson error in pixels, DEGENSAC's recovery from samples on a
-//! dominant plane (`planar`), and local optimisation by the Sampson-weighted normalised
-//! eight-point solve.
+//! dominant plane (`planar`), and local optimisation (LO-RANSAC's inner sampling,
+//! `inner`, then refits) by the Sampson-weighted normalised eight-point solve.
 //!
 //! The refits are iteratively reweighted least squares (Sampson's own scheme): each
 //! correspondence's algebraic residual `x2^T F x1` is weighted by the loss's derivative
@@ -12,9 +12,6 @@
 //! algorithm, where the linear system is well conditioned.
 
 use nalgebra::{Matrix3, Vector3};
-use rand::rngs::StdRng;
-use rand::seq::IndexedRandom;
-use rand::SeedableRng;
 
 use super::super::epipolar::sampson_error;
 use super::super::fundamental::{
@@ -23,6 +20,7 @@ use super::super::fundamental::{
 use super::super::{Correspondence, GeometryError, Intrinsics};
 use super::cheirality::oriented_epipolar;
 use super::estimator::Estimator;
+use super::inner::inner_samples;
 use super::local_optimisation::REACH;
 use super::planar::{plane_support, recover_from_plane};
 use super::scorer::{Model, Scorer};
@@ -34,12 +32,6 @@ const SEVEN_POINT_SAMPLE: usize = 7;
 /// The seven-point solver's cost in units of one correspondence's Sampson error: about
 /// 4 us (the normalisation and a 9x9 eigen-decomposition) against 10 ns.
 const SEVEN_POINT_COST: f64 = 400.0;
-
-/// Non-minimal samples per inner sampling ([`inner_samples`]; LO-RANSAC's count).
-const INNER_SAMPLES: usize = 10;
-
-/// The largest non-minimal sample of [`inner_samples`]: four minimal samples' worth.
-const INNER_SAMPLE_SIZE: usize = 28;
 
 /// Reweighting rounds per refit: the weights of a near-converged fit hardly move, and
 /// each round is a 9x9 eigen-decomposition plus one pass over the points.
@@ -79,7 +71,15 @@ impl Estimator for Fundamental {
     }
 
     fn local_optimisation(&self, scorer: &Scorer<'_>, model: Model, rounds: usize) -> Model {
-        let mut model = inner_samples(scorer, model);
+        let mut model = inner_samples(
+            scorer,
+            model,
+            &near(scorer, &model.matrix, REACH),
+            SEVEN_POINT_SAMPLE,
+            8,
+            |subset, start| sampson_fit(subset, start, Weighting::Truncated, f64::INFINITY),
+            |f| refit(scorer, f, REACH, Weighting::Truncated),
+        );
         for _ in 0..rounds {
             let Some(f) = refit(scorer, &model.matrix, REACH, Weighting::Truncated) else {
                 break;
@@ -109,38 +109,6 @@ impl Estimator for Fundamental {
             .and_then(|f| scorer.score_below(&f, None))
             .unwrap_or(model)
     }
-}
-
-/// LO-RANSAC's inner sampling (Chum, Matas & Kittler, 2003): a model found from a
-/// sample that held an outlier has inliers around it, but some of its near points are
-/// outliers too, and a refit of all of them stays biased by them. So random halves of
-/// the points near it (at most [`INNER_SAMPLE_SIZE`]) are fitted and refitted, and the
-/// best of these replaces `model` where it scores lower.
-fn inner_samples(scorer: &Scorer<'_>, model: Model) -> Model {
-    let near: Vec<Correspondence> = near(scorer, &model.matrix, REACH);
-    let size = (near.len() / 2).min(INNER_SAMPLE_SIZE);
-    if size < 8 {
-        return model;
-    }
-    // Seeded by the model, so that the search stays a function of its seed.
-    let mut rng = StdRng::seed_from_u64(model.score.to_bits() ^ model.inliers as u64);
-    let mut best = model;
-    let mut subset = Vec::with_capacity(size);
-    for _ in 0..INNER_SAMPLES {
-        subset.clear();
-        subset.extend(near.choose_multiple(&mut rng, size).copied());
-        let Some(f) = sampson_fit(&subset, &model.matrix, Weighting::Truncated, f64::INFINITY)
-        else {
-            continue;
-        };
-        let Some(f) = refit(scorer, &f, REACH, Weighting::Truncated).or(Some(f)) else {
-            continue;
-        };
-        if let Some(better) = scorer.score_below(&f, Some(best.score)) {
-            best = better;
-        }
-    }
-    best
 }
 
 /// The robust loss of a refit, as the essential stage's (`local_optimisation`).

@@ -1,7 +1,9 @@
-//! Local optimisation (Chum, Matas & Kittler, 2003), specific to E: the correspondences
-//! near a model are refitted by Levenberg-Marquardt on their Sampson error over the
-//! essential manifold ([`refine_pose`]), then the result is rescored on all
-//! correspondences and kept only where its score is lower. A linear eight-point refit of
+//! Local optimisation (Chum, Matas & Kittler, 2003), specific to E: LO-RANSAC's inner
+//! sampling first (`inner`: random halves of the points near the model, each fitted
+//! and refitted), then the correspondences near the model are refitted by
+//! Levenberg-Marquardt on their Sampson error over the essential manifold
+//! ([`refine_pose`]); every result is rescored on all correspondences and kept only
+//! where its score is lower. A linear eight-point refit of
 //! the inliers is the generic choice, but a poor one on scenes of near-planar structure
 //! such as chessboards.
 //!
@@ -21,7 +23,9 @@ use nalgebra::Matrix3;
 use super::super::{
     decompose_essential, refine_pose, Correspondence, Loss, Pose, RefineOptions, MIN_REFINE_POINTS,
 };
+use super::inner::inner_samples;
 use super::scorer::{Model, Scorer};
+use super::SAMPLE_SIZE;
 
 /// How many thresholds out the refit reaches: `sqrt(5)`, the squared error within five
 /// squared thresholds.
@@ -67,13 +71,26 @@ fn refit(
     Some(refined.pose.essential())
 }
 
-/// Up to `rounds` rounds of "refit the correspondences near the model, rescore
-/// everything", each kept only when it lowers the MSAC score; returns the best model
-/// seen (never worse than `model`).
+/// The inner sampling, then up to `rounds` rounds of "refit the correspondences near
+/// the model, rescore everything", each kept only when it lowers the MSAC score; returns
+/// the best model seen (never worse than `model`).
 pub fn local_optimisation(scorer: &Scorer<'_>, mut model: Model, rounds: usize) -> Model {
     let threshold = scorer.threshold_sq().sqrt();
     let opts =
         RefineOptions::new(Loss::Truncated { scale: threshold }).with_max_iterations(LM_ITERATIONS);
+    model = inner_samples(
+        scorer,
+        model,
+        &near(scorer, &model.matrix, REACH),
+        SAMPLE_SIZE,
+        MIN_REFINE_POINTS + 1,
+        |subset, start| {
+            let seed = seed_pose(start)?;
+            let refined = refine_pose(subset, None, &seed, &opts).ok()?;
+            Some(refined.pose.essential())
+        },
+        |e| refit(scorer, e, REACH, &opts),
+    );
     for _ in 0..rounds {
         let Some(e) = refit(scorer, &model.matrix, REACH, &opts) else {
             break;

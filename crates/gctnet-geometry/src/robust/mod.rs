@@ -13,7 +13,7 @@
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences (`Sprt`, Chum & Matas 2008) |
 //! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers (`sample_in_front`, [`in_front`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards (`check_input`); degenerate samples yield no model |
-//! | local optimisation | Levenberg-Marquardt on the truncated Sampson cost of the correspondences near each new best minimal model, and on the Cauchy cost of the winner's inliers at the end (`local_optimisation`, `final_refinement`, on [`refine_pose`](super::refine_pose)) |
+//! | local optimisation | LO-RANSAC's inner sampling (`inner`: random halves of the correspondences near each new best minimal model, each fitted and refitted), then Levenberg-Marquardt on the truncated Sampson cost of the correspondences near it, and on the Cauchy cost of the winner's inliers at the end (`local_optimisation`, `final_refinement`, on [`refine_pose`](super::refine_pose)) |
 //! | termination | RANSAC's confidence bound, allowing for the SPRT's rejections of good models (`iterations_needed_sprt`) |
 //!
 //! The semantics are OpenCV's `findEssentialMat` + `recoverPose` with identity
@@ -37,6 +37,7 @@ mod essential;
 mod estimator;
 mod five_point;
 mod fundamental;
+mod inner;
 mod local_optimisation;
 mod planar;
 mod sampler;

@@ -37,6 +37,8 @@ pub struct Scorer<'a> {
     ///
     /// [`RobustOptions::selection_factor`]: super::RobustOptions::selection_factor
     score_sq: f64,
+    /// The search's seed, for the random draws of its refinements ([`Scorer::rng_for`]).
+    seed: u64,
 }
 
 impl<'a> Scorer<'a> {
@@ -48,6 +50,7 @@ impl<'a> Scorer<'a> {
             order: corr.to_vec(),
             threshold_sq: threshold * threshold,
             score_sq: threshold * threshold,
+            seed: 0,
         }
     }
 
@@ -68,7 +71,18 @@ impl<'a> Scorer<'a> {
             order,
             threshold_sq: threshold * threshold,
             score_sq: truncation * truncation,
+            seed,
         }
+    }
+
+    /// A generator for a random step on `model` (local optimisation's inner sampling),
+    /// seeded by the search's seed and the model's inlier count: the same search gives
+    /// the same draws, and inputs that differ by rounding, which give the same counts,
+    /// do too (a seed from the score's bits would not).
+    pub fn rng_for(&self, model: &Model) -> StdRng {
+        StdRng::seed_from_u64(
+            self.seed ^ (model.inliers as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ 0x1a7e_5a11,
+        )
     }
 
     /// The MSAC score of `e` at the inlier threshold, `sum_i min(d_i, threshold^2)`.

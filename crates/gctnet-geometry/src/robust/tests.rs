@@ -204,9 +204,9 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
         // Every case up to 50 % outliers; at 80 % (where both OpenCV estimators find
         // none within a degree) at least half; never below OpenCV at any share; and
         // PoseLib's share up to 50 %, within one case of it (a tenth) at 80 %: there,
-        // at a threshold equal to the noise, both searches end in one of several
-        // nearby minima of the truncated cost, PoseLib's at seed 0 all within a degree
-        // (48 of 50 over seeds 0-4), ours 9 of 10.
+        // at a threshold equal to the noise, a search can end in one of several nearby
+        // minima of the truncated cost (over seeds 0-4, PoseLib has 48 of 50 runs
+        // within a degree, ours 47).
         let floor = if *share <= 50 { 1.0 } else { 0.5 };
         let poselib_floor = if *share <= 50 { p } else { p - 0.1 - 1e-9 };
         assert!(
