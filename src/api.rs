@@ -27,7 +27,7 @@ use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
 pub use crate::geometry::{
     robust_essential, robust_fundamental, RobustEstimate, RobustFundamental, RobustOptions,
 };
-use crate::model::{self, Bf16Kernel, Config, ForwardOutput, GctNet, Trace};
+use crate::model::{self, Architecture, Bf16Kernel, ForwardOutput, GctNet, OaNetConfig, Trace};
 use crate::weights::Weights;
 
 /// The precision the network computes in. `F32` is what users run; `F64` makes outputs
@@ -349,12 +349,15 @@ impl Options {
 #[derive(Debug, Clone)]
 #[non_exhaustive]
 pub struct NetworkOutput {
-    /// All four stage logits: `ds_0.w0`, `ds_0.w1` (input order), `ds_1.w0`, `ds_1.w1` (in
-    /// the order of `keep[0]`).
-    pub logits: [Vec<f64>; 4],
-    /// Kept indices of each DS block (`keep[1]` indexes `keep[0]`).
-    pub keep: [Vec<usize>; 2],
-    /// Per correspondence: `sigmoid(ds_0.w1)`, the first stage's inlier probability.
+    /// Every stage's logits ([`ForwardOutput::logits`]). GCT-Net: `ds_0.w0`, `ds_0.w1`
+    /// (input order), `ds_1.w0`, `ds_1.w1` (in the order of `keep[0]`). OANet: one per
+    /// stage, input order, the last its inlier score.
+    pub logits: Vec<Vec<f64>>,
+    /// Kept indices of each pruning block (GCT-Net: `keep[1]` indexes `keep[0]`); empty
+    /// for OANet, which keeps every correspondence.
+    pub keep: Vec<Vec<usize>>,
+    /// Per correspondence: the sigmoid of the latest logit that scores every input
+    /// correspondence, its inlier probability: GCT-Net's `ds_0.w1`, OANet's last stage.
     pub probability: Vec<f64>,
     /// The network's essential matrix (weighted eight-point on its last weights, unit
     /// Frobenius norm, arbitrary sign, `x2^T E x1 = 0`); `None` where the head gave every
@@ -376,20 +379,34 @@ pub struct NetworkOutput {
 }
 
 impl NetworkOutput {
-    /// The first stage's logit `w0`, per correspondence.
-    pub fn w0(&self) -> &[f64] {
-        &self.logits[0]
+    /// GCT-Net's first DS block's logit `w0`, per correspondence; `None` for a network
+    /// without DS blocks (OANet: [`NetworkOutput::logits`] holds its stages').
+    pub fn w0(&self) -> Option<&[f64]> {
+        self.first_ds_block().map(|[w0, _]| w0.as_slice())
     }
 
-    /// The first stage's logit `w1`, per correspondence.
-    pub fn w1(&self) -> &[f64] {
-        &self.logits[1]
+    /// GCT-Net's first DS block's logit `w1`, per correspondence; `None` for a network
+    /// without DS blocks.
+    pub fn w1(&self) -> Option<&[f64]> {
+        self.first_ds_block().map(|[_, w1]| w1.as_slice())
     }
 
-    /// `keep[1]` mapped back to input indices: the correspondences that reached the
-    /// eight-point step.
+    /// `[w0, w1]` of the first DS block, where the network prunes (GCT-Net).
+    fn first_ds_block(&self) -> Option<&[Vec<f64>; 2]> {
+        match (&self.logits[..], &self.keep[..]) {
+            ([w0_w1 @ .., _, _], [_, _]) => w0_w1.try_into().ok(),
+            _ => None,
+        }
+    }
+
+    /// The correspondences that reached the last eight-point step, as input indices:
+    /// GCT-Net's `keep[1]` mapped back through `keep[0]`; every one for OANet.
     pub fn final_kept(&self) -> Vec<usize> {
-        self.keep[1].iter().map(|&i| self.keep[0][i]).collect()
+        let mut kept: Vec<usize> = (0..self.probability.len()).collect();
+        for level in &self.keep {
+            kept = level.iter().map(|&i| kept[i]).collect();
+        }
+        kept
     }
 
     /// The order in which the guided robust stage draws samples ([`sampling_scores`]).
@@ -412,7 +429,7 @@ pub struct FundamentalOutcome {
     /// F's inliers ([`geometry::recover_pose`]).
     pub pose: RecoveredPose,
     /// The network's own F in pixels (`T2^T F_n T1`, unit norm) where the checkpoint was
-    /// trained in fundamental-matrix mode ([`Config::fundamental`]); `None` otherwise, or
+    /// trained in fundamental-matrix mode ([`crate::Config::fundamental`]); `None` otherwise, or
     /// where its eight-point step had no weight.
     pub network: Option<Matrix3<f64>>,
 }
@@ -606,14 +623,19 @@ impl Matches for (&[[f32; 2]], &[[f32; 2]]) {
     }
 }
 
-/// The network on one backend, as a [`Pruner`] holds it.
+/// The network on one backend, as a [`Pruner`] holds it: the architecture the weights
+/// file names ([`Weights::architecture`]) on the backend asked for.
 #[derive(Debug, Clone)]
 #[non_exhaustive]
 pub enum Network {
-    /// The fused CPU engine.
+    /// GCT-Net on the fused CPU engine.
     Fused(Box<GctNet>),
-    /// The candle graph, on its device.
+    /// GCT-Net as the candle graph, on its device.
     Candle(Box<model::candle::GctNet>),
+    /// OANet on the fused CPU engine.
+    OaNetFused(Box<model::OaNet>),
+    /// OANet as the candle graph, on its device.
+    OaNetCandle(Box<model::candle::OaNet>),
 }
 
 impl Network {
@@ -626,7 +648,12 @@ impl Network {
         backend: &Backend,
         bf16_kernel: Option<Bf16Kernel>,
     ) -> Result<Self> {
-        let cfg = weights.config().clone();
+        let cfg = match weights.architecture() {
+            Architecture::OaNet(cfg) => {
+                return Self::build_oanet(weights, cfg, precision, backend, bf16_kernel)
+            }
+            _ => weights.config()?.clone(),
+        };
         match (precision.bf16_terms(), backend) {
             (Some(terms), Backend::Fused) => {
                 let kernel = match bf16_kernel {
@@ -662,15 +689,51 @@ impl Network {
         }
     }
 
-    /// The architecture configuration.
-    pub fn config(&self) -> &Config {
-        match self {
-            Network::Fused(n) => n.config(),
-            Network::Candle(n) => n.config(),
+    /// [`Network::build`] for an OANet checkpoint: f32 or f64 on either backend.
+    fn build_oanet(
+        weights: &Weights,
+        cfg: &OaNetConfig,
+        precision: Precision,
+        backend: &Backend,
+        bf16_kernel: Option<Bf16Kernel>,
+    ) -> Result<Self> {
+        if precision.bf16_terms().is_some() {
+            return Err(Error::Unsupported(Unsupported::Bf16OnOaNet));
+        }
+        if bf16_kernel.is_some() {
+            return Err(Error::InvalidOption {
+                option: "bf16_kernel",
+                value: format!("{bf16_kernel:?}"),
+                reason: "applies to the bf16 precisions only",
+            });
+        }
+        match backend {
+            Backend::Fused => Ok(Network::OaNetFused(Box::new(
+                weights.build(precision.dtype(), |vb| model::OaNet::new(vb, cfg))?,
+            ))),
+            Backend::Candle(device) => {
+                precision_on_device(precision, device.location())?;
+                Ok(Network::OaNetCandle(Box::new(weights.build_on(
+                    precision.dtype(),
+                    device,
+                    |vb| model::candle::OaNet::new(vb, cfg),
+                )?)))
+            }
         }
     }
 
-    /// The forward pass on `x [B, N, 4]`.
+    /// The architecture and its configuration.
+    pub fn architecture(&self) -> Architecture {
+        match self {
+            Network::Fused(n) => Architecture::GctNet(n.config().clone()),
+            Network::Candle(n) => Architecture::GctNet(n.config().clone()),
+            Network::OaNetFused(n) => Architecture::OaNet(n.config().clone()),
+            Network::OaNetCandle(n) => Architecture::OaNet(n.config().clone()),
+        }
+    }
+
+    /// The forward pass on `x [B, N, 4]` (`[B, N, 4 + S]` for an OANet checkpoint with `S`
+    /// side channels).
     pub fn forward(&self, x: &Tensor) -> Result<ForwardOutput> {
         self.forward_traced(x, &Trace::off())
     }
@@ -681,6 +744,8 @@ impl Network {
         match self {
             Network::Fused(n) => n.forward(x, trace),
             Network::Candle(n) => n.forward(x, trace),
+            Network::OaNetFused(n) => n.forward(x, trace),
+            Network::OaNetCandle(n) => n.forward(x, trace),
         }
     }
 }
@@ -820,7 +885,8 @@ impl PrunerBuilder {
     }
 }
 
-/// GCT-Net, loaded once; built by [`Pruner::builder`].
+/// The network (GCT-Net, or another architecture of the family: [`Network`]), loaded
+/// once; built by [`Pruner::builder`].
 #[derive(Debug, Clone)]
 pub struct Pruner {
     net: Network,
@@ -855,7 +921,7 @@ impl Pruner {
     pub fn bf16_kernel(&self) -> Option<Bf16Kernel> {
         match &self.net {
             Network::Fused(n) => n.bf16_products().map(|(k, _)| k),
-            Network::Candle(_) => None,
+            _ => None,
         }
     }
 
@@ -886,7 +952,7 @@ impl Pruner {
 
     /// The smallest number of correspondences the network accepts.
     pub fn min_points(&self) -> usize {
-        self.net.config().min_points()
+        self.net.architecture().min_points()
     }
 
     /// Runs `f` on this pruner's thread pool, or where it is called without one.
@@ -976,7 +1042,7 @@ impl Pruner {
         }
         // A network trained in F mode sees each image's normalising frame (its training
         // input); one trained in E mode the matches normalised with the intrinsics.
-        let (input, transforms) = if self.net.config().fundamental {
+        let (input, transforms) = if self.net.architecture().fundamental() {
             let pair = model::normalise_pixel_pairs(std::slice::from_ref(&px))?.remove(0);
             (pair.correspondences, Some(pair.transforms))
         } else {
@@ -1065,7 +1131,7 @@ impl Pruner {
     /// An error unless the network takes camera-normalised input (E mode): a checkpoint
     /// trained in fundamental-matrix mode takes pixels ([`Pruner::prune_fundamental`]).
     fn check_essential_mode(&self) -> Result<()> {
-        if self.net.config().fundamental {
+        if self.net.architecture().fundamental() {
             return Err(Error::Unsupported(Unsupported::ModelMismatch {
                 trained: "fundamental",
                 asked: "it takes pixel matches: call prune_fundamental (gct-infer: --pixels \
@@ -1098,6 +1164,15 @@ impl Pruner {
         self.net.forward_traced(x, trace)
     }
 
+    /// The network's outputs and decisions for one pair, without a pose (so without the
+    /// failure of a pose method where the network has no E): what the evaluation's
+    /// guided methods order their samples by.
+    pub(crate) fn network_only(&self, corr: &[Correspondence]) -> Result<NetworkOutput> {
+        self.check_essential_mode()?;
+        let x = Self::input_tensor(std::slice::from_ref(&corr.to_vec()))?;
+        self.on_pool(|| self.network_output(&self.net.forward(&x)?, 0, corr))
+    }
+
     /// Turns pair `b` of a forward pass into decisions and a pose.
     pub fn decide(&self, out: &ForwardOutput, b: usize, corr: &[Correspondence]) -> Result<Pruned> {
         self.decide_with(out, b, corr, None)
@@ -1124,7 +1199,7 @@ impl Pruner {
             pair: b,
             stage: GeometryStage::EightPoint,
             source: geometry::GeometryError::AllWeightsZero {
-                count: network.keep[1].len(),
+                count: network.final_kept().len(),
             },
         };
         let pose_from = self.options.pose_from;
@@ -1196,13 +1271,8 @@ impl Pruner {
                 .map(|i| i as usize)
                 .collect())
         };
-        let logits = [
-            row(&out.logits[0])?,
-            row(&out.logits[1])?,
-            row(&out.logits[2])?,
-            row(&out.logits[3])?,
-        ];
-        let keep = [idx(&out.keep[0])?, idx(&out.keep[1])?];
+        let logits = out.logits.iter().map(row).collect::<Result<Vec<_>>>()?;
+        let keep = out.keep.iter().map(idx).collect::<Result<Vec<_>>>()?;
         let essential = out.essential[b];
         let epipolar_distance = out.epipolar_distance[b].clone();
         // Without a network E (the head gave every survivor zero weight) the network
@@ -1214,10 +1284,12 @@ impl Pruner {
                 .collect(),
             None => vec![false; corr.len()],
         };
-        let probability = logits[1]
+        let probability = logits
             .iter()
-            .map(|&w| 1.0 / (1.0 + (-w).exp()))
-            .collect();
+            .rev()
+            .find(|l| l.len() == corr.len())
+            .map(|l| l.iter().map(|&w| 1.0 / (1.0 + (-w).exp())).collect())
+            .unwrap_or_default();
         Ok(NetworkOutput {
             logits,
             keep,
@@ -1231,17 +1303,25 @@ impl Pruner {
 }
 
 /// The order in which [`PoseFrom::Robust`] draws minimal samples, as scores (higher
-/// first): the correspondences that reached the eight-point step, then the others the
-/// first DS block kept, then the rest; within each group by the latest stage's inlier
-/// probability, `sigmoid(w1)`. Only the order matters to the sampler.
-pub fn sampling_scores(stage_logits: &[Vec<f64>; 4], keep: &[Vec<usize>; 2]) -> Vec<f64> {
+/// first). For GCT-Net (two pruning blocks, four stage logits): the correspondences that
+/// reached the eight-point step, then the others the first DS block kept, then the rest;
+/// within each group by the latest stage's inlier probability, `sigmoid(w1)`. For a
+/// network that prunes nothing (OANet, `keep` empty): by its last stage's probability.
+/// Only the order matters to the sampler.
+pub fn sampling_scores(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f64> {
     let sigmoid = |w: f64| 1.0 / (1.0 + (-w).exp());
-    let mut scores: Vec<f64> = stage_logits[1].iter().map(|&w| sigmoid(w)).collect();
-    for (j, &i) in keep[0].iter().enumerate() {
-        scores[i] = 1.0 + sigmoid(stage_logits[3][j]);
+    let ([_, w1, _, w1_kept], [first, second]) = (stage_logits, keep) else {
+        return stage_logits
+            .last()
+            .map(|l| l.iter().map(|&w| sigmoid(w)).collect())
+            .unwrap_or_default();
+    };
+    let mut scores: Vec<f64> = w1.iter().map(|&w| sigmoid(w)).collect();
+    for (j, &i) in first.iter().enumerate() {
+        scores[i] = 1.0 + sigmoid(w1_kept[j]);
     }
-    for &j in &keep[1] {
-        scores[keep[0][j]] += 1.0;
+    for &j in second {
+        scores[first[j]] += 1.0;
     }
     scores
 }

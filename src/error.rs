@@ -43,14 +43,25 @@ pub enum WeightsError {
         /// Which metadata entry is missing or wrong.
         reason: String,
     },
-    /// A converted checkpoint of another architecture of the family (metadata
-    /// `architecture`, e.g. `oanet`), which this engine does not run.
-    #[error("{file}: an {architecture} checkpoint (metadata `architecture`); this engine runs GCT-Net checkpoints only")]
+    /// A converted checkpoint of an architecture this engine does not run (metadata
+    /// `architecture`, e.g. `clnet`).
+    #[error("{file}: a `{architecture}` checkpoint (metadata `architecture`); this engine runs GCT-Net and OANet checkpoints (docs/oanet.md, \"Next checkpoints of the family\")")]
     UnsupportedArchitecture {
         /// The weights file.
         file: PathBuf,
         /// The metadata's `architecture` entry.
         architecture: String,
+    },
+    /// A checkpoint of one architecture asked for as another (e.g. an OANet file's
+    /// GCT-Net configuration).
+    #[error("{file}: holds an {found} checkpoint, not {expected}")]
+    WrongArchitecture {
+        /// The weights file.
+        file: PathBuf,
+        /// The architecture asked for.
+        expected: &'static str,
+        /// The architecture the file holds.
+        found: &'static str,
     },
     /// The converter's `config` entry holds a value outside its range.
     #[error("{file}: metadata `config`: {source}")]
@@ -124,6 +135,14 @@ pub struct ConfigError {
     pub reason: String,
 }
 
+/// Why an architecture needs the correspondences it does.
+fn min_points_reason(architecture: &str) -> &'static str {
+    match architecture {
+        "GCT-Net" => "two halvings must leave 8 for the eight-point step, and kNN uses k = 9",
+        _ => "its eight-point step sees every correspondence and needs 8",
+    }
+}
+
 /// Problems with the correspondences handed to the network.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -135,12 +154,23 @@ pub enum InputError {
     #[error("expected f32 or f64 correspondences, got {0}")]
     BadDtype(String),
     /// Fewer correspondences than the network's minimum.
-    #[error("{got} correspondences given, GCT-Net needs at least {min} (two halvings must leave 8 for the eight-point step, and kNN uses k = 9)")]
+    #[error("{got} correspondences given, {architecture} needs at least {min} ({why})", why = min_points_reason(architecture))]
     TooFewPoints {
         /// How many were given.
         got: usize,
-        /// [`crate::Config::min_points`].
+        /// [`crate::Architecture::min_points`].
         min: usize,
+        /// [`crate::Architecture::title`].
+        architecture: &'static str,
+    },
+    /// Not `[B, N, 4 + S]` for a checkpoint that reads `S` side channels after each
+    /// correspondence's coordinates (the shape that was given).
+    #[error("expected correspondences of shape [B, N, {width}] (x1, y1, x2, y2, then the checkpoint's {side_channels} side channel(s): ratio test, mutual check), got {shape:?}", width = 4 + side_channels)]
+    BadSideChannels {
+        /// The shape given.
+        shape: Vec<usize>,
+        /// The side channels the checkpoint reads.
+        side_channels: usize,
     },
     /// A NaN or infinite coordinate.
     #[error("correspondence {index} of pair {pair} holds a non-finite value ({value})")]
@@ -385,6 +415,9 @@ pub enum Unsupported {
     /// bf16 precision asked for on the candle backend.
     #[error("bf16 precision runs on the fused engine only (backend fused)")]
     Bf16OnCandle,
+    /// bf16 precision asked for with an OANet checkpoint.
+    #[error("bf16 precision runs GCT-Net checkpoints only; OANet runs in f32 or f64")]
+    Bf16OnOaNet,
     /// The AMX bf16 kernel asked for where the CPU or the operating system lacks AMX.
     #[error("the AMX bf16 kernel needs a CPU with AMX-BF16 and AMX-TILE and an OS that grants the tile state; this machine has none (use the emulated kernel, or leave the kernel unset)")]
     AmxUnavailable,

@@ -23,7 +23,7 @@ use std::time::Instant;
 
 use crate::api::{FundamentalOutcome, Options, PoseFrom, Pruner};
 use crate::dataset::Pair;
-use crate::error::{DatasetErrorKind, Result};
+use crate::error::{DatasetErrorKind, Error, Result};
 use crate::geometry::{
     map_at, median, pose_auc, pose_error, precision_recall_f1, robust_essential,
     robust_fundamental, Correspondence, Pose, Prf, RobustOptions, FAILED_POSE_ERROR,
@@ -121,18 +121,25 @@ pub fn estimate(
             },
         };
     match method {
-        Method::Network => {
-            let pruned = pruner.prune(&pair.correspondences)?;
-            Ok(Estimate {
+        // A network E that does not exist (every weight zero) or gives no pose is a failed
+        // pair too.
+        Method::Network => match pruner.prune(&pair.correspondences) {
+            Ok(pruned) => Ok(Estimate {
                 pose: pruned.pose().map(|p| p.pose),
                 inlier_mask: pruned.inlier_mask(),
-            })
-        }
+            }),
+            Err(Error::Geometry { .. }) => Ok(Estimate {
+                pose: None,
+                inlier_mask: vec![false; pair.correspondences.len()],
+            }),
+            Err(e) => Err(e),
+        },
         // What `PoseFrom::Robust` computes: samples ordered by the network's scores,
         // consensus on every correspondence.
         Method::NetworkRobust => {
-            let pruned = pruner.prune(&pair.correspondences)?;
-            let scores = pruned.network.sampling_scores();
+            let scores = pruner
+                .network_only(&pair.correspondences)?
+                .sampling_scores();
             Ok(robust(Some(&scores)))
         }
         Method::Robust => Ok(robust(None)),
@@ -157,7 +164,7 @@ pub fn estimate(
             // network sees the camera-normalised matches, an F-mode one the pixels.
             let scores = match method {
                 Method::Fundamental => None,
-                _ if pruner.network().config().fundamental => Some(
+                _ if pruner.network().architecture().fundamental() => Some(
                     pruner
                         .prune_fundamental(&px, &k1, &k2, None)?
                         .network
@@ -165,8 +172,7 @@ pub fn estimate(
                 ),
                 _ => Some(
                     pruner
-                        .prune(&pair.correspondences)?
-                        .network
+                        .network_only(&pair.correspondences)?
                         .sampling_scores(),
                 ),
             };

@@ -58,5 +58,7 @@ pub use geometry::{
     robust_essential, robust_fundamental, Intrinsics, RobustEstimate, RobustFundamental,
     RobustOptions,
 };
-pub use model::{keep_freed_memory, Config, ForwardOutput, GctNet, Trace};
+pub use model::{
+    keep_freed_memory, Architecture, Config, ForwardOutput, GctNet, OaNet, OaNetConfig, Trace,
+};
 pub use weights::Weights;

@@ -16,7 +16,7 @@ use candle_nn::VarBuilder;
 use safetensors::tensor::{Dtype as StDtype, Metadata, SafeTensors, TensorInfo};
 
 use crate::error::{Error, WeightsError};
-use crate::model::Config;
+use crate::model::{Architecture, Config, OaNetConfig};
 
 /// The value of the `format` metadata entry that the converter writes.
 pub const FORMAT_TAG: &str = "gctnet";
@@ -46,7 +46,7 @@ struct Inner {
     header_len: usize,
     tensors: HashMap<String, TensorInfo>,
     metadata: HashMap<String, String>,
-    config: Config,
+    architecture: Architecture,
 }
 
 /// A validated weights file. Cheap to clone (the bytes are shared).
@@ -60,7 +60,7 @@ impl std::fmt::Debug for Weights {
         f.debug_struct("Weights")
             .field("file", &self.inner.file)
             .field("tensors", &self.inner.tensors.len())
-            .field("config", &self.inner.config)
+            .field("architecture", &self.inner.architecture)
             .finish()
     }
 }
@@ -120,30 +120,37 @@ impl Weights {
                 )))
             }
         }
+        let config_json = metadata
+            .get("config")
+            .ok_or_else(|| not_ours("no `config` metadata entry".into()))?;
+        let bad_config = |e: serde_json::Error| {
+            not_ours(format!(
+                "metadata `config` is not a valid configuration: {e}"
+            ))
+        };
+        let bad_range = |source| WeightsError::BadConfig {
+            file: file.clone(),
+            source,
+        };
         // GCT-Net files carry no `architecture` entry (docs/converting.md).
-        match metadata.get("architecture").map(String::as_str) {
-            None | Some("gctnet") => {}
+        let architecture = match metadata.get("architecture").map(String::as_str) {
+            None | Some("gctnet") => {
+                let config: Config = serde_json::from_str(config_json).map_err(bad_config)?;
+                config.validate().map_err(bad_range)?;
+                Architecture::GctNet(config)
+            }
+            Some("oanet") => {
+                let config: OaNetConfig = serde_json::from_str(config_json).map_err(bad_config)?;
+                config.validate().map_err(bad_range)?;
+                Architecture::OaNet(config)
+            }
             Some(other) => {
                 return Err(WeightsError::UnsupportedArchitecture {
                     file: file.clone(),
                     architecture: other.to_string(),
                 })
             }
-        }
-        let config_json = metadata
-            .get("config")
-            .ok_or_else(|| not_ours("no `config` metadata entry".into()))?;
-        let config: Config = serde_json::from_str(config_json).map_err(|e| {
-            not_ours(format!(
-                "metadata `config` is not a valid configuration: {e}"
-            ))
-        })?;
-        config
-            .validate()
-            .map_err(|source| WeightsError::BadConfig {
-                file: file.clone(),
-                source,
-            })?;
+        };
         let tensors = meta
             .tensors()
             .into_iter()
@@ -156,14 +163,40 @@ impl Weights {
                 header_len,
                 tensors,
                 metadata,
-                config,
+                architecture,
             }),
         })
     }
 
-    /// The architecture configuration stored by the converter.
-    pub fn config(&self) -> &Config {
-        &self.inner.config
+    /// The network the file holds and its configuration, as the converter stored them.
+    pub fn architecture(&self) -> &Architecture {
+        &self.inner.architecture
+    }
+
+    /// The GCT-Net configuration stored by the converter; an error naming the file for a
+    /// checkpoint of another architecture ([`Weights::architecture`] gives every one).
+    pub fn config(&self) -> Result<&Config, WeightsError> {
+        match &self.inner.architecture {
+            Architecture::GctNet(config) => Ok(config),
+            other => Err(self.wrong_architecture("GCT-Net", other)),
+        }
+    }
+
+    /// The OANet configuration stored by the converter; an error naming the file for a
+    /// checkpoint of another architecture.
+    pub fn oanet_config(&self) -> Result<&OaNetConfig, WeightsError> {
+        match &self.inner.architecture {
+            Architecture::OaNet(config) => Ok(config),
+            other => Err(self.wrong_architecture("OANet", other)),
+        }
+    }
+
+    fn wrong_architecture(&self, expected: &'static str, found: &Architecture) -> WeightsError {
+        WeightsError::WrongArchitecture {
+            file: self.inner.file.clone(),
+            expected,
+            found: found.title(),
+        }
     }
 
     /// All metadata entries (format, config, source checksum, epoch, ...).

@@ -39,7 +39,11 @@ fn minimum_number_of_points() {
     assert_eq!(p.min_points(), 32);
     p.prune(&scene(0, 32)).expect("32 points run");
     match p.prune(&scene(0, 31)) {
-        Err(Error::Input(InputError::TooFewPoints { got: 31, min: 32 })) => {}
+        Err(Error::Input(InputError::TooFewPoints {
+            got: 31,
+            min: 32,
+            architecture: "GCT-Net",
+        })) => {}
         other => panic!("expected TooFewPoints, got {other:?}"),
     }
 }
@@ -104,7 +108,8 @@ fn every_input_form_gives_the_same_result() {
         })
         .collect();
     let from_px = p.prune_pixels(&px, &k1, &k2).expect("pixels");
-    assert!(common::rel_err(from_px.network.w0(), base.network.w0()) < 1e-9);
+    let w0 = |p: &gctnet::Pruned| p.network.w0().expect("GCT-Net").to_vec();
+    assert!(common::rel_err(&w0(&from_px), &w0(&base)) < 1e-9);
 
     let mismatched = p.prune(&(p1.as_slice(), &p2[..100]));
     assert!(

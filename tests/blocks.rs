@@ -154,7 +154,7 @@ macro_rules! block_checks {
                 check.close(&name("gsg.cv"), gsg.conv_group2.cluster(&guide));
                 let cq = g.tensor(&name("gsg.cq"), &[B, c, m2]);
                 let cv = g.tensor(&name("gsg.cv"), &[B, c, m2]);
-                check.close(&name("gsg.side"), gsg.side(&cq));
+                check.close(&name("gsg.side"), gsg.side.forward(&cq));
                 let rows = |t: &Tensor| t.transpose(1, 2).and_then(|t| t.contiguous());
                 check.close(
                     &name("gsg.transformer"),

@@ -13,7 +13,7 @@ fn f16_tensors_are_the_f32_ones_rounded() {
     let w32 = Weights::open(common::fixture("gctnet-random.safetensors")).expect("f32 fixture");
     let w16 = Weights::open(common::fixture("gctnet-random-f16.safetensors")).expect("f16 fixture");
     assert_eq!(w32.tensor_names(), w16.tensor_names());
-    assert_eq!(w32.config(), w16.config());
+    assert_eq!(w32.architecture(), w16.architecture());
     for key in w32.tensor_names() {
         let a = w32.raw_tensor(&key).expect("read").expect("present");
         let b = w16.raw_tensor(&key).expect("read").expect("present");
@@ -119,7 +119,7 @@ fn bf16_weights_load_and_run() {
         .expect("read")
         .expect("present");
     assert_eq!(gamma.dtype(), DType::BF16);
-    let cfg = w.config().clone();
+    let cfg = w.config().expect("a GCT-Net checkpoint").clone();
     let net = w
         .build(DType::F32, |vb| gctnet::GctNet::new(vb, &cfg))
         .expect("builds in f32");

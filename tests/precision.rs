@@ -92,7 +92,7 @@ fn reference() -> (Tensor, Outcome) {
 /// The random-weight fixture in f32, with bf16 products on `kernel` when given.
 fn fixture_net(kernel: Option<(Bf16Kernel, Terms)>) -> GctNet {
     let weights = Weights::open(fixture("gctnet-random.safetensors")).expect("fixture");
-    let cfg = weights.config().clone();
+    let cfg = weights.config().expect("a GCT-Net checkpoint").clone();
     weights
         .build(DType::F32, |vb| match kernel {
             Some((k, t)) => GctNet::with_bf16_products(vb, &cfg, k, t),

@@ -36,14 +36,14 @@ fn rewrite(
 
 fn build(path: &Path) -> Result<GctNet, Error> {
     let w = Weights::open(path)?;
-    let cfg = w.config().clone();
+    let cfg = w.config().expect("a GCT-Net checkpoint").clone();
     w.build(DType::F32, |vb| GctNet::new(vb, &cfg))
 }
 
 #[test]
 fn fixture_loads_and_every_tensor_is_used() {
     let w = Weights::open(common::fixture("gctnet-random.safetensors")).expect("opens");
-    assert_eq!(w.config(), &gctnet::Config::default());
+    assert_eq!(w.config().expect("GCT-Net"), &gctnet::Config::default());
     assert_eq!(w.metadata()["format"], "gctnet");
     build(&common::fixture("gctnet-random.safetensors")).expect("builds");
 }
@@ -177,21 +177,30 @@ fn file_without_gctnet_metadata_is_refused() {
 
 /// An OANet file from the converter (`testdata/oanet-model/`) is refused by its
 /// architecture, not by the GCT-Net configuration it lacks; `gctnet` is GCT-Net's own.
+/// An OANet file opens as OANet, and asking it for GCT-Net's configuration names the file
+/// and both architectures; an architecture this engine does not run is refused by name,
+/// and `gctnet` is GCT-Net.
 #[test]
-fn another_architecture_is_refused_by_name() {
+fn the_architecture_entry_selects_the_network() {
     let path = common::testdata().join("oanet-model/plain.safetensors");
-    let err = Weights::open(&path).unwrap_err();
-    assert!(
-        matches!(&err, WeightsError::UnsupportedArchitecture { architecture, .. } if architecture == "oanet"),
-        "{err:?}"
-    );
+    let oanet = Weights::open(&path).unwrap_or_else(|e| panic!("{e}"));
+    let mut want = gctnet::OaNetConfig::default();
+    (want.channels, want.clusters) = (32, 16);
+    assert_eq!(oanet.architecture(), &gctnet::Architecture::OaNet(want));
+    let err = oanet.config().unwrap_err();
     assert_eq!(
         err.to_string(),
-        format!(
-            "{}: an oanet checkpoint (metadata `architecture`); this engine runs GCT-Net checkpoints only",
-            path.display()
-        )
+        format!("{}: holds an OANet checkpoint, not GCT-Net", path.display())
     );
+    let path = rewrite(|_, m| {
+        m.insert("architecture".into(), "clnet".into());
+    });
+    let err = Weights::open(&path).unwrap_err();
+    assert!(
+        matches!(&err, WeightsError::UnsupportedArchitecture { architecture, .. } if architecture == "clnet"),
+        "{err:?}"
+    );
+    assert!(err.to_string().contains("a `clnet` checkpoint"), "{err}");
     let path = rewrite(|_, m| {
         m.insert("architecture".into(), "gctnet".into());
     });
@@ -272,21 +281,22 @@ fn fundamental_mode_is_read_from_the_config_and_absent_means_e_mode() {
         stored.get("fundamental").is_none(),
         "the fixture predates the key"
     );
-    assert!(!fixture.config().fundamental);
+    assert!(!fixture.config().expect("GCT-Net").fundamental);
 
     let path = with_config("fundamental", serde_json::json!(true));
     let w = Weights::open(&path).expect("opens");
-    assert!(w.config().fundamental);
+    assert!(w.config().expect("GCT-Net").fundamental);
     let mut fundamental = gctnet::Config::default();
     fundamental.fundamental = true;
-    assert_eq!(w.config(), &fundamental);
-    let cfg = w.config().clone();
+    assert_eq!(w.config().expect("GCT-Net"), &fundamental);
+    let cfg = w.config().expect("a GCT-Net checkpoint").clone();
     w.build(DType::F32, |vb| GctNet::new(vb, &cfg))
         .expect("the same tensors build the same network");
     assert!(
         !Weights::open(with_config("fundamental", serde_json::json!(false)))
             .expect("opens")
             .config()
+            .expect("GCT-Net")
             .fundamental
     );
 
@@ -353,7 +363,7 @@ fn weights_are_read_not_mapped() {
     let path = temp_file(&fixture_bytes());
     let w = Weights::open(&path).expect("opens");
     std::fs::write(&path, b"").expect("truncate");
-    let cfg = w.config().clone();
+    let cfg = w.config().expect("a GCT-Net checkpoint").clone();
     w.build(DType::F32, |vb| GctNet::new(vb, &cfg))
         .expect("builds from the bytes read at open");
 }

@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::constants::MIN_DISTINCT_POINTS;
 use crate::error::ConfigError;
 
 /// The architecture hyper-parameters, as the converter records them in the weights file's
@@ -191,5 +192,158 @@ impl Config {
             }
         }
         hi
+    }
+}
+
+/// OANet's hyper-parameters (docs/oanet.md, "Configuration"), as the converter records
+/// them in the weights file's `config` entry (read from the tensor shapes: OANet's
+/// checkpoints store none). The defaults are OANet's published models'.
+/// `#[non_exhaustive]`: build one from [`OaNetConfig::default`] and set its fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+#[non_exhaustive]
+pub struct OaNetConfig {
+    /// Feature channels `C`.
+    pub channels: usize,
+    /// Twice the blocks in each of a stage's three groups (`l1_1`, `l2`, `l1_2`).
+    pub stage_depth: usize,
+    /// Clusters `M` of DiffPool, DiffUnpool and the Order-Aware filters.
+    pub clusters: usize,
+    /// Stages after the first (`weights_iter.0` ...), OANet's `iter_num`.
+    pub iterations: usize,
+    /// Channels appended to each correspondence: the ratio-test value, then the mutual
+    /// check (0, 1 or 2; docs/oanet.md, "Side channels").
+    pub side_channels: usize,
+    /// Trained in fundamental-matrix mode (OANet's `use_fundamental`): the same network on
+    /// pixels normalised per image, its eight-point step giving `F_n` (as
+    /// [`Config::fundamental`]).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub fundamental: bool,
+}
+
+impl Default for OaNetConfig {
+    fn default() -> Self {
+        Self {
+            channels: 128,
+            stage_depth: 6,
+            clusters: 500,
+            iterations: 1,
+            side_channels: 0,
+            fundamental: false,
+        }
+    }
+}
+
+/// The most side channels an OANet takes: the ratio test and the mutual check.
+pub const MAX_SIDE_CHANNELS: usize = 2;
+
+impl OaNetConfig {
+    /// Blocks in each group of a stage.
+    pub fn blocks(&self) -> usize {
+        self.stage_depth / 2
+    }
+
+    /// Input channels of stage `stage` (0 is `weights_init`): the coordinates and side
+    /// channels, and for every later stage the previous stage's residual and weight.
+    pub fn input_channels(&self, stage: usize) -> usize {
+        4 + self.side_channels + if stage > 0 { 2 } else { 0 }
+    }
+
+    /// The smallest N the network accepts: every correspondence reaches the eight-point
+    /// step, which needs 8.
+    pub fn min_points(&self) -> usize {
+        MIN_DISTINCT_POINTS
+    }
+
+    /// Checks every value's range, naming the key at fault.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let fail = |key: &'static str, value: usize, reason: String| {
+            Err(ConfigError {
+                key,
+                value: value.to_string(),
+                reason,
+            })
+        };
+        for (key, v) in [("channels", self.channels), ("clusters", self.clusters)] {
+            if !(1..=MAX_CONFIG_COUNT).contains(&v) {
+                return fail(key, v, format!("must lie in 1..={MAX_CONFIG_COUNT}"));
+            }
+        }
+        let d = self.stage_depth;
+        if d < 2 || d % 2 == 1 || d > MAX_CONFIG_COUNT {
+            return fail(
+                "stage_depth",
+                d,
+                format!("must be even, in 2..={MAX_CONFIG_COUNT} (twice the blocks per group)"),
+            );
+        }
+        if self.iterations > MAX_CONFIG_COUNT {
+            return fail(
+                "iterations",
+                self.iterations,
+                format!("must lie in 0..={MAX_CONFIG_COUNT}"),
+            );
+        }
+        if self.side_channels > MAX_SIDE_CHANNELS {
+            return fail(
+                "side_channels",
+                self.side_channels,
+                "must be 0, 1 or 2 (ratio test, mutual check)".into(),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// Which network of the family a weights file holds, with its hyper-parameters: the
+/// converter's `architecture` metadata entry (absent for GCT-Net) and its `config`.
+#[derive(Debug, Clone, PartialEq)]
+#[non_exhaustive]
+pub enum Architecture {
+    /// GCT-Net (Guo et al., AAAI 2024).
+    GctNet(Config),
+    /// OANet (Zhang et al., ICCV 2019; docs/oanet.md).
+    OaNet(OaNetConfig),
+}
+
+impl Architecture {
+    /// The metadata's name for it: `gctnet`, `oanet`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Architecture::GctNet(_) => "gctnet",
+            Architecture::OaNet(_) => "oanet",
+        }
+    }
+
+    /// The network's name as its paper writes it: `GCT-Net`, `OANet`.
+    pub fn title(&self) -> &'static str {
+        match self {
+            Architecture::GctNet(_) => "GCT-Net",
+            Architecture::OaNet(_) => "OANet",
+        }
+    }
+
+    /// The smallest number of correspondences the network accepts.
+    pub fn min_points(&self) -> usize {
+        match self {
+            Architecture::GctNet(c) => c.min_points(),
+            Architecture::OaNet(c) => c.min_points(),
+        }
+    }
+
+    /// Whether the checkpoint was trained in fundamental-matrix mode.
+    pub fn fundamental(&self) -> bool {
+        match self {
+            Architecture::GctNet(c) => c.fundamental,
+            Architecture::OaNet(c) => c.fundamental,
+        }
+    }
+
+    /// Channels the network reads after each correspondence's four coordinates.
+    pub fn side_channels(&self) -> usize {
+        match self {
+            Architecture::GctNet(_) => 0,
+            Architecture::OaNet(c) => c.side_channels,
+        }
     }
 }

@@ -41,12 +41,13 @@ pub(crate) fn geometric_step(
         }
     }
     Ok(ForwardOutput {
-        logits: [s0.w0, s0.w1, s1.w0, s1.w1],
-        keep: [s0.keep, s1.keep],
-        sample: [s0.sample, s1.sample],
-        w2,
+        logits: vec![s0.w0, s0.w1, s1.w0, s1.w1],
+        keep: vec![s0.keep, s1.keep],
+        sample: vec![s0.sample, s1.sample],
+        w2: Some(w2),
         essential,
         epipolar_distance,
+        stage_essential: Vec::new(),
     })
 }
 
@@ -131,8 +132,8 @@ pub fn verify(x: &Tensor, essential: &[Option<Matrix3<f64>>]) -> Result<Vec<Opti
         .collect())
 }
 
-/// `[B, N, 4]` -> per pair, its correspondences in f64.
-fn rows4(x: &Tensor) -> CandleResult<Vec<Vec<Correspondence>>> {
+/// `[B, N, 4 + S]` -> per pair, its correspondences (the first four columns) in f64.
+pub(crate) fn rows4(x: &Tensor) -> CandleResult<Vec<Vec<Correspondence>>> {
     let v = x.to_dtype(DType::F64)?.to_vec3::<f64>()?;
     Ok(v.into_iter()
         .map(|pair| pair.into_iter().map(|r| [r[0], r[1], r[2], r[3]]).collect())
@@ -141,4 +142,138 @@ fn rows4(x: &Tensor) -> CandleResult<Vec<Vec<Correspondence>>> {
 
 fn row_major(e: &Matrix3<f64>) -> impl Iterator<Item = f64> + '_ {
     (0..3).flat_map(move |i| (0..3).map(move |j| e[(i, j)]))
+}
+
+/// One OANet stage's geometry for one pair, on the host in f64 (docs/oanet.md, "Weighted
+/// eight-point" and "Residual"): the weights `relu(tanh(logits))`, their system `A`, E
+/// from it, and the residual of every correspondence.
+pub(crate) struct OaNetStep {
+    /// `relu(tanh(logits))`, `[N]`.
+    pub weights: Vec<f64>,
+    /// `A = X^T (w X)`.
+    pub system: nalgebra::SMatrix<f64, 9, 9>,
+    /// The eigenvector of A's smallest eigenvalue (unit norm); the next stage's residual
+    /// is measured against it even where every weight is zero, as OANet computes it.
+    pub essential: Matrix3<f64>,
+    /// Whether any weight is non-zero: without one the stage has no E of its own.
+    pub any_weight: bool,
+    /// The symmetric epipolar distance of every correspondence to `essential`.
+    pub residual: Vec<f64>,
+}
+
+impl OaNetStep {
+    /// The stage's E as the outputs report it: `None` where every weight is zero.
+    pub fn reported(&self) -> Option<Matrix3<f64>> {
+        self.any_weight.then_some(self.essential)
+    }
+}
+
+/// [`OaNetStep`] of pair `pair`'s correspondences `corr` and one stage's `logits`.
+pub(crate) fn oanet_step(
+    corr: &[Correspondence],
+    logits: &[f64],
+    pair: usize,
+) -> Result<OaNetStep> {
+    let weights: Vec<f64> = logits.iter().map(|&z| z.tanh().max(0.0)).collect();
+    let system = geometry::eight_point_system(corr, &weights);
+    let essential =
+        geometry::solve_eight_point_system(&system).map_err(|source| Error::Geometry {
+            pair,
+            stage: GeometryStage::EightPoint,
+            source,
+        })?;
+    let residual = geometry::symmetric_epipolar_distance(corr, &essential);
+    Ok(OaNetStep {
+        any_weight: weights.iter().any(|&w| w > 0.0),
+        weights,
+        system,
+        essential,
+        residual,
+    })
+}
+
+/// Records one OANet stage's geometry of every pair under the golden names
+/// (`eight_point.weights [B, N]`, `eight_point.A [B, 9, 9]`, `E [B, 9]`, `residual
+/// [B, N]`), in the trace's scope.
+pub(crate) fn record_oanet_steps(steps: &[&OaNetStep], trace: &Trace) -> Result<()> {
+    if !trace.is_on() {
+        return Ok(());
+    }
+    let (b, n) = (steps.len(), steps.first().map_or(0, |s| s.weights.len()));
+    let cpu = &candle_core::Device::Cpu;
+    let flat =
+        |f: &dyn Fn(&OaNetStep) -> Vec<f64>| steps.iter().flat_map(|s| f(s)).collect::<Vec<f64>>();
+    trace.record(
+        "eight_point.weights",
+        &Tensor::from_vec(flat(&|s| s.weights.clone()), (b, n), cpu)?,
+    );
+    // nalgebra is column-major; A is symmetric, so either order is row-major.
+    trace.record(
+        "eight_point.A",
+        &Tensor::from_vec(
+            flat(&|s| s.system.iter().copied().collect()),
+            (b, 9, 9),
+            cpu,
+        )?,
+    );
+    trace.record(
+        "E",
+        &Tensor::from_vec(flat(&|s| row_major(&s.essential).collect()), (b, 9), cpu)?,
+    );
+    trace.record(
+        "residual",
+        &Tensor::from_vec(flat(&|s| s.residual.clone()), (b, n), cpu)?,
+    );
+    Ok(())
+}
+
+/// Records the input under the golden names: `xs [B, 1, N, 4]` and, with side channels,
+/// `sides [B, N, S]`.
+pub(crate) fn record_oanet_input(x: &Tensor, trace: &Trace) -> CandleResult<()> {
+    if trace.is_on() {
+        let (b, n, width) = x.dims3()?;
+        let x = x.to_dtype(DType::F64)?;
+        trace.record("xs", &x.narrow(2, 0, 4)?.reshape((b, 1, n, 4))?);
+        if width > 4 {
+            trace.record("sides", &x.narrow(2, 4, width - 4)?.contiguous()?);
+        }
+    }
+    Ok(())
+}
+
+/// The [`ForwardOutput`] of every pair's stages (`[pair][stage]`), as both backends
+/// assemble it: each stage's logits `[B, N]`, the last stage's E and residual as the
+/// outputs, the earlier stages' E beside them.
+pub(crate) fn oanet_stage_outputs(
+    pairs: Vec<Vec<(Vec<f64>, OaNetStep)>>,
+    dtype: DType,
+) -> Result<ForwardOutput> {
+    let device = &candle_core::Device::Cpu;
+    let (b, stages) = (pairs.len(), pairs.first().map_or(0, Vec::len));
+    let n = pairs
+        .first()
+        .and_then(|p| p.first())
+        .map_or(0, |(l, _)| l.len());
+    let logits = (0..stages)
+        .map(|s| {
+            let flat: Vec<f64> = pairs.iter().flat_map(|p| p[s].0.iter().copied()).collect();
+            Tensor::from_vec(flat, (b, n), device)?.to_dtype(dtype)
+        })
+        .collect::<CandleResult<Vec<_>>>()?;
+    let reported = |s: usize| -> Vec<_> { pairs.iter().map(|p| p[s].1.reported()).collect() };
+    let last = stages.saturating_sub(1);
+    let essential = reported(last);
+    let epipolar_distance = pairs
+        .iter()
+        .map(|p| p[last].1.reported().map(|_| p[last].1.residual.clone()))
+        .collect();
+    Ok(ForwardOutput {
+        logits,
+        keep: Vec::new(),
+        sample: Vec::new(),
+        w2: None,
+        essential,
+        epipolar_distance,
+        stage_essential: (0..last).map(reported).collect(),
+    })
 }

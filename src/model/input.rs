@@ -5,7 +5,7 @@
 
 use candle_core::{DType, Tensor};
 
-use super::config::Config;
+use super::config::Architecture;
 use super::constants::{MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 use crate::error::{InputError, Result};
 
@@ -58,14 +58,23 @@ pub fn degeneracy(rows: &[f64]) -> Option<String> {
     None
 }
 
-/// Checks a network input `x [B, N, 4]` for a network of `config` computing in `dtype`:
-/// at least one pair, float, enough points, all finite and (in f32) within f32's range,
+/// Checks a network input `x [B, N, 4 + S]` (the coordinates, then the architecture's `S`
+/// side channels) for a network of `architecture` computing in `dtype`: at least one
+/// pair, float, enough points, all finite and (in f32) within f32's range, coordinates
 /// camera-normalised in magnitude ([`PIXEL_LIKE_MAGNITUDE`]), and not degenerate
 /// ([`degeneracy`]).
-pub(crate) fn validate_input(config: &Config, dtype: DType, x: &Tensor) -> Result<()> {
+pub(crate) fn validate_input(architecture: &Architecture, dtype: DType, x: &Tensor) -> Result<()> {
     let dims = x.dims();
-    if dims.len() != 3 || dims[2] != 4 {
-        return Err(InputError::BadShape(dims.to_vec()).into());
+    let side_channels = architecture.side_channels();
+    if dims.len() != 3 || dims[2] != 4 + side_channels {
+        return Err(match side_channels {
+            0 => InputError::BadShape(dims.to_vec()),
+            s => InputError::BadSideChannels {
+                shape: dims.to_vec(),
+                side_channels: s,
+            },
+        }
+        .into());
     }
     if dims[0] == 0 {
         return Err(InputError::EmptyBatch.into());
@@ -73,13 +82,19 @@ pub(crate) fn validate_input(config: &Config, dtype: DType, x: &Tensor) -> Resul
     if !matches!(x.dtype(), DType::F32 | DType::F64) {
         return Err(InputError::BadDtype(format!("{:?}", x.dtype())).into());
     }
-    let min = config.min_points();
+    let min = architecture.min_points();
     if dims[1] < min {
-        return Err(InputError::TooFewPoints { got: dims[1], min }.into());
+        return Err(InputError::TooFewPoints {
+            got: dims[1],
+            min,
+            architecture: architecture.title(),
+        }
+        .into());
     }
     let values = x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>()?;
-    let per_pair = dims[1] * 4;
-    let at = |i: usize| (i / per_pair, (i % per_pair) / 4, values[i]);
+    let width = dims[2];
+    let per_pair = dims[1] * width;
+    let at = |i: usize| (i / per_pair, (i % per_pair) / width, values[i]);
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
         let (pair, index, value) = at(i);
         return Err(InputError::NonFinite { pair, index, value }.into());
@@ -91,6 +106,16 @@ pub(crate) fn validate_input(config: &Config, dtype: DType, x: &Tensor) -> Resul
         }
     }
     for (pair, rows) in values.chunks_exact(per_pair).enumerate() {
+        let coordinates: Vec<f64>;
+        let rows = if side_channels == 0 {
+            rows
+        } else {
+            coordinates = rows
+                .chunks_exact(width)
+                .flat_map(|r| r[..4].iter().copied())
+                .collect();
+            &coordinates
+        };
         let (i, value) = rows
             .iter()
             .enumerate()

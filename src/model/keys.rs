@@ -114,7 +114,8 @@ impl<'a> Interaction<'a> {
     }
 }
 
-/// A `conv_group`: `0` IN, `1` BN, `2` ReLU, `3` conv.
+/// A pre-activation unit (IN, BN, ReLU, conv) at entries `bn` and `conv` of a sequence;
+/// a `conv_group` is one at `1` and `3` (`0` IN, `2` ReLU).
 pub struct ConvGroup<'a> {
     pub bn: VarBuilder<'a>,
     pub conv: VarBuilder<'a>,
@@ -122,9 +123,36 @@ pub struct ConvGroup<'a> {
 
 impl<'a> ConvGroup<'a> {
     pub fn new(vb: &VarBuilder<'a>) -> Self {
+        Self::at(vb, 1, 3)
+    }
+
+    /// Entries `bn` and `conv` of the sequence at `seq`.
+    pub fn at(seq: &VarBuilder<'a>, bn: usize, conv: usize) -> Self {
         Self {
-            bn: vb.pp(1),
-            conv: vb.pp(3),
+            bn: seq.pp(bn),
+            conv: seq.pp(conv),
+        }
+    }
+}
+
+/// The Order-Aware filter (OANet's `OAFilter`, GCGT's side path): `conv1` = IN, BN,
+/// ReLU, conv, transpose; `conv2` = BN, ReLU, conv over the clusters; `conv3` =
+/// transpose, IN, BN, ReLU, conv.
+pub struct OaFilter<'a> {
+    pub conv1: ConvGroup<'a>,
+    pub conv2_bn: VarBuilder<'a>,
+    pub conv2_conv: VarBuilder<'a>,
+    pub conv3: ConvGroup<'a>,
+}
+
+impl<'a> OaFilter<'a> {
+    pub fn new(vb: &VarBuilder<'a>) -> Self {
+        let conv2 = vb.pp("conv2");
+        Self {
+            conv1: ConvGroup::at(&vb.pp("conv1"), 1, 3),
+            conv2_bn: conv2.pp(0),
+            conv2_conv: conv2.pp(2),
+            conv3: ConvGroup::at(&vb.pp("conv3"), 2, 4),
         }
     }
 }
@@ -205,38 +233,27 @@ impl<'a> TransformerLayer<'a> {
     }
 }
 
-/// GCGT (`ds_*.gsg`): the transformer layer, three `conv_group`s, the side path's
-/// `conv1` (IN, BN, ReLU, conv), `conv2` (BN, ReLU, conv over clusters) and `conv3` (IN,
-/// BN, ReLU, conv), and two AFFs.
+/// GCGT (`ds_*.gsg`): the transformer layer, three `conv_group`s, the side path (an
+/// Order-Aware filter whose `conv1`, `conv2`, `conv3` sit at the block's top level), and
+/// two AFFs.
 pub struct Gcgt<'a> {
     pub transformer: VarBuilder<'a>,
     pub conv_group1: VarBuilder<'a>,
     pub conv_group2: VarBuilder<'a>,
     pub conv_group3: VarBuilder<'a>,
-    pub conv1_bn: VarBuilder<'a>,
-    pub conv1_conv: VarBuilder<'a>,
-    pub conv2_bn: VarBuilder<'a>,
-    pub conv2_conv: VarBuilder<'a>,
-    pub conv3_bn: VarBuilder<'a>,
-    pub conv3_conv: VarBuilder<'a>,
+    pub side: VarBuilder<'a>,
     pub aff1: VarBuilder<'a>,
     pub aff2: VarBuilder<'a>,
 }
 
 impl<'a> Gcgt<'a> {
     pub fn new(vb: &VarBuilder<'a>) -> Self {
-        let (conv1, conv2, conv3) = (vb.pp("conv1"), vb.pp("conv2"), vb.pp("conv3"));
         Self {
             transformer: vb.pp("transformer"),
             conv_group1: vb.pp("conv_group1"),
             conv_group2: vb.pp("conv_group2"),
             conv_group3: vb.pp("conv_group3"),
-            conv1_bn: conv1.pp(1),
-            conv1_conv: conv1.pp(3),
-            conv2_bn: conv2.pp(0),
-            conv2_conv: conv2.pp(2),
-            conv3_bn: conv3.pp(2),
-            conv3_conv: conv3.pp(4),
+            side: vb.clone(),
             aff1: vb.pp("aff1"),
             aff2: vb.pp("aff2"),
         }
@@ -283,5 +300,68 @@ impl<'a> GctNet<'a> {
             ds_1: vb.pp("ds_1"),
             linear: vb.pp("linear"),
         }
+    }
+}
+
+/// OANet's PointCN (docs/oanet.md, "PointCN"): `conv` = two pre-activation units (IN,
+/// BN `1`, ReLU, conv `3`; IN, BN `5`, ReLU, conv `7`), and the shortcut conv `shot_cut`
+/// where the channel count changes.
+pub struct PointCn<'a> {
+    pub first: ConvGroup<'a>,
+    pub second: ConvGroup<'a>,
+    pub shot_cut: VarBuilder<'a>,
+}
+
+impl<'a> PointCn<'a> {
+    pub fn new(vb: &VarBuilder<'a>) -> Self {
+        let conv = vb.pp("conv");
+        Self {
+            first: ConvGroup::at(&conv, 1, 3),
+            second: ConvGroup::at(&conv, 5, 7),
+            shot_cut: vb.pp("shot_cut"),
+        }
+    }
+}
+
+/// One OANet stage (`weights_init`, `weights_iter.{i}`; docs/oanet.md, "Stage"): `conv1`,
+/// the pooling `down1.conv` and unpooling `up1.conv` (`conv_group`s), the groups `l1_1`,
+/// `l2`, `l1_2` (block `i` under `i`), and the logit head `output`.
+pub struct OanBlock<'a> {
+    pub conv1: VarBuilder<'a>,
+    pub down1: VarBuilder<'a>,
+    pub up1: VarBuilder<'a>,
+    pub l1_1: VarBuilder<'a>,
+    pub l2: VarBuilder<'a>,
+    pub l1_2: VarBuilder<'a>,
+    pub output: VarBuilder<'a>,
+}
+
+impl<'a> OanBlock<'a> {
+    pub fn new(vb: &VarBuilder<'a>) -> Self {
+        Self {
+            conv1: vb.pp("conv1"),
+            down1: vb.pp("down1").pp("conv"),
+            up1: vb.pp("up1").pp("conv"),
+            l1_1: vb.pp("l1_1"),
+            l2: vb.pp("l2"),
+            l1_2: vb.pp("l1_2"),
+            output: vb.pp("output"),
+        }
+    }
+}
+
+/// The OANet stage prefixes: `weights_init`, then `weights_iter.{i}`.
+pub fn oanet_stage<'a>(vb: &VarBuilder<'a>, stage: usize) -> VarBuilder<'a> {
+    match stage {
+        0 => vb.pp("weights_init"),
+        i => vb.pp("weights_iter").pp(i - 1),
+    }
+}
+
+/// The trace and key prefix of OANet stage `stage`.
+pub fn oanet_stage_name(stage: usize) -> String {
+    match stage {
+        0 => "weights_init".into(),
+        i => format!("weights_iter.{}", i - 1),
     }
 }

@@ -1,7 +1,8 @@
 //! GCT-Net, block by block as `docs/architecture.md` describes it (Guo et al., "Graph Context
-//! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), in two
-//! backends with one set of names, side by side with the same files (`nn`, `layers`,
-//! `gcet`, `gcgt`, `ds_block`, `gctnet`):
+//! Transformation Learning for Progressive Correspondence Pruning", AAAI 2024), and OANet
+//! (Zhang et al., ICCV 2019; `docs/oanet.md`), in two backends with one set of names, side
+//! by side with the same files (`nn`, `layers`, `gcet`, `gcgt`, `ds_block`, `gctnet`,
+//! `oanet`):
 //!
 //! - [`candle`]: the forward graph in candle ops, on any candle device (CPU, CUDA, Metal);
 //!   the architecture-shaped page to read first.
@@ -9,8 +10,8 @@
 //!   (grouped by operation), with candle as the loader and the container of inputs and
 //!   outputs; the fastest on a CPU and the default ([`GctNet`] is its network).
 //!
-//! This module holds what both share, one file per concern: the configuration
-//! ([`Config`]), the checks every input passes ([`degeneracy`] and the rest of `input`),
+//! This module holds what both share, one file per concern: the configurations
+//! ([`Config`], [`OaNetConfig`], and [`Architecture`], which of them a file holds), the checks every input passes ([`degeneracy`] and the rest of `input`),
 //! the checkpoint's key paths (`keys`), batch-norm folding (`batch_norm`), parameters
 //! read on the host (`host`), the constants (`constants`), the output types
 //! ([`ForwardOutput`], [`DsOutput`]), the geometric step after the network
@@ -38,13 +39,15 @@ mod keys;
 mod output;
 mod trace;
 
-pub use config::{Config, MAX_CONFIG_COUNT, MAX_POINTS};
+pub use config::{
+    Architecture, Config, OaNetConfig, MAX_CONFIG_COUNT, MAX_POINTS, MAX_SIDE_CHANNELS,
+};
 pub use constants::{MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 pub use fundamental::{
     normalise_pixel_pairs, unnormalise_fundamental, ImageTransforms, NormalisedPair,
 };
 pub use fused::kernels::{amx_available, keep_freed_memory, Bf16Kernel, Terms};
-pub use fused::GctNet;
+pub use fused::{GctNet, OaNet};
 pub use input::degeneracy;
 pub use output::{DsOutput, ForwardOutput};
 pub use trace::Trace;

@@ -120,11 +120,11 @@ impl Trace {
     /// Runs `f` for each of `b` pairs. When recording, each pair records into its own
     /// sink under this scope, and every name is then stacked over the pairs (axis 0) into
     /// this trace, so the names and batch layout are those of a batched forward.
-    pub(crate) fn per_pair<R>(
+    pub(crate) fn per_pair<R, E: From<candle_core::Error>>(
         &self,
         b: usize,
-        mut f: impl FnMut(usize, &Trace) -> Result<R>,
-    ) -> Result<Vec<R>> {
+        mut f: impl FnMut(usize, &Trace) -> std::result::Result<R, E>,
+    ) -> std::result::Result<Vec<R>, E> {
         let Some(sink) = &self.sink else {
             return (0..b).map(|p| f(p, self)).collect();
         };
@@ -156,11 +156,11 @@ impl Trace {
 
     /// [`Trace::per_pair`], with the pairs run in parallel when nothing is recorded (a
     /// batch of pairs shares no state; each pair's kernels still split over the pool).
-    pub(crate) fn per_pair_par<R: Send>(
+    pub(crate) fn per_pair_par<R: Send, E: From<candle_core::Error> + Send>(
         &self,
         b: usize,
-        f: impl Fn(usize, &Trace) -> Result<R> + Sync,
-    ) -> Result<Vec<R>> {
+        f: impl Fn(usize, &Trace) -> std::result::Result<R, E> + Sync,
+    ) -> std::result::Result<Vec<R>, E> {
         use rayon::prelude::*;
         if self.is_on() || self.clock.is_some() || b < 2 {
             return self.per_pair(b, f);

@@ -113,7 +113,7 @@ pub fn fixture(name: &str) -> PathBuf {
 
 pub fn load_net(file: &str, dtype: DType) -> GctNet {
     let weights = Weights::open(fixture(file)).unwrap_or_else(|e| panic!("{e}"));
-    let cfg = weights.config().clone();
+    let cfg = weights.config().expect("a GCT-Net checkpoint").clone();
     weights
         .build(dtype, |vb| GctNet::new(vb, &cfg))
         .unwrap_or_else(|e| panic!("{e}"))
@@ -139,7 +139,16 @@ pub fn backend_name(b: &Backend) -> String {
 
 /// A fixture network on `backend`.
 pub fn load_network(file: &str, dtype: DType, backend: &Backend) -> Network {
-    let weights = Weights::open(fixture(file)).unwrap_or_else(|e| panic!("{e}"));
+    load_network_from(fixture(file), dtype, backend)
+}
+
+/// The network of the weights file `path` (any architecture) on `backend`.
+pub fn load_network_from(
+    path: impl AsRef<std::path::Path>,
+    dtype: DType,
+    backend: &Backend,
+) -> Network {
+    let weights = Weights::open(path).unwrap_or_else(|e| panic!("{e}"));
     let precision = match dtype {
         DType::F32 => Precision::F32,
         DType::F64 => Precision::F64,

@@ -324,8 +324,11 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
     if let Some(ed) = &net.epipolar_distance {
         put("epipolar_distance", f64s(vec![n], ed.clone()));
     }
-    put("w0", f64s(vec![n], net.w0().to_vec()));
-    put("w1", f64s(vec![n], net.w1().to_vec()));
+    for (name, w) in [("w0", net.w0()), ("w1", net.w1())] {
+        if let Some(w) = w {
+            put(name, f64s(vec![n], w.to_vec()));
+        }
+    }
     put("probability", f64s(vec![n], net.probability.clone()));
     if let Some(e) = essential(r) {
         put("essential", f64s(vec![3, 3], flat(&e)));
@@ -333,8 +336,9 @@ pub fn pair_arrays(prefix: &str, p: &PairOutput, out: &mut Vec<(String, Array)>)
     for (i, l) in net.logits.iter().enumerate() {
         put(&format!("stage_logits_{i}"), f64s(vec![l.len()], l.clone()));
     }
-    put("keep_0", i64s(&net.keep[0]));
-    put("keep_1", i64s(&net.keep[1]));
+    for (i, k) in net.keep.iter().enumerate() {
+        put(&format!("keep_{i}"), i64s(k));
+    }
     put("num_inliers", i64s(&[r.num_inliers()]));
     put("time_ms", f64s(vec![1], vec![p.time_ms]));
     if let Some(pose) = r.pose() {

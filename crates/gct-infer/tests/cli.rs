@@ -1094,3 +1094,64 @@ fn outputs_are_the_documented_fields() {
         }
     }
 }
+
+/// An OANet checkpoint runs through `gct-infer` as GCT-Net's does, on both backends: its
+/// stage logits are the library's forward pass, it has no DS-block fields (`w0`, `w1`,
+/// `keep`), and `eval` reports every method on it.
+#[test]
+fn an_oanet_checkpoint_runs_through_the_cli() {
+    let weights = common::testdata().join("oanet-model/plain.safetensors");
+    let weights = weights.to_str().expect("a UTF-8 path");
+    let pairs = motorcycle("pairs.npy");
+    let rows = motorcycle_rows();
+    let n = rows.len() / 4;
+    let x =
+        gctnet::candle_core::Tensor::from_vec(rows, (1, n, 4), &gctnet::candle_core::Device::Cpu)
+            .expect("x");
+    let want = common::load_network_from(
+        weights,
+        gctnet::candle_core::DType::F64,
+        &gctnet::Backend::Fused,
+    )
+    .forward(&x)
+    .unwrap_or_else(|e| panic!("{e}"));
+    for backend in ["fused", "candle"] {
+        let out = json_of(&[
+            &pairs,
+            "--weights",
+            weights,
+            "--dtype",
+            "f64",
+            "--backend",
+            backend,
+        ]);
+        let r = &out["results"][0];
+        let stages = r["stage_logits"].as_array().expect("stage logits");
+        assert_eq!(stages.len(), 2, "{backend}");
+        for (s, logits) in stages.iter().enumerate() {
+            let err = rel_err(&floats(logits), &common::values(&want.logits[s]));
+            assert!(err < 1e-9, "{backend}: stage {s} differs by {err:e}");
+        }
+        assert!(
+            r["w0"].is_null() && r["w1"].is_null(),
+            "{backend}: {}",
+            r["w0"]
+        );
+        assert_eq!(r["keep"], serde_json::json!([]), "{backend}");
+        assert_eq!(floats(&r["probability"]).len(), n);
+    }
+    let o = bin()
+        .args(["eval", "--limit", "2", "--json", "--weights", weights])
+        .arg(common::testdata().join("stereo_pairs"))
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).expect("JSON");
+    let text = summary.to_string();
+    for method in ["network+robust", "network", "robust"] {
+        assert!(
+            text.contains(&format!("\"{method}\"")),
+            "{method} missing: {text}"
+        );
+    }
+}

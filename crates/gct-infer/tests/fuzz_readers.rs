@@ -366,7 +366,7 @@ fn load_weights(bytes: Vec<u8>) -> Outcome {
     let Ok(w) = Weights::from_bytes(bytes, "<fuzz>") else {
         return Outcome::Refused;
     };
-    let cfg = w.config().clone();
+    let cfg = w.config().expect("a GCT-Net checkpoint").clone();
     match w.build(gctnet::candle_core::DType::F32, |vb| {
         gctnet::GctNet::new(vb, &cfg)
     }) {

@@ -104,14 +104,22 @@ pub fn weighted_eight_point(
         });
     }
 
-    let a = eight_point_system(corr, weights);
+    solve_eight_point_system(&eight_point_system(corr, weights))
+}
+
+/// E from an eight-point system `A`: the eigenvector of its smallest eigenvalue (the
+/// first of equal ones), reshaped row-major, unit Frobenius norm, sign as the solver
+/// gives it. Reads `A`'s lower triangle; [`eight_point_system`] builds it exactly
+/// symmetric. A rank-deficient `A` (fewer than eight non-zero weights) still gives one
+/// vector of the null space, as LAPACK's solver does; a non-finite one is an error.
+pub fn solve_eight_point_system(a: &SMatrix<f64, 9, 9>) -> Result<Matrix3<f64>, GeometryError> {
     if a.iter().any(|v| !v.is_finite()) {
         return Err(GeometryError::Degenerate {
             what: "eight-point system overflowed (coordinates or weights too large)".into(),
         });
     }
 
-    let eig = SymmetricEigen::try_new(a, f64::EPSILON, EIGEN_MAX_ITER).ok_or_else(|| {
+    let eig = SymmetricEigen::try_new(*a, f64::EPSILON, EIGEN_MAX_ITER).ok_or_else(|| {
         GeometryError::Degenerate {
             what: "9x9 eigensolver did not converge".into(),
         }

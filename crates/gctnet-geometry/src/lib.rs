@@ -36,7 +36,7 @@ mod svd;
 pub use camera::{normalize_correspondences, Intrinsics};
 pub use eight_point::{
     eight_point_from_logits, eight_point_system, network_weights, project_to_essential,
-    weighted_eight_point,
+    solve_eight_point_system, weighted_eight_point,
 };
 pub use epipolar::{sampson_distance, symmetric_epipolar_distance};
 pub use fundamental::{

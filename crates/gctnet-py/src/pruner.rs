@@ -307,28 +307,29 @@ pub struct PyPruned {
 
 #[pymethods]
 impl PyPruned {
-    /// The four stage logits `(ds_0.w0, ds_0.w1, ds_1.w0, ds_1.w1)`: the first two in
-    /// input order `[N]`, the last two in the order of `keep[0]` `[N/2]`.
+    /// Every stage's logits. GCT-Net: `(ds_0.w0, ds_0.w1, ds_1.w0, ds_1.w1)`, the first
+    /// two in input order `[N]`, the last two in the order of `keep[0]` `[N/2]`. OANet:
+    /// one `[N]` per stage, the last its inlier score.
     #[getter]
     fn logits<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
         let l = &self.inner.network.logits;
         PyTuple::new(py, l.iter().map(|v| PyArray1::from_slice(py, v)))
     }
 
-    /// `ds_0.w0`, per match.
+    /// GCT-Net's `ds_0.w0`, per match; `None` for OANet (see `logits`).
     #[getter]
-    fn w0<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, self.inner.network.w0())
+    fn w0<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<f64>>> {
+        self.inner.network.w0().map(|w| PyArray1::from_slice(py, w))
     }
 
-    /// `ds_0.w1`, per match.
+    /// GCT-Net's `ds_0.w1`, per match; `None` for OANet.
     #[getter]
-    fn w1<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
-        PyArray1::from_slice(py, self.inner.network.w1())
+    fn w1<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray1<f64>>> {
+        self.inner.network.w1().map(|w| PyArray1::from_slice(py, w))
     }
 
     /// The kept indices of each DS block `(keep_0 [N/2], keep_1 [N/4])` (`keep_1`
-    /// indexes `keep_0`).
+    /// indexes `keep_0`); empty for OANet, which keeps every match.
     #[getter]
     fn keep<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
         let k = &self.inner.network.keep;
@@ -341,7 +342,8 @@ impl PyPruned {
         arrays::from_indices(py, &self.inner.network.final_kept())
     }
 
-    /// `sigmoid(w1)`: the first stage's inlier probability, per match.
+    /// The inlier probability per match: the sigmoid of the latest logit that scores
+    /// every match (GCT-Net: `ds_0.w1`; OANet: its last stage).
     #[getter]
     fn probability<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
         PyArray1::from_slice(py, &self.inner.network.probability)

@@ -191,6 +191,27 @@ def test_f64_matches_the_pytorch_reference():
         assert rel(pruned.epipolar_distance, ref.ed[b].numpy()) < 1e-9
 
 
+def test_an_oanet_checkpoint_matches_oanets_own_outputs():
+    """An OANet file (random weights saved by OANet's code, converted) through the same
+    Pruner: every stage's logits and the last E as OANet's code recorded them, no DS-block
+    fields, every match kept."""
+    model = TESTDATA / "oanet-model"
+    xs = np.load(model / "plain-input.npz")["xs"][:, 0]  # [B, N, 4]
+    oanet = np.load(model / "plain-oanet.npz")
+    pruner = gctnet.Pruner(model / "plain.safetensors", precision="f64")
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()
+    for b, pruned in enumerate(pruner.prune_batch(xs)):
+        stages = ["weights_init", "weights_iter.0"]
+        assert len(pruned.logits) == len(stages)
+        for logits, stage in zip(pruned.logits, stages):
+            assert rel(logits, oanet[f"{stage}.logits"][b]) < 1e-9
+        e_ref = oanet["weights_iter.0.E"][b].reshape(3, 3)
+        e = pruned.network_essential * np.sign(np.vdot(pruned.network_essential, e_ref))
+        assert np.abs(e - e_ref).max() < 1e-9
+        assert pruned.w0 is None and pruned.w1 is None and pruned.keep == ()
+        assert np.array_equal(pruned.final_kept, np.arange(xs.shape[1]))
+
+
 def test_one_pruner_shared_by_threads_gives_the_one_thread_results(pruner):
     pairs = [
         stereo_pair(n)["xs"]

@@ -5,10 +5,9 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::ops::softmax_last_dim;
 use candle_nn::{Linear, VarBuilder};
 
-use super::layers::{Aff, ConvGroup};
-use super::nn::{instance_norm, linear, BatchNorm, Conv1x1, LayerNorm};
+use super::layers::{Aff, ConvGroup, OaFilter};
+use super::nn::{linear, LayerNorm};
 use crate::model::config::Config;
-use crate::model::constants::IN_EPS_GROUP;
 use crate::model::keys;
 use crate::model::trace::Trace;
 
@@ -82,12 +81,8 @@ pub struct Gcgt {
     pub conv_group2: ConvGroup,
     /// Recover assignment over all points.
     pub conv_group3: ConvGroup,
-    conv1_bn: BatchNorm,
-    conv1_conv: Conv1x1,
-    conv2_bn: BatchNorm,
-    conv2_conv: Conv1x1,
-    conv3_bn: BatchNorm,
-    conv3_conv: Conv1x1,
+    /// The side path on all points' clusters.
+    pub side: OaFilter,
     /// Fuses the transformer output with the side path.
     pub aff1: Aff,
     /// Fuses the recovered features with the input.
@@ -105,35 +100,10 @@ impl Gcgt {
             conv_group1: group(k.conv_group1)?,
             conv_group2: group(k.conv_group2)?,
             conv_group3: group(k.conv_group3)?,
-            conv1_bn: BatchNorm::new(k.conv1_bn, c)?,
-            conv1_conv: Conv1x1::new(k.conv1_conv, c, c)?,
-            conv2_bn: BatchNorm::new(k.conv2_bn, m)?,
-            conv2_conv: Conv1x1::new(k.conv2_conv, m, m)?,
-            conv3_bn: BatchNorm::new(k.conv3_bn, c)?,
-            conv3_conv: Conv1x1::new(k.conv3_conv, c, c)?,
+            side: OaFilter::new(k.side, c, m)?,
             aff1: Aff::new(k.aff1, c, cfg.aff_reduction)?,
             aff2: Aff::new(k.aff2, c, cfg.aff_reduction)?,
         })
-    }
-
-    /// The "OAFilter" side path on the clusters `cq [B, C, M]`: normalise and convolve over
-    /// channels, transpose so that a convolution mixes the clusters, transpose back.
-    pub fn side(&self, cq: &Tensor) -> Result<Tensor> {
-        let s = self
-            .conv1_bn
-            .forward(&instance_norm(cq, IN_EPS_GROUP)?)?
-            .relu()?;
-        // [B, M, C]: BN over M, conv M -> M.
-        let st = self.conv1_conv.forward(&s)?.transpose(1, 2)?.contiguous()?;
-        let u = self.conv2_bn.forward(&st)?.relu()?;
-        let st = (&st + self.conv2_conv.forward(&u)?)?;
-        // Back to [B, C, M], IN over M.
-        let s = st.transpose(1, 2)?.contiguous()?;
-        let s = self
-            .conv3_bn
-            .forward(&instance_norm(&s, IN_EPS_GROUP)?)?
-            .relu()?;
-        self.conv3_conv.forward(&s)? + cq
     }
 
     /// `q [B, C, N]` all points, `v [B, C, Ns]` the guiding sample -> `[B, C, N]`.
@@ -142,7 +112,7 @@ impl Gcgt {
         let cv = self.conv_group2.cluster(v)?;
         trace.record("cq", &cq);
         trace.record("cv", &cv);
-        let s = self.side(&cq)?;
+        let s = self.side.forward(&cq)?;
         trace.record("side", &s);
         // [B, M, C]: a transpose, not a reshape (docs/architecture.md).
         let rows = |t: &Tensor| t.transpose(1, 2)?.contiguous();

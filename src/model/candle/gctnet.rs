@@ -8,7 +8,7 @@ use candle_nn::VarBuilder;
 use super::ds_block::DsBlock;
 use super::nn::Conv1x1;
 use crate::error::Result;
-use crate::model::config::Config;
+use crate::model::config::{Architecture, Config};
 use crate::model::geometric_step::geometric_step;
 use crate::model::input::validate_input;
 use crate::model::keys;
@@ -74,7 +74,7 @@ impl GctNet {
     /// any device. Only `w2` and the survivors' coordinates come back to the host, for the
     /// eight-point step.
     pub fn forward(&self, x: &Tensor, trace: &Trace) -> Result<ForwardOutput> {
-        validate_input(&self.config, self.dtype, x)?;
+        validate_input(&Architecture::GctNet(self.config.clone()), self.dtype, x)?;
         let host = x.to_device(&Device::Cpu)?.to_dtype(self.dtype)?;
         let x = host.to_device(&self.device)?;
         trace.record("x", &x);

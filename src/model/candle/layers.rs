@@ -1,7 +1,8 @@
-//! The blocks that GCET and GCGT both use, each defined once (docs/architecture.md, "Blocks"): the ResNet
-//! block, attentional feature fusion (AFF), the Interaction attention between clustered
-//! contexts, and the `conv_group` of differentiable pooling (cluster) and unpooling
-//! (recover). Features are `[B, C, L]`.
+//! The blocks that more than one module uses, each defined once (docs/architecture.md,
+//! "Blocks"): the ResNet block, attentional feature fusion (AFF), the Interaction attention
+//! between clustered contexts, the `conv_group` of differentiable pooling (cluster) and
+//! unpooling (recover), and the Order-Aware filter (GCGT's side path, OANet's `l2`;
+//! docs/oanet.md, "OAFilter"). Features are `[B, C, L]`.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::ops::{sigmoid, softmax_last_dim};
@@ -162,8 +163,9 @@ impl Interaction {
     }
 }
 
-/// A `conv_group`: IN (eps 1e-3), BN, ReLU, conv C -> M. Its output assigns points to the
-/// M clusters of differentiable pooling.
+/// A pre-activation unit: IN (eps 1e-3), BN, ReLU, 1x1 conv. As GCT-Net's `conv_group`
+/// (C -> M) its output assigns points to the M clusters of differentiable pooling
+/// (cluster, recover; OANet's DiffPool and DiffUnpool); OANet's PointCN is two of them.
 #[derive(Debug, Clone)]
 pub struct ConvGroup {
     bn: BatchNorm,
@@ -171,24 +173,32 @@ pub struct ConvGroup {
 }
 
 impl ConvGroup {
-    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    /// Loads a `conv_group` (entries `1` BN, `3` conv) from `vb`.
     pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
-        let k = keys::ConvGroup::new(&vb);
+        Self::from_keys(keys::ConvGroup::new(&vb), channels, clusters)
+    }
+
+    /// Loads the unit at `k`, `in_channels -> out_channels`.
+    pub(crate) fn from_keys(
+        k: keys::ConvGroup,
+        in_channels: usize,
+        out_channels: usize,
+    ) -> Result<Self> {
         Ok(Self {
-            bn: BatchNorm::new(k.bn, channels)?,
-            conv: Conv1x1::new(k.conv, channels, clusters)?,
+            bn: BatchNorm::new(k.bn, in_channels)?,
+            conv: Conv1x1::new(k.conv, in_channels, out_channels)?,
         })
     }
 
-    /// The assignment logits `[B, M, N]` of `f [B, C, N]`.
-    fn logits(&self, f: &Tensor) -> Result<Tensor> {
+    /// The unit on `f [B, in, L]` -> `[B, out, L]`.
+    pub fn forward(&self, f: &Tensor) -> Result<Tensor> {
         let h = self.bn.forward(&instance_norm(f, IN_EPS_GROUP)?)?.relu()?;
         self.conv.forward(&h)
     }
 
     /// Cluster: `F softmax_N(g(F))^T`, `[B, C, N]` -> `[B, C, M]`.
     pub fn cluster(&self, f: &Tensor) -> Result<Tensor> {
-        let s = softmax_last_dim(&self.logits(f)?)?;
+        let s = softmax_last_dim(&self.forward(f)?)?;
         f.matmul(&s.transpose(1, 2)?)
     }
 
@@ -196,7 +206,43 @@ impl ConvGroup {
     /// `f_ref [B, C, N]` -> `[B, C, N]`.
     pub fn recover(&self, g: &Tensor, f_ref: &Tensor) -> Result<Tensor> {
         // Laid out [B, N, M], so that the softmax over M runs along the last axis.
-        let s_t = softmax_last_dim(&self.logits(f_ref)?.transpose(1, 2)?.contiguous()?)?;
+        let s_t = softmax_last_dim(&self.forward(f_ref)?.transpose(1, 2)?.contiguous()?)?;
         g.matmul(&s_t.transpose(1, 2)?)
+    }
+}
+
+/// The Order-Aware filter (OANet's `OAFilter`, docs/oanet.md, "OAFilter"; GCGT's side
+/// path) on clusters `x [B, C, M]`: a pre-activation unit over the channels, then, transposed
+/// to `[B, M, C]`, a residual BN, ReLU and conv that mixes the clusters (the same for every
+/// channel), transposed back, another pre-activation unit, and the residual `+ x`.
+#[derive(Debug, Clone)]
+pub struct OaFilter {
+    conv1: ConvGroup,
+    conv2_bn: BatchNorm,
+    conv2_conv: Conv1x1,
+    conv3: ConvGroup,
+}
+
+impl OaFilter {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
+        let k = keys::OaFilter::new(&vb);
+        Ok(Self {
+            conv1: ConvGroup::from_keys(k.conv1, channels, channels)?,
+            conv2_bn: BatchNorm::new(k.conv2_bn, clusters)?,
+            conv2_conv: Conv1x1::new(k.conv2_conv, clusters, clusters)?,
+            conv3: ConvGroup::from_keys(k.conv3, channels, channels)?,
+        })
+    }
+}
+
+impl Module for OaFilter {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // [B, M, C]: BN over M, conv M -> M.
+        let st = self.conv1.forward(x)?.transpose(1, 2)?.contiguous()?;
+        let u = self.conv2_bn.forward(&st)?.relu()?;
+        let st = (&st + self.conv2_conv.forward(&u)?)?;
+        // Back to [B, C, M], IN over M.
+        self.conv3.forward(&st.transpose(1, 2)?.contiguous()?)? + x
     }
 }

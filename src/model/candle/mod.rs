@@ -15,7 +15,7 @@
 //! use candle_core::{DType, Device, Tensor};
 //! # fn main() -> gctnet::Result<()> {
 //! let weights = gctnet::Weights::open("gctnet.safetensors")?;
-//! let cfg = weights.config().clone();
+//! let cfg = weights.config()?.clone();
 //! let device = Device::Cpu; // or Device::new_cuda(0)? with the `cuda` feature
 //! let net = weights.build_on(DType::F32, &device, |vb| {
 //!     gctnet::model::candle::GctNet::new(vb, &cfg)
@@ -25,7 +25,8 @@
 //! # Ok(()) }
 //! ```
 //!
-//! Reading order: [`nn`], [`layers`], [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`].
+//! Reading order: [`nn`], [`layers`], [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`]; then
+//! [`oanet`].
 
 pub mod ds_block;
 pub mod gcet;
@@ -33,5 +34,7 @@ pub mod gcgt;
 pub mod gctnet;
 pub mod layers;
 pub mod nn;
+pub mod oanet;
 
 pub use gctnet::GctNet;
+pub use oanet::OaNet;

@@ -10,10 +10,9 @@ use candle_nn::VarBuilder;
 use rayon::prelude::*;
 
 use super::kernels::{self, matmul_into_with, Mat, Real, View};
-use super::layers::{expect_channels, Aff, ConvGroup};
-use super::nn::{dispatch, per_pair, per_pair2, BatchNorm, Conv1x1, LayerNorm, Linear, RecordMat};
+use super::layers::{expect_channels, Aff, ConvGroup, OaFilter};
+use super::nn::{dispatch, per_pair2, LayerNorm, Linear, RecordMat};
 use crate::model::config::Config;
-use crate::model::constants::IN_EPS_GROUP;
 use crate::model::keys;
 use crate::model::trace::Trace;
 
@@ -131,12 +130,8 @@ pub struct Gcgt {
     pub conv_group2: ConvGroup,
     /// Recover assignment over all points.
     pub conv_group3: ConvGroup,
-    conv1_bn: BatchNorm,
-    conv1_conv: Conv1x1,
-    conv2_bn: BatchNorm,
-    conv2_conv: Conv1x1,
-    conv3_bn: BatchNorm,
-    conv3_conv: Conv1x1,
+    /// The side path on all points' clusters.
+    pub side: OaFilter,
     /// Fuses the transformer output with the side path.
     pub aff1: Aff,
     /// Fuses the recovered features with the input.
@@ -154,47 +149,18 @@ impl Gcgt {
             conv_group1: group(k.conv_group1)?,
             conv_group2: group(k.conv_group2)?,
             conv_group3: group(k.conv_group3)?,
-            conv1_bn: BatchNorm::new(k.conv1_bn, c)?,
-            conv1_conv: Conv1x1::new(k.conv1_conv, c, c)?,
-            conv2_bn: BatchNorm::new(k.conv2_bn, m)?,
-            conv2_conv: Conv1x1::new(k.conv2_conv, m, m)?,
-            conv3_bn: BatchNorm::new(k.conv3_bn, c)?,
-            conv3_conv: Conv1x1::new(k.conv3_conv, c, c)?,
+            side: OaFilter::new(k.side, c, m)?,
             aff1: Aff::new(k.aff1, c, cfg.aff_reduction)?,
             aff2: Aff::new(k.aff2, c, cfg.aff_reduction)?,
         })
     }
 
-    /// The "OAFilter" side path on the clusters `cq [B, C, M]`: normalise and convolve over
-    /// channels, transpose so that a convolution mixes the clusters, transpose back.
-    pub fn side(&self, cq: &Tensor) -> Result<Tensor> {
-        expect_channels("GCGT side", cq, self.conv1_conv.in_channels())?;
-        dispatch!(self.conv1_conv.dtype(), T => per_pair::<T>(cq, |m| self.run_side(m)))
-    }
-
-    fn run_side<T: Real>(&self, cq: &Mat<T>) -> Mat<T> {
-        let mut s = cq.clone();
-        self.conv1_bn
-            .after_instance_norm(&mut s, IN_EPS_GROUP, true);
-        // [M, C]: BN over M, conv M -> M
-        let mut st = self.conv1_conv.run(s.view()).transpose();
-        let mut u = st.clone();
-        self.conv2_bn.apply(&mut u, true);
-        kernels::add_assign(&mut st, &self.conv2_conv.run(u.view()));
-        // back to [C, M], IN over M
-        let mut s = st.transpose();
-        self.conv3_bn
-            .after_instance_norm(&mut s, IN_EPS_GROUP, true);
-        let mut s = self.conv3_conv.run(s.view());
-        kernels::add_assign(&mut s, cq);
-        s
-    }
-
     /// `q [B, C, N]` all points, `v [B, C, Ns]` the guiding sample -> `[B, C, N]`.
     pub fn forward(&self, q: &Tensor, v: &Tensor, trace: &Trace) -> Result<Tensor> {
-        expect_channels("GCGT", q, self.conv1_conv.in_channels())?;
-        expect_channels("GCGT", v, self.conv1_conv.in_channels())?;
-        dispatch!(self.conv1_conv.dtype(), T => {
+        let c = self.conv_group1.in_channels();
+        expect_channels("GCGT", q, c)?;
+        expect_channels("GCGT", v, c)?;
+        dispatch!(self.conv_group1.dtype(), T => {
             let (q, v) = (kernels::mats::<T>(q)?, kernels::mats::<T>(v)?);
             if q.len() != v.len() {
                 candle_core::bail!("GCGT: batch sizes {} and {} differ", q.len(), v.len());
@@ -212,7 +178,7 @@ impl Gcgt {
         trace.record_mat("cq", &cq)?;
         trace.record_mat("cv", &cv)?;
         let (s, t) = rayon::join(
-            || self.run_side(&cq),
+            || self.side.run(&cq),
             || self.transformer.run(&cq.transpose(), &cv.transpose()),
         );
         trace.record_mat("side", &s)?;

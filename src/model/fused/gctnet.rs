@@ -11,7 +11,7 @@ use super::ds_block::{DsBlock, DsPair};
 use super::kernels::{self, Bf16Kernel, Mat, Real, Terms};
 use super::nn::{dispatch, Conv1x1, RecordMat};
 use crate::error::Result;
-use crate::model::config::Config;
+use crate::model::config::{Architecture, Config};
 use crate::model::geometric_step::{self, geometric_step};
 use crate::model::input::validate_input;
 use crate::model::keys;
@@ -96,7 +96,7 @@ impl GctNet {
     /// ([`crate::model::PIXEL_LIKE_MAGNITUDE`]), and not degenerate
     /// ([`crate::model::degeneracy`]).
     pub fn validate_input(&self, x: &Tensor) -> Result<()> {
-        validate_input(&self.config, self.dtype, x)
+        validate_input(&Architecture::GctNet(self.config.clone()), self.dtype, x)
     }
 
     /// The forward pass on `x [B, N, 4]` (rows `x1, y1, x2, y2`, camera-normalised).
@@ -123,7 +123,7 @@ impl GctNet {
             tr.record_mat("ds_1.x_ds", &s1.x_kept)?;
             let w2 = self.linear.run(s1.features_kept.view());
             tr.record_mat("w2", &w2)?;
-            Ok((s0, s1, w2))
+            Ok::<_, candle_core::Error>((s0, s1, w2))
         })?;
         let (mut p0, mut p1, mut w2) = (Vec::new(), Vec::new(), Vec::new());
         for (a, b, w) in pairs {
@@ -205,7 +205,7 @@ mod tests {
             "/testdata/fixture/gctnet-random.safetensors"
         );
         let weights = Weights::open(path).expect("fixture");
-        let cfg = weights.config().clone();
+        let cfg = weights.config().expect("a GCT-Net checkpoint").clone();
         weights
             .build(DType::F32, |vb| GctNet::new(vb, &cfg))
             .expect("net")
@@ -235,7 +235,8 @@ mod tests {
         let one = net
             .forward(&x.narrow(0, 1, 1).expect("pair"), &Trace::off())
             .expect("single");
-        assert_eq!(vals(&one.w2), vals(&par.w2.narrow(0, 1, 1).unwrap()));
+        let w2 = |o: &ForwardOutput| o.w2.clone().expect("GCT-Net has a head");
+        assert_eq!(vals(&w2(&one)), vals(&w2(&par).narrow(0, 1, 1).unwrap()));
         assert_eq!(one.essential[0], par.essential[1]);
     }
 

@@ -1,7 +1,8 @@
-//! The blocks that GCET and GCGT both use, each defined once (docs/architecture.md, "Blocks"): the ResNet
-//! block, attentional feature fusion (AFF), the Interaction attention between clustered
-//! contexts, and the `conv_group` that drives differentiable pooling (cluster) and
-//! unpooling (recover).
+//! The blocks that more than one module uses, each defined once (docs/architecture.md,
+//! "Blocks"): the ResNet block, attentional feature fusion (AFF), the Interaction attention
+//! between clustered contexts, the `conv_group` that drives differentiable pooling
+//! (cluster) and unpooling (recover), and the Order-Aware filter (GCGT's side path,
+//! OANet's `l2`; docs/oanet.md, "OAFilter").
 //!
 //! Each block has a tensor-level entry (`[B, C, L]`, looping over the batch) and a
 //! per-pair `run` on `[C, L]` matrices that the forward pass chains without tensors.
@@ -354,8 +355,9 @@ impl Interaction {
     }
 }
 
-/// A `conv_group`: IN (eps 1e-3), BN, ReLU, conv C -> M. Its output assigns points to the
-/// M clusters of differentiable pooling.
+/// A pre-activation unit: IN (eps 1e-3), BN, ReLU, 1x1 conv. As GCT-Net's `conv_group`
+/// (C -> M) its output assigns points to the M clusters of differentiable pooling
+/// (cluster, recover; OANet's DiffPool and DiffUnpool); OANet's PointCN is two of them.
 #[derive(Debug, Clone)]
 pub struct ConvGroup {
     bn: BatchNorm,
@@ -363,13 +365,39 @@ pub struct ConvGroup {
 }
 
 impl ConvGroup {
-    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    /// Loads a `conv_group` (entries `1` BN, `3` conv) from `vb`.
     pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
-        let k = keys::ConvGroup::new(&vb);
+        Self::from_keys(keys::ConvGroup::new(&vb), channels, clusters)
+    }
+
+    /// Loads the unit at `k`, `in_channels -> out_channels`.
+    pub(crate) fn from_keys(
+        k: keys::ConvGroup,
+        in_channels: usize,
+        out_channels: usize,
+    ) -> Result<Self> {
         Ok(Self {
-            bn: BatchNorm::new(k.bn, channels)?,
-            conv: Conv1x1::new(k.conv, channels, clusters)?,
+            bn: BatchNorm::new(k.bn, in_channels)?,
+            conv: Conv1x1::new(k.conv, in_channels, out_channels)?,
         })
+    }
+
+    /// The unit on `f [B, in, L]` -> `[B, out, L]`.
+    pub fn forward(&self, f: &Tensor) -> Result<Tensor> {
+        expect_channels("pre-activation unit", f, self.conv.in_channels())?;
+        dispatch!(self.conv.dtype(), T => per_pair::<T>(f, |m| self.run(m)))
+    }
+
+    pub(crate) fn run<T: Real>(&self, f: &Mat<T>) -> Mat<T> {
+        self.conv.run(self.normed(f).view())
+    }
+
+    pub(crate) fn in_channels(&self) -> usize {
+        self.conv.in_channels()
+    }
+
+    pub(crate) fn dtype(&self) -> candle_core::DType {
+        self.conv.dtype()
     }
 
     fn normed<T: Real>(&self, f: &Mat<T>) -> Mat<T> {
@@ -385,7 +413,7 @@ impl ConvGroup {
     }
 
     pub(crate) fn run_cluster<T: Real>(&self, f: &Mat<T>) -> Mat<T> {
-        let mut s = self.conv.run(self.normed(f).view());
+        let mut s = self.run(f);
         kernels::softmax_rows(&mut s);
         matmul(f.view(), s.view().t())
     }
@@ -409,5 +437,55 @@ impl ConvGroup {
         let mut s_t = self.conv.run_t(self.normed(f_ref).view());
         kernels::softmax_rows(&mut s_t);
         matmul(g.view(), s_t.view().t())
+    }
+}
+
+/// The Order-Aware filter (OANet's `OAFilter`, docs/oanet.md, "OAFilter"; GCGT's side
+/// path) on clusters `x [C, M]`: a pre-activation unit over the channels, then, transposed
+/// to `[M, C]`, a residual BN, ReLU and conv that mixes the clusters (the same for every
+/// channel), transposed back, another pre-activation unit, and the residual `+ x`.
+#[derive(Debug, Clone)]
+pub struct OaFilter {
+    conv1: ConvGroup,
+    conv2_bn: BatchNorm,
+    conv2_conv: Conv1x1,
+    conv3: ConvGroup,
+}
+
+impl OaFilter {
+    /// Loads the module's tensors from `vb` (rooted at its checkpoint prefix).
+    pub fn new(vb: VarBuilder, channels: usize, clusters: usize) -> Result<Self> {
+        let k = keys::OaFilter::new(&vb);
+        Ok(Self {
+            conv1: ConvGroup::from_keys(k.conv1, channels, channels)?,
+            conv2_bn: BatchNorm::new(k.conv2_bn, clusters)?,
+            conv2_conv: Conv1x1::new(k.conv2_conv, clusters, clusters)?,
+            conv3: ConvGroup::from_keys(k.conv3, channels, channels)?,
+        })
+    }
+
+    /// `x [B, C, M]` -> `[B, C, M]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        expect_channels("Order-Aware filter", x, self.conv1.conv.in_channels())?;
+        let (_, _, m) = x.dims3()?;
+        if m != self.conv2_conv.in_channels() {
+            candle_core::bail!(
+                "Order-Aware filter: {m} clusters given, the filter has {}",
+                self.conv2_conv.in_channels()
+            );
+        }
+        dispatch!(self.conv2_conv.dtype(), T => per_pair::<T>(x, |m| self.run(m)))
+    }
+
+    pub(crate) fn run<T: Real>(&self, x: &Mat<T>) -> Mat<T> {
+        // [M, C]: BN over M, conv M -> M.
+        let mut st = self.conv1.run(x).transpose();
+        let mut u = st.clone();
+        self.conv2_bn.apply(&mut u, true);
+        kernels::add_assign(&mut st, &self.conv2_conv.run(u.view()));
+        // Back to [C, M], IN over M.
+        let mut s = self.conv3.run(&st.transpose());
+        kernels::add_assign(&mut s, x);
+        s
     }
 }

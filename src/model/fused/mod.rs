@@ -7,7 +7,7 @@
 //! fastest path on a CPU and the default.
 //!
 //! Reading order: [`nn`] (primitive layers), [`layers`] (ResNet block, AFF, Interaction,
-//! cluster/recover), [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`].
+//! cluster/recover), [`gcet`], [`gcgt`], [`ds_block`], [`gctnet`]; then [`oanet`].
 
 pub mod ds_block;
 pub mod gcet;
@@ -19,5 +19,7 @@ pub mod gctnet;
 pub(crate) mod kernels;
 pub mod layers;
 pub mod nn;
+pub mod oanet;
 
 pub use gctnet::GctNet;
+pub use oanet::OaNet;
