@@ -1106,6 +1106,19 @@ impl Pruner {
     /// Prunes several pairs with the same number of matches in one batched forward pass.
     /// An empty batch is an error ([`InputError::EmptyBatch`]), as for [`Pruner::forward`].
     pub fn prune_batch(&self, pairs: &[Vec<Correspondence>]) -> Result<Vec<Pruned>> {
+        self.prune_batch_with_sides(pairs, &[])
+    }
+
+    /// [`Pruner::prune_batch`] for a checkpoint that reads side channels after each
+    /// match's coordinates ([`Architecture::side_channels`]: OANet's ratio test, then
+    /// mutual check): `sides[b]` holds pair `b`'s, row-major `[N * S]`. Without them
+    /// (`sides` empty) such a checkpoint refuses the matches
+    /// ([`InputError::BadSideChannels`]); a checkpoint without side channels takes none.
+    pub fn prune_batch_with_sides(
+        &self,
+        pairs: &[Vec<Correspondence>],
+        sides: &[Vec<f64>],
+    ) -> Result<Vec<Pruned>> {
         let Some(first) = pairs.first() else {
             return Err(InputError::EmptyBatch.into());
         };
@@ -1119,7 +1132,7 @@ impl Pruner {
             .into());
         }
         self.check_essential_mode()?;
-        let x = Self::input_tensor(pairs)?;
+        let x = Self::input_tensor_with_sides(pairs, sides)?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
             (0..pairs.len())
@@ -1144,12 +1157,40 @@ impl Pruner {
     /// The network's input `[B, N, 4]` of pairs of equal size. Built on the host: the
     /// network moves it to its device, and the verification reads the host copy.
     fn input_tensor(pairs: &[Vec<Correspondence>]) -> Result<Tensor> {
-        let n = pairs.first().map_or(0, Vec::len);
-        let flat: Vec<f64> = pairs
-            .iter()
-            .flat_map(|p| p.iter().flatten().copied())
+        Self::input_tensor_with_sides(pairs, &[])
+    }
+
+    /// [`Pruner::input_tensor`] with each pair's side channels (`[N * S]`, the same `S`
+    /// for every pair) after the coordinates: `[B, N, 4 + S]`.
+    fn input_tensor_with_sides(
+        pairs: &[Vec<Correspondence>],
+        sides: &[Vec<f64>],
+    ) -> Result<Tensor> {
+        let (b, n) = (pairs.len(), pairs.first().map_or(0, Vec::len));
+        let s = sides.first().map_or(0, |s| s.len() / n.max(1));
+        if !sides.is_empty() && (sides.len() != b || sides.iter().any(|p| p.len() != n * s)) {
+            let (pair, got) = sides
+                .iter()
+                .enumerate()
+                .find(|(_, p)| p.len() != n * s)
+                .map_or((sides.len(), 0), |(i, p)| (i, p.len()));
+            return Err(InputError::UnpairedSideChannels {
+                pair,
+                values: got,
+                matches: n,
+            }
+            .into());
+        }
+        let flat: Vec<f64> = (0..b)
+            .flat_map(|p| {
+                let side = sides.get(p);
+                (0..n).flat_map(move |i| {
+                    let own = side.map_or(&[][..], |v| &v[i * s..(i + 1) * s]);
+                    pairs[p][i].iter().chain(own).copied()
+                })
+            })
             .collect();
-        Ok(Tensor::from_vec(flat, (pairs.len(), n, 4), &Device::Cpu)?)
+        Ok(Tensor::from_vec(flat, (b, n, 4 + s), &Device::Cpu)?)
     }
 
     /// The raw forward pass on `x [B, N, 4]` (camera-normalised, f32 or f64).

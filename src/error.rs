@@ -163,6 +163,18 @@ pub enum InputError {
         /// [`crate::Architecture::title`].
         architecture: &'static str,
     },
+    /// Side channels that do not pair with the matches: pair `pair`'s hold `values`
+    /// values for `matches` matches (a multiple of it, the same for every pair, is
+    /// needed), or the batch has another number of pairs (`pair` is then that number).
+    #[error("the side channels of pair {pair} hold {values} values for {matches} matches: give the same number of side channels per match for every pair")]
+    UnpairedSideChannels {
+        /// The pair at fault.
+        pair: usize,
+        /// How many side values it has.
+        values: usize,
+        /// How many matches it has.
+        matches: usize,
+    },
     /// Not `[B, N, 4 + S]` for a checkpoint that reads `S` side channels after each
     /// correspondence's coordinates (the shape that was given).
     #[error("expected correspondences of shape [B, N, {width}] (x1, y1, x2, y2, then the checkpoint's {side_channels} side channel(s): ratio test, mutual check), got {shape:?}", width = 4 + side_channels)]

@@ -284,7 +284,26 @@ pub fn parse_npz(bytes: &[u8]) -> Result<Vec<(String, Array)>, String> {
 /// `[B, N, 4]` with `B, N >= 1`, float32 or float64, rows `x1, y1, x2, y2`, every value
 /// finite. Returns one list of rows per pair, in f64.
 pub fn read_correspondences(path: impl AsRef<Path>) -> Result<Vec<Vec<[f64; 4]>>, DataError> {
+    Ok(read_correspondences_with_sides(path, 0)?
+        .into_iter()
+        .map(|(corr, _)| corr)
+        .collect())
+}
+
+/// One pair as [`read_correspondences_with_sides`] reads it: its correspondences, and its
+/// side channels row-major `[N * S]`.
+pub type PairWithSides = (Vec<[f64; 4]>, Vec<f64>);
+
+/// [`read_correspondences`] for a checkpoint that reads `side_channels` values after each
+/// correspondence's coordinates (OANet's ratio test and mutual check): rows of
+/// `4 + side_channels` values. Returns per pair its correspondences and its side
+/// channels, row-major `[N * side_channels]`.
+pub fn read_correspondences_with_sides(
+    path: impl AsRef<Path>,
+    side_channels: usize,
+) -> Result<Vec<PairWithSides>, DataError> {
     let path = path.as_ref();
+    let width = 4 + side_channels;
     let bytes = read_file(path)?;
     let checked = check_header(&bytes).map_err(|r| fail(path, r))?;
     if !matches!(
@@ -300,16 +319,22 @@ pub fn read_correspondences(path: impl AsRef<Path>) -> Result<Vec<Vec<[f64; 4]>>
         ));
     }
     let (b, n) = match checked.shape[..] {
-        [n, 4] => (1, n),
-        [b, n, 4] => (b, n),
+        [n, w] if w == width => (1, n),
+        [b, n, w] if w == width => (b, n),
         _ => {
+            let rows = match side_channels {
+                0 => "rows x1, y1, x2, y2".to_string(),
+                s => format!(
+                    "rows x1, y1, x2, y2, then the checkpoint's {s} side channel(s): ratio test, mutual check"
+                ),
+            };
             return Err(fail(
                 path,
                 format!(
-                    "expected shape [N, 4] or [B, N, 4] (rows x1, y1, x2, y2), got {:?}",
+                    "expected shape [N, {width}] or [B, N, {width}] ({rows}), got {:?}",
                     checked.shape
                 ),
-            ))
+            ));
         }
     };
     if b == 0 {
@@ -331,16 +356,17 @@ pub fn read_correspondences(path: impl AsRef<Path>) -> Result<Vec<Vec<[f64; 4]>>
             format!(
                 "value {} at row {} of pair {} is not finite",
                 v[i],
-                (i / 4) % n,
-                i / (4 * n)
+                (i / width) % n,
+                i / (width * n)
             ),
         ));
     }
-    Ok(v.chunks_exact(4 * n)
+    Ok(v.chunks_exact(width * n)
         .map(|pair| {
-            pair.chunks_exact(4)
-                .map(|r| [r[0], r[1], r[2], r[3]])
-                .collect()
+            let rows = pair.chunks_exact(width);
+            let corr = rows.clone().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+            let sides = rows.flat_map(|r| r[4..].iter().copied()).collect();
+            (corr, sides)
         })
         .collect())
 }

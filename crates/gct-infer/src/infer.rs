@@ -10,7 +10,7 @@ use clap::{Args, ValueEnum};
 use gctnet::geometry::{
     robust_essential, robust_fundamental, Correspondence, Intrinsics, RobustOptions,
 };
-use gctnet::io::read_correspondences;
+use gctnet::io::read_correspondences_with_sides;
 use gctnet::{EpipolarModel, FundamentalOutcome, InputError, PoseFrom, Pruner};
 
 use crate::args::{load, CameraArgs, EpipolarArgs, ModelArgs, RobustArgs};
@@ -44,7 +44,8 @@ impl PoseArg {
 
 #[derive(Args, Debug)]
 pub(crate) struct InferArgs {
-    /// .npy files of shape [N, 4] or [B, N, 4] (f32 or f64, rows x1, y1, x2, y2), or
+    /// .npy files of shape [N, 4] or [B, N, 4] (f32 or f64, rows x1, y1, x2, y2; a
+    /// checkpoint with S side channels reads [.., 4 + S], those after the coordinates), or
     /// directories of them.
     #[arg(value_name = "PAIRS", required = true)]
     pub(crate) inputs: Vec<PathBuf>,
@@ -214,7 +215,18 @@ fn infer_file(
     robust: &RobustOptions,
     show_progress: bool,
 ) -> Result<Vec<output::PairOutput>> {
-    let mut pairs = read_correspondences(file)?;
+    // A checkpoint with side channels (OANet's ratio test and mutual check) reads them
+    // as the columns after each row's coordinates.
+    let side_channels = pruner.map_or(0, |p| p.network().architecture().side_channels());
+    let (mut pairs, sides): (Vec<_>, Vec<_>) =
+        read_correspondences_with_sides(file, side_channels)?
+            .into_iter()
+            .unzip();
+    let sides = if side_channels == 0 {
+        Vec::new()
+    } else {
+        sides
+    };
     if model == EpipolarModel::Fundamental {
         let start = Instant::now();
         let outcomes = fundamental_outcomes(file, &pairs, k, pruner, robust)?;
@@ -249,7 +261,7 @@ fn infer_file(
     let start = Instant::now();
     let outcomes: Result<Vec<output::Outcome>> = match pruner {
         Some(pruner) => pruner
-            .prune_batch(&pairs)
+            .prune_batch_with_sides(&pairs, &sides)
             .map(|pruned| {
                 pruned
                     .into_iter()

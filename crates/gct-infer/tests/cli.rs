@@ -1155,3 +1155,67 @@ fn an_oanet_checkpoint_runs_through_the_cli() {
         );
     }
 }
+
+/// A checkpoint with side channels reads them as the columns after each row's
+/// coordinates: the `sides` fixture's `[B, N, 6]` input gives OANet's own recorded
+/// logits of every stage; a file without the side channels is refused, naming the shape
+/// it needs.
+#[test]
+fn side_channels_are_read_after_the_coordinates() {
+    let model = common::testdata().join("oanet-model");
+    let weights = model.join("sides.safetensors").display().to_string();
+    let input: std::collections::BTreeMap<_, _> =
+        gctnet::io::read_npz(model.join("sides-input.npz"))
+            .expect("input")
+            .into_iter()
+            .collect();
+    let oanet: std::collections::BTreeMap<_, _> =
+        gctnet::io::read_npz(model.join("sides-oanet.npz"))
+            .expect("OANet's outputs")
+            .into_iter()
+            .collect();
+    let (xs, sides) = (input["xs"].to_f64(), input["sides"].to_f64());
+    let (b, n) = (input["xs"].shape[0], input["xs"].shape[2]);
+    let rows: Vec<f64> = (0..b * n)
+        .flat_map(|r| {
+            xs[4 * r..4 * r + 4]
+                .iter()
+                .chain(&sides[2 * r..2 * r + 2])
+                .copied()
+        })
+        .collect();
+    let s = Scratch::new();
+    let file = s.save("sides.npy", vec![b, n, 6], ArrayData::F64(rows));
+    let out = json_of(&[
+        file.to_str().unwrap(),
+        "--weights",
+        &weights,
+        "--dtype",
+        "f64",
+    ]);
+    for (p, result) in out["results"]
+        .as_array()
+        .expect("results")
+        .iter()
+        .enumerate()
+    {
+        let stages = result["stage_logits"].as_array().expect("stage logits");
+        let names = ["weights_init", "weights_iter.0", "weights_iter.1"];
+        assert_eq!(stages.len(), names.len());
+        for (logits, stage) in stages.iter().zip(names) {
+            let want = &oanet[&format!("{stage}.logits")].to_f64()[p * n..(p + 1) * n];
+            let err = rel_err(&floats(logits), want);
+            assert!(err < 1e-9, "pair {p}, {stage}: {err:e}");
+        }
+    }
+    let plain = s.save(
+        "plain.npy",
+        vec![n, 4],
+        ArrayData::F64(xs[..4 * n].to_vec()),
+    );
+    fails(
+        &[plain.to_str().unwrap(), "--weights", &weights],
+        1,
+        "expected shape [N, 6] or [B, N, 6] (rows x1, y1, x2, y2, then the checkpoint's 2 side channel(s)",
+    );
+}
