@@ -545,10 +545,45 @@ impl Pruned {
 }
 
 /// Anything a matcher holds that reads as correspondences in camera-normalised
-/// coordinates.
+/// coordinates (or in pixels, for the calls that take pixels).
 pub trait Matches {
     /// The correspondences as `(x1, y1, x2, y2)` rows.
     fn correspondences(&self) -> Result<Vec<Correspondence>>;
+
+    /// The side channels of each correspondence, row-major `[N * S]`, for a checkpoint
+    /// that reads them after the coordinates ([`Architecture::side_channels`]: OANet's
+    /// ratio test, then mutual check). None by default; [`WithSideChannels`] adds them.
+    fn side_channels(&self) -> Vec<f64> {
+        Vec::new()
+    }
+}
+
+/// Matches with their side channels: `sides` row-major `[N * S]`, `S` values per match
+/// (OANet's ratio test, then mutual check; [`crate::matching::ImageMatches::side_channels`]
+/// gives both for SIFT matches).
+#[derive(Debug, Clone, Copy)]
+pub struct WithSideChannels<'a, M: ?Sized> {
+    /// The matches.
+    pub matches: &'a M,
+    /// Their side channels.
+    pub sides: &'a [f64],
+}
+
+impl<'a, M: Matches + ?Sized> WithSideChannels<'a, M> {
+    /// `matches` with `sides`.
+    pub fn new(matches: &'a M, sides: &'a [f64]) -> Self {
+        Self { matches, sides }
+    }
+}
+
+impl<M: Matches + ?Sized> Matches for WithSideChannels<'_, M> {
+    fn correspondences(&self) -> Result<Vec<Correspondence>> {
+        self.matches.correspondences()
+    }
+
+    fn side_channels(&self) -> Vec<f64> {
+        self.sides.to_vec()
+    }
 }
 
 impl Matches for [[f64; 4]] {
@@ -966,7 +1001,7 @@ impl Pruner {
     /// Prunes one set of matches (camera-normalised coordinates).
     pub fn prune<M: Matches + ?Sized>(&self, matches: &M) -> Result<Pruned> {
         let corr = matches.correspondences()?;
-        let mut out = self.prune_batch(std::slice::from_ref(&corr))?;
+        let mut out = self.prune_batch_with_sides(&[corr], &[matches.side_channels()])?;
         Ok(out.remove(0))
     }
 
@@ -997,7 +1032,8 @@ impl Pruner {
             });
         }
         self.check_essential_mode()?;
-        let x = Self::input_tensor(std::slice::from_ref(&corr))?;
+        let x =
+            Self::input_tensor_with_sides(std::slice::from_ref(&corr), &[matches.side_channels()])?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
             self.decide_with(&out, 0, &corr, Some(scores))
@@ -1012,7 +1048,9 @@ impl Pruner {
         k2: &Intrinsics,
     ) -> Result<Pruned> {
         let px = matches.correspondences()?;
-        self.prune(&geometry::normalize_correspondences(&px, k1, k2))
+        let corr = geometry::normalize_correspondences(&px, k1, k2);
+        let sides = matches.side_channels();
+        self.prune(&WithSideChannels::new(&corr[..], &sides))
     }
 
     /// Prunes pixel matches of uncalibrated images and estimates their fundamental
@@ -1048,7 +1086,10 @@ impl Pruner {
         } else {
             (geometry::normalize_correspondences(&px, k1, k2), None)
         };
-        let x = Self::input_tensor(std::slice::from_ref(&input))?;
+        let x = Self::input_tensor_with_sides(
+            std::slice::from_ref(&input),
+            &[matches.side_channels()],
+        )?;
         let geometry_err = |stage| {
             move |source| Error::Geometry {
                 pair: 0,
@@ -1086,7 +1127,8 @@ impl Pruner {
     }
 
     /// Detects and matches SIFT features in two images ([`crate::matching`]), then prunes
-    /// the matches with each image's intrinsics. Returns the matches (pixels) and the
+    /// the matches with each image's intrinsics (and, for a checkpoint with side
+    /// channels, their ratios and mutual checks: [`crate::matching::ImageMatches::side_channels`]). Returns the matches (pixels) and the
     /// decisions, one per match. A matcher with features of its own calls
     /// [`crate::matching::match_features`] and [`Pruner::prune_pixels`] instead.
     #[cfg(feature = "images")]
@@ -1099,7 +1141,13 @@ impl Pruner {
         options: &crate::matching::MatchOptions,
     ) -> Result<(crate::matching::ImageMatches, Pruned)> {
         let matches = self.on_pool(|| crate::matching::detect_and_match(img1, img2, options))?;
-        let pruned = self.prune_pixels(&matches.pixels(), k1, k2)?;
+        // A checkpoint with side channels reads each match's ratio and mutual check.
+        let sides = matches.side_channels(self.net.architecture().side_channels())?;
+        let pruned = self.prune_pixels(
+            &WithSideChannels::new(&matches.pixels()[..], &sides),
+            k1,
+            k2,
+        )?;
         Ok((matches, pruned))
     }
 

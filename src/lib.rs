@@ -48,7 +48,7 @@ pub use nalgebra;
 
 pub use api::{
     device, Backend, EpipolarModel, FundamentalOutcome, Matches, Network, NetworkOutput, Options,
-    PoseFrom, Precision, Pruned, Pruner, PrunerBuilder,
+    PoseFrom, Precision, Pruned, Pruner, PrunerBuilder, WithSideChannels,
 };
 pub use error::{
     ConfigError, DataError, DatasetError, DatasetErrorKind, Error, GeometryStage, InputError,

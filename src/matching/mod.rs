@@ -318,6 +318,12 @@ pub struct ImageMatches {
     pub matches: Vec<[usize; 2]>,
     /// Euclidean descriptor distance of each match.
     pub distances: Vec<f32>,
+    /// Each match's distance over the distance to the second-nearest neighbour in image 2
+    /// (Lowe's ratio; 0 where image 2 has one keypoint).
+    pub ratios: Vec<f32>,
+    /// Whether each match is mutual: keypoint `i` is also the nearest neighbour in image
+    /// 1 of its match `j`.
+    pub mutual: Vec<bool>,
 }
 
 impl ImageMatches {
@@ -341,6 +347,28 @@ impl ImageMatches {
                 [a.x, a.y, b.x, b.y]
             })
             .collect()
+    }
+
+    /// The side channels of a checkpoint that reads them after each match's coordinates
+    /// (OANet's, docs/oanet.md, "Side channels"), row-major `[N * count]`: with two, each
+    /// match's ratio then its mutual flag (0 or 1). A checkpoint with one does not record
+    /// which of the two it was trained on, so one is refused.
+    pub fn side_channels(&self, count: usize) -> Result<Vec<f64>, ImageError> {
+        match count {
+            0 => Ok(Vec::new()),
+            2 => Ok(self
+                .ratios
+                .iter()
+                .zip(&self.mutual)
+                .flat_map(|(&r, &m)| [f64::from(r), f64::from(u8::from(m))])
+                .collect()),
+            _ => Err(ImageError::Invalid {
+                image: "the matches".into(),
+                reason: format!(
+                    "the checkpoint reads {count} side channel(s) per match; the matcher gives two (ratio test, mutual check), and a checkpoint with one does not record which"
+                ),
+            }),
+        }
     }
 }
 
@@ -446,35 +474,65 @@ pub fn match_features(
             });
         }
     }
-    let (matches, distances) = nearest_neighbours(f1, f2, options.ratio);
-    Ok(ImageMatches {
+    let nearest = nearest_neighbours(f1, f2);
+    let ratio_sq = options.ratio.map(|r| f64::from(r) * f64::from(r));
+    let mut out = ImageMatches {
         keypoints1: f1.keypoints.clone(),
         keypoints2: f2.keypoints.clone(),
-        matches,
-        distances,
-    })
+        matches: Vec::new(),
+        distances: Vec::new(),
+        ratios: Vec::new(),
+        mutual: Vec::new(),
+    };
+    for (i, &(j, d, second)) in nearest.forward.iter().enumerate() {
+        // Lowe's test on squared distances; a lone candidate (no second) passes.
+        if let Some(r2) = ratio_sq {
+            if !(second.is_infinite() || d < r2 * second) {
+                continue;
+            }
+        }
+        out.matches.push([i, j]);
+        out.distances.push(d.sqrt() as f32);
+        out.ratios.push(if second.is_finite() && second > 0.0 {
+            (d / second).sqrt() as f32
+        } else {
+            0.0
+        });
+        out.mutual.push(nearest.reverse[j] == i);
+    }
+    Ok(out)
+}
+
+/// The nearest neighbours both ways between two descriptor sets.
+struct Nearest {
+    /// For each descriptor of image 1: the index of its nearest neighbour in image 2
+    /// (the first on ties), the squared distance to it, and to the second nearest
+    /// (infinite where image 2 has one).
+    forward: Vec<(usize, f64, f64)>,
+    /// For each descriptor of image 2: the index of its nearest neighbour in image 1
+    /// (the first on ties).
+    reverse: Vec<usize>,
 }
 
 /// Rows of image 1's descriptors per block of the distance computation: bounds the
 /// memory to `BLOCK x n2` distances whatever the keypoint counts.
 const BLOCK: usize = 256;
 
-/// For each descriptor of `f1`, the index of its L2 nearest neighbour in `f2` (the
-/// first on ties) and the distance, kept when it passes the ratio test.
+/// The nearest neighbours of every descriptor of `f1` in `f2` and of every descriptor of
+/// `f2` in `f1`, from one set of distances.
 ///
 /// Squared distances come from `|a|^2 + |b|^2 - 2 a.b` with the products as one matrix
 /// product per block, far cheaper than one distance at a time (README, "Time per stage").
 /// In f64 this is exact for SIFT descriptors, which hold integers below 256 (OpenCV
 /// rounds them; so does kornia), so the choice equals the direct computation's.
-fn nearest_neighbours(
-    f1: &Features,
-    f2: &Features,
-    ratio: Option<f32>,
-) -> (Vec<[usize; 2]>, Vec<f32>) {
+fn nearest_neighbours(f1: &Features, f2: &Features) -> Nearest {
     use rayon::prelude::*;
     let (n1, n2) = (f1.len(), f2.len());
     if n1 == 0 || n2 == 0 {
-        return (Vec::new(), Vec::new());
+        return Nearest {
+            forward: Vec::new(),
+            reverse: vec![0; n2],
+        };
     }
     let to_f64 = |d: &[[f32; DESCRIPTOR_LEN]]| {
         DMatrix::from_row_iterator(
@@ -485,39 +543,52 @@ fn nearest_neighbours(
     };
     let b = to_f64(&f2.descriptors);
     let b_sq: Vec<f64> = b.row_iter().map(|r| r.norm_squared()).collect();
-    let best: Vec<(usize, f64, f64)> = f1
+    // Per block of image 1's rows: each row's nearest and second nearest in image 2, and
+    // each column's nearest row within the block.
+    let blocks: Vec<_> = f1
         .descriptors
         .par_chunks(BLOCK)
-        .flat_map_iter(|rows| {
+        .enumerate()
+        .map(|(k, rows)| {
             let a = to_f64(rows);
             let dots = &a * b.transpose();
-            (0..rows.len())
+            let mut columns = vec![(f64::INFINITY, 0); n2];
+            let forward: Vec<(usize, f64, f64)> = (0..rows.len())
                 .map(|i| {
                     let a_sq = a.row(i).norm_squared();
                     let (mut j_best, mut best, mut second) = (0, f64::INFINITY, f64::INFINITY);
-                    for j in 0..n2 {
+                    for (j, column) in columns.iter_mut().enumerate() {
                         let d = (a_sq + b_sq[j] - 2.0 * dots[(i, j)]).max(0.0);
                         if d < best {
                             (second, best, j_best) = (best, d, j);
                         } else if d < second {
                             second = d;
                         }
+                        if d < column.0 {
+                            *column = (d, k * BLOCK + i);
+                        }
                     }
                     (j_best, best, second)
                 })
-                .collect::<Vec<_>>()
+                .collect();
+            (forward, columns)
         })
         .collect();
-    let ratio_sq = ratio.map(|r| f64::from(r) * f64::from(r));
-    best.into_iter()
-        .enumerate()
-        // Lowe's test on squared distances; a lone candidate (no second) passes.
-        .filter(|(_, (_, d, second))| match ratio_sq {
-            Some(r2) => second.is_infinite() || *d < r2 * second,
-            None => true,
-        })
-        .map(|(i, (j, d, _))| ([i, j], d.sqrt() as f32))
-        .unzip()
+    let mut reverse = vec![(f64::INFINITY, 0); n2];
+    let mut forward = Vec::with_capacity(n1);
+    // In block order, a strictly smaller distance wins: ties go to the first row.
+    for (rows, columns) in blocks {
+        forward.extend(rows);
+        for (best, candidate) in reverse.iter_mut().zip(columns) {
+            if candidate.0 < best.0 {
+                *best = candidate;
+            }
+        }
+    }
+    Nearest {
+        forward,
+        reverse: reverse.into_iter().map(|(_, i)| i).collect(),
+    }
 }
 
 /// [`detect`] on both images, then [`match_features`].

@@ -12,7 +12,7 @@ use gctnet::candle_core::{Device, Tensor};
 use gctnet::geometry::{normalize_correspondences, Intrinsics, RobustOptions};
 use gctnet::io::{write_file, write_npz, Array, ArrayData};
 use gctnet::matching::{self, draw, image, GrayImage, ImageMatches, Keypoint, MatchOptions};
-use gctnet::{EpipolarModel, PoseFrom, Pruned};
+use gctnet::{EpipolarModel, PoseFrom, Pruned, WithSideChannels};
 use serde_json::{json, Value};
 
 use crate::args::EpipolarArgs;
@@ -332,25 +332,37 @@ pub fn run(args: &MatchArgs) -> Result<()> {
     let pair_name = format!("{} + {}", args.image1.display(), args.image2.display());
     if corr.len() < pruner.min_points() {
         anyhow::bail!(
-            "{pair_name}: {} matches, GCT-Net needs at least {} (more texture, a larger \
+            "{pair_name}: {} matches, {} needs at least {} (more texture, a larger \
              --max-keypoints or no --ratio gives more)",
             corr.len(),
+            pruner.network().architecture().title(),
             pruner.min_points()
         );
     }
+    // A checkpoint with side channels reads each match's ratio and mutual check after
+    // its coordinates.
+    let side_channels = pruner.network().architecture().side_channels();
+    let sides = matches
+        .side_channels(side_channels)
+        .with_context(|| pair_name.clone())?;
     let result = match model {
         EpipolarModel::Fundamental => timing
             .time("network+fundamental", || {
-                Ok(pruner.prune_fundamental(&pixels, &k.0, &k.1, None)?)
+                let matches = WithSideChannels::new(&pixels[..], &sides);
+                Ok(pruner.prune_fundamental(&matches, &k.0, &k.1, None)?)
             })
             .with_context(|| pair_name.clone())?,
         _ => {
             let out = timing.time("network", || {
-                let x = Tensor::from_vec(
-                    corr.iter().flatten().copied().collect::<Vec<f64>>(),
-                    (1, corr.len(), 4),
-                    &Device::Cpu,
-                )?;
+                let rows: Vec<f64> = corr
+                    .iter()
+                    .enumerate()
+                    .flat_map(|(i, c)| {
+                        let own = &sides[i * side_channels..(i + 1) * side_channels];
+                        c.iter().chain(own).copied()
+                    })
+                    .collect();
+                let x = Tensor::from_vec(rows, (1, corr.len(), 4 + side_channels), &Device::Cpu)?;
                 Ok(pruner.forward(&x)?)
             })?;
             timing

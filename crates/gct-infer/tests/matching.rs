@@ -148,6 +148,70 @@ fn rendered_pair_pose_through_the_network() {
     );
 }
 
+/// A checkpoint with side channels (the OANet fixture with ratio and mutual check) gets
+/// each match's ratio and mutual flag after its coordinates: `prune_images` equals the
+/// network run on those rows, the side channels change the scores, and `gct-infer match`
+/// runs it.
+#[test]
+fn a_side_channel_checkpoint_reads_the_matchers_ratio_and_mutual_check() {
+    let weights = common::testdata().join("oanet-model/sides.safetensors");
+    let left = data("rendered", "left.png");
+    let (img1, img2) = (
+        GrayImage::open(&left).unwrap(),
+        GrayImage::open(data("rendered", "right.png")).unwrap(),
+    );
+    let (k1, k2) = intrinsics("rendered");
+    let pruner = Pruner::builder()
+        .weights_file(&weights)
+        .precision(gctnet::Precision::F64)
+        .build()
+        .unwrap_or_else(|e| panic!("{e}"));
+    let (m, pruned) = pruner
+        .prune_images(&img1, &img2, &k1, &k2, &MatchOptions::default())
+        .unwrap_or_else(|e| panic!("{e}"));
+    let corr = gctnet::geometry::normalize_correspondences(&m.pixels(), &k1, &k2);
+    let sides = m.side_channels(2).expect("ratio and mutual");
+    let net = common::load_network_from(
+        &weights,
+        gctnet::candle_core::DType::F64,
+        &gctnet::Backend::Fused,
+    );
+    let last = |sides: &[f64]| {
+        let rows: Vec<f64> = corr
+            .iter()
+            .zip(sides.chunks(2))
+            .flat_map(|(c, s)| c.iter().chain(s).copied())
+            .collect();
+        let x = gctnet::candle_core::Tensor::from_vec(
+            rows,
+            (1, corr.len(), 6),
+            &gctnet::candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let out = net.forward(&x).unwrap_or_else(|e| panic!("{e}"));
+        common::values(out.logits.last().expect("a stage"))
+    };
+    let want = last(&sides);
+    assert_eq!(pruned.network.logits.last(), Some(&want));
+    let zeros = vec![0.0; sides.len()];
+    assert!(
+        common::rel_err(&last(&zeros), &want) > 1e-3,
+        "the side channels change nothing"
+    );
+    let right = data("rendered", "right.png");
+    let o = bin()
+        .args([
+            "match".as_ref(),
+            left.as_os_str(),
+            right.as_os_str(),
+            "--weights".as_ref(),
+            weights.as_os_str(),
+        ])
+        .output()
+        .expect("runs");
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
 #[test]
 fn kornia_sift_reproduces_opencv_on_motorcycle() {
     // testdata/motorcycle/pairs_px.npy holds OpenCV's SIFT nearest-neighbour matches on
@@ -217,7 +281,17 @@ fn nearest_neighbours_equal_brute_force() {
             ..MatchOptions::default()
         };
         let m = matching::match_features(&f1, &f2, &opts).unwrap();
-        let mut expected = Vec::new();
+        // Each descriptor of image 2's nearest in image 1, the first on ties: the mutual
+        // check (image 1's 300 rows span two of the matcher's blocks of 256).
+        let reverse: Vec<usize> = f2
+            .descriptors
+            .iter()
+            .map(|b| {
+                let d: Vec<f64> = f1.descriptors.iter().map(|a| sq(a, b)).collect();
+                (0..d.len()).fold(0, |i, k| if d[k] < d[i] { k } else { i })
+            })
+            .collect();
+        let (mut expected, mut ratios, mut mutual) = (Vec::new(), Vec::new(), Vec::new());
         for (i, a) in f1.descriptors.iter().enumerate() {
             let d: Vec<f64> = f2.descriptors.iter().map(|b| sq(a, b)).collect();
             let j = (0..d.len()).fold(0, |j, k| if d[k] < d[j] { k } else { j });
@@ -228,9 +302,28 @@ fn nearest_neighbours_equal_brute_force() {
             let keep = ratio.is_none_or(|r| d[j] < f64::from(r) * f64::from(r) * second);
             if keep {
                 expected.push([i, j]);
+                ratios.push((d[j] / second).sqrt());
+                mutual.push(reverse[j] == i);
             }
         }
         assert_eq!(m.matches, expected, "ratio {ratio:?}");
+        let got: Vec<f64> = m.ratios.iter().map(|&r| f64::from(r)).collect();
+        assert!(
+            common::rel_err(&got, &ratios) < 1e-6,
+            "ratios, ratio test {ratio:?}"
+        );
+        assert_eq!(m.mutual, mutual, "mutual checks, ratio test {ratio:?}");
+        if ratio.is_none() {
+            assert!(mutual.iter().any(|&m| m) && !mutual.iter().all(|&m| m));
+        }
+        // As a checkpoint with two side channels reads them: ratio, then mutual.
+        let sides = m.side_channels(2).expect("two side channels");
+        assert_eq!(sides.len(), 2 * m.len());
+        assert!(sides
+            .chunks(2)
+            .zip(&m.mutual)
+            .all(|(s, &mu)| s[1] == f64::from(u8::from(mu))));
+        assert!(m.side_channels(1).is_err() && m.side_channels(0).expect("none").is_empty());
         // Without the test every descriptor is matched; with it, the exact copies are among
         // the survivors but most random ones are not.
         let n = m.matches.len();

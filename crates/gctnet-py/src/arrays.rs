@@ -113,6 +113,16 @@ pub fn floats(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<f64>> {
     })
 }
 
+/// Side channels `[N, S]` of `n` correspondences, row-major.
+pub fn side_channels(obj: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<f64>> {
+    with_f64_view(obj, "sides", |v| {
+        if v.ndim() != 2 || v.shape()[0] != n {
+            return Err(shape_error("sides", &format!("[{n}, S]"), v.shape()));
+        }
+        Ok(v.iter().copied().collect())
+    })
+}
+
 /// Per-correspondence scores `[N]`.
 pub fn scores(obj: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<f64>> {
     let values = floats(obj, "scores")?;

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use gctnet::model::Bf16Kernel;
-use gctnet::{Backend, Intrinsics, PoseFrom, Precision, Pruned, Pruner, Weights};
+use gctnet::{Backend, Intrinsics, PoseFrom, Precision, Pruned, Pruner, Weights, WithSideChannels};
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyTuple};
@@ -131,16 +131,23 @@ impl PyPruner {
     /// Prunes one pair's matches `xs` `[N, 4]` (float32 or float64, rows
     /// `(x1, y1, x2, y2)` in camera-normalised coordinates). `scores` (one per match,
     /// higher = more likely an inlier, e.g. a matcher's confidence) orders the robust
-    /// stage's samples in place of the network's; pose "robust" only.
-    #[pyo3(signature = (xs, scores=None))]
+    /// stage's samples in place of the network's; pose "robust" only. `sides` `[N, S]`:
+    /// each match's side channels, for a checkpoint that reads them (OANet's ratio test,
+    /// then mutual check).
+    #[pyo3(signature = (xs, scores=None, sides=None))]
     fn prune(
         &self,
         py: Python<'_>,
         xs: &Bound<'_, PyAny>,
         scores: Option<&Bound<'_, PyAny>>,
+        sides: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<PyPruned> {
         let corr = arrays::correspondences(xs, "xs")?;
-        self.prune_rows(py, corr, scores)
+        let sides = sides
+            .map(|s| arrays::side_channels(s, corr.len()))
+            .transpose()?
+            .unwrap_or_default();
+        self.prune_rows(py, corr, scores, &sides)
     }
 
     /// `prune` on matches in pixels `px` `[N, 4]`, normalised with each image's
@@ -159,7 +166,7 @@ impl PyPruner {
         let k1 = arrays::intrinsics(K1, "K1")?;
         let k2 = arrays::intrinsics(K2, "K2")?;
         let corr = gctnet::geometry::normalize_correspondences(&px, &k1, &k2);
-        self.prune_rows(py, corr, scores)
+        self.prune_rows(py, corr, scores, &[])
     }
 
     /// Prunes pixel matches `px` `[N, 4]` of uncalibrated images and estimates their
@@ -285,12 +292,14 @@ impl PyPruner {
         py: Python<'_>,
         corr: Vec<gctnet::geometry::Correspondence>,
         scores: Option<&Bound<'_, PyAny>>,
+        sides: &[f64],
     ) -> PyResult<PyPruned> {
         let scores = scores.map(|s| arrays::scores(s, corr.len())).transpose()?;
+        let matches = WithSideChannels::new(&corr[..], sides);
         let pruned = py
             .detach(|| match &scores {
-                Some(s) => self.inner.prune_with_scores(&corr, s),
-                None => self.inner.prune(&corr),
+                Some(s) => self.inner.prune_with_scores(&matches, s),
+                None => self.inner.prune(&matches),
             })
             .or_raise()?;
         Ok(PyPruned { inner: pruned })

@@ -212,6 +212,25 @@ def test_an_oanet_checkpoint_matches_oanets_own_outputs():
         assert np.array_equal(pruned.final_kept, np.arange(xs.shape[1]))
 
 
+def test_side_channels_reach_an_oanet_checkpoint_that_reads_them():
+    """The `sides` fixture (ratio and mutual check after the coordinates): with its side
+    channels every stage's logits are OANet's recorded ones; without them it is refused,
+    naming the shape it needs."""
+    model = TESTDATA / "oanet-model"
+    data = np.load(model / "sides-input.npz")
+    oanet = np.load(model / "sides-oanet.npz")
+    pruner = gctnet.Pruner(model / "sides.safetensors", precision="f64")
+    rel = lambda a, b: np.abs(a - b).max() / np.abs(b).max()
+    stages = ["weights_init", "weights_iter.0", "weights_iter.1"]
+    for b in range(data["xs"].shape[0]):
+        pruned = pruner.prune(data["xs"][b, 0], sides=data["sides"][b])
+        assert len(pruned.logits) == len(stages)
+        for logits, stage in zip(pruned.logits, stages):
+            assert rel(logits, oanet[f"{stage}.logits"][b]) < 1e-9
+    with pytest.raises(ValueError, match=r"\[B, N, 6\]"):
+        pruner.prune(data["xs"][0, 0])
+
+
 def test_one_pruner_shared_by_threads_gives_the_one_thread_results(pruner):
     pairs = [
         stereo_pair(n)["xs"]

@@ -123,7 +123,12 @@ class Pruner:
         fundamental: Optional[dict] = None,
         bf16_kernel: Optional[str] = None,
     ) -> None: ...
-    def prune(self, xs: ArrayLike, scores: Optional[ArrayLike] = None) -> Pruned: ...
+    def prune(
+        self,
+        xs: ArrayLike,
+        scores: Optional[ArrayLike] = None,
+        sides: Optional[ArrayLike] = None,
+    ) -> Pruned: ...
     def prune_pixels(
         self,
         px: ArrayLike,
