@@ -120,6 +120,14 @@ impl Weights {
                 )))
             }
         }
+        // GCT-Net files carry no `architecture` entry (docs/converting.md).
+        let name = metadata.get("architecture").map(String::as_str);
+        if let Some(other) = name.filter(|n| !matches!(*n, "gctnet" | "oanet")) {
+            return Err(WeightsError::UnsupportedArchitecture {
+                file: file.clone(),
+                architecture: other.to_string(),
+            });
+        }
         let config_json = metadata
             .get("config")
             .ok_or_else(|| not_ours("no `config` metadata entry".into()))?;
@@ -132,24 +140,14 @@ impl Weights {
             file: file.clone(),
             source,
         };
-        // GCT-Net files carry no `architecture` entry (docs/converting.md).
-        let architecture = match metadata.get("architecture").map(String::as_str) {
-            None | Some("gctnet") => {
-                let config: Config = serde_json::from_str(config_json).map_err(bad_config)?;
-                config.validate().map_err(bad_range)?;
-                Architecture::GctNet(config)
-            }
-            Some("oanet") => {
-                let config: OaNetConfig = serde_json::from_str(config_json).map_err(bad_config)?;
-                config.validate().map_err(bad_range)?;
-                Architecture::OaNet(config)
-            }
-            Some(other) => {
-                return Err(WeightsError::UnsupportedArchitecture {
-                    file: file.clone(),
-                    architecture: other.to_string(),
-                })
-            }
+        let architecture = if name == Some("oanet") {
+            let config: OaNetConfig = serde_json::from_str(config_json).map_err(bad_config)?;
+            config.validate().map_err(bad_range)?;
+            Architecture::OaNet(config)
+        } else {
+            let config: Config = serde_json::from_str(config_json).map_err(bad_config)?;
+            config.validate().map_err(bad_range)?;
+            Architecture::GctNet(config)
         };
         let tensors = meta
             .tensors()

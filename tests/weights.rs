@@ -207,6 +207,68 @@ fn the_architecture_entry_selects_the_network() {
     build(&path).expect("architecture `gctnet` is GCT-Net");
 }
 
+/// An OANet file whose metadata or tensors do not match: each problem named by its key.
+#[test]
+fn oanet_files_that_do_not_match_are_refused_by_key() {
+    use serde_json::json;
+    let plain = common::testdata().join("oanet-model/plain.safetensors");
+    let edited = |edit: &dyn Fn(&mut Vec<common::TensorEntry>, &mut HashMap<String, String>)| {
+        temp_file(&common::rewrite_weights(&plain, |t, m| edit(t, m)))
+    };
+    let with_config = |key: &str, value: serde_json::Value| {
+        edited(&|_, m| {
+            let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).expect("config");
+            cfg[key] = value.clone();
+            m.insert("config".into(), cfg.to_string());
+        })
+    };
+    let build = |path: &Path| {
+        let w = Weights::open(path)?;
+        gctnet::Network::build(&w, gctnet::Precision::F32, &gctnet::Backend::Fused, None)
+    };
+    for (key, value, reason) in [
+        ("side_channels", json!(3), "must be 0, 1 or 2"),
+        ("stage_depth", json!(3), "must be even"),
+        ("clusters", json!(0), "must lie in 1..=65536"),
+    ] {
+        let path = with_config(key, value.clone());
+        match Weights::open(&path) {
+            Err(WeightsError::BadConfig { source, .. }) => {
+                assert_eq!(source.key, key);
+                assert!(source.reason.contains(reason), "{key}: {}", source.reason);
+            }
+            other => panic!("{key} = {value}: expected BadConfig, got {other:?}"),
+        }
+    }
+    // GCT-Net's configuration under `architecture` = `oanet`: an unknown field, named.
+    let path = edited(&|_, m| {
+        m.insert(
+            "config".into(),
+            serde_json::to_string(&gctnet::Config::default()).unwrap(),
+        );
+    });
+    let err = Weights::open(&path).unwrap_err().to_string();
+    assert!(err.contains("unknown field `k`"), "{err}");
+    // One block more per group than the file holds: the first missing tensor is named.
+    let err = build(&with_config("stage_depth", json!(8))).unwrap_err();
+    assert!(
+        matches!(&err, Error::Weights(WeightsError::MissingKey { key, .. }) if key.starts_with("weights_init.l1_1.3.")),
+        "{err:?}"
+    );
+    // One fewer: the tensors no block reads are named.
+    let err = build(&with_config("stage_depth", json!(4))).unwrap_err();
+    assert!(
+        matches!(&err, Error::Weights(WeightsError::UnexpectedKey { key, .. }) if key.contains(".2.")),
+        "{err:?}"
+    );
+    let key = "weights_iter.0.l2.1.conv2.2.weight";
+    let err = build(&edited(&|t, _| t.retain(|e| e.0 != key))).unwrap_err();
+    assert!(
+        matches!(&err, Error::Weights(WeightsError::MissingKey { key: k, .. }) if k == key),
+        "{err:?}"
+    );
+}
+
 #[test]
 fn missing_file_is_named() {
     let err = Weights::open("/nonexistent/gctnet.safetensors").unwrap_err();

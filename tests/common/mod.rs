@@ -253,8 +253,16 @@ pub type TensorEntry = (String, safetensors::tensor::Dtype, Vec<usize>, Vec<u8>)
 pub fn rewrite_fixture(
     edit: impl FnOnce(&mut Vec<TensorEntry>, &mut std::collections::HashMap<String, String>),
 ) -> Vec<u8> {
+    rewrite_weights(&fixture("gctnet-random.safetensors"), edit)
+}
+
+/// [`rewrite_fixture`] of any weights file.
+pub fn rewrite_weights(
+    path: &std::path::Path,
+    edit: impl FnOnce(&mut Vec<TensorEntry>, &mut std::collections::HashMap<String, String>),
+) -> Vec<u8> {
     use safetensors::tensor::{SafeTensors, TensorView};
-    let bytes = std::fs::read(fixture("gctnet-random.safetensors")).expect("fixture");
+    let bytes = std::fs::read(path).expect("weights file");
     let st = SafeTensors::deserialize(&bytes).expect("fixture parses");
     let (_, meta) = SafeTensors::read_metadata(&bytes).expect("header");
     let mut metadata = meta.metadata().clone().unwrap_or_default();
