@@ -1032,8 +1032,7 @@ impl Pruner {
             });
         }
         self.check_essential_mode()?;
-        let x =
-            Self::input_tensor_with_sides(std::slice::from_ref(&corr), &[matches.side_channels()])?;
+        let x = Self::input_tensor(std::slice::from_ref(&corr), &[matches.side_channels()])?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
             self.decide_with(&out, 0, &corr, Some(scores))
@@ -1086,10 +1085,7 @@ impl Pruner {
         } else {
             (geometry::normalize_correspondences(&px, k1, k2), None)
         };
-        let x = Self::input_tensor_with_sides(
-            std::slice::from_ref(&input),
-            &[matches.side_channels()],
-        )?;
+        let x = Self::input_tensor(std::slice::from_ref(&input), &[matches.side_channels()])?;
         let geometry_err = |stage| {
             move |source| Error::Geometry {
                 pair: 0,
@@ -1180,7 +1176,7 @@ impl Pruner {
             .into());
         }
         self.check_essential_mode()?;
-        let x = Self::input_tensor_with_sides(pairs, sides)?;
+        let x = Self::input_tensor(pairs, sides)?;
         self.on_pool(|| {
             let out = self.net.forward(&x)?;
             (0..pairs.len())
@@ -1202,18 +1198,11 @@ impl Pruner {
         Ok(())
     }
 
-    /// The network's input `[B, N, 4]` of pairs of equal size. Built on the host: the
+    /// The network's input `[B, N, 4 + S]` of pairs of equal size, each row's
+    /// coordinates followed by its `S` side channels (`sides[b]` row-major `[N * S]`, the
+    /// same `S` for every pair; none where `sides` is empty). Built on the host: the
     /// network moves it to its device, and the verification reads the host copy.
-    fn input_tensor(pairs: &[Vec<Correspondence>]) -> Result<Tensor> {
-        Self::input_tensor_with_sides(pairs, &[])
-    }
-
-    /// [`Pruner::input_tensor`] with each pair's side channels (`[N * S]`, the same `S`
-    /// for every pair) after the coordinates: `[B, N, 4 + S]`.
-    fn input_tensor_with_sides(
-        pairs: &[Vec<Correspondence>],
-        sides: &[Vec<f64>],
-    ) -> Result<Tensor> {
+    fn input_tensor(pairs: &[Vec<Correspondence>], sides: &[Vec<f64>]) -> Result<Tensor> {
         let (b, n) = (pairs.len(), pairs.first().map_or(0, Vec::len));
         let s = sides.first().map_or(0, |s| s.len() / n.max(1));
         if !sides.is_empty() && (sides.len() != b || sides.iter().any(|p| p.len() != n * s)) {
@@ -1256,10 +1245,11 @@ impl Pruner {
     /// The network's outputs and decisions for one pair, without a pose (so without the
     /// failure of a pose method where the network has no E): what the evaluation's
     /// guided methods order their samples by.
-    pub(crate) fn network_only(&self, corr: &[Correspondence]) -> Result<NetworkOutput> {
+    pub(crate) fn network_only<M: Matches + ?Sized>(&self, matches: &M) -> Result<NetworkOutput> {
         self.check_essential_mode()?;
-        let x = Self::input_tensor(std::slice::from_ref(&corr.to_vec()))?;
-        self.on_pool(|| self.network_output(&self.net.forward(&x)?, 0, corr))
+        let corr = matches.correspondences()?;
+        let x = Self::input_tensor(std::slice::from_ref(&corr), &[matches.side_channels()])?;
+        self.on_pool(|| self.network_output(&self.net.forward(&x)?, 0, &corr))
     }
 
     /// Turns pair `b` of a forward pass into decisions and a pose.

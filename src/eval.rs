@@ -21,7 +21,7 @@
 
 use std::time::Instant;
 
-use crate::api::{FundamentalOutcome, Options, PoseFrom, Pruner};
+use crate::api::{FundamentalOutcome, Options, PoseFrom, Pruner, WithSideChannels};
 use crate::dataset::Pair;
 use crate::error::{DatasetErrorKind, Error, Result};
 use crate::geometry::{
@@ -120,10 +120,16 @@ pub fn estimate(
                 inlier_mask: vec![false; pair.correspondences.len()],
             },
         };
+    // A checkpoint with side channels reads the pair's ratios and mutual flags.
+    let sides = match method {
+        Method::Robust | Method::Fundamental => Vec::new(),
+        _ => pair.side_channels(pruner.network().architecture().side_channels())?,
+    };
+    let matches = WithSideChannels::new(&pair.correspondences[..], &sides);
     match method {
         // A network E that does not exist (every weight zero) or gives no pose is a failed
         // pair too.
-        Method::Network => match pruner.prune(&pair.correspondences) {
+        Method::Network => match pruner.prune(&matches) {
             Ok(pruned) => Ok(Estimate {
                 pose: pruned.pose().map(|p| p.pose),
                 inlier_mask: pruned.inlier_mask(),
@@ -137,9 +143,7 @@ pub fn estimate(
         // What `PoseFrom::Robust` computes: samples ordered by the network's scores,
         // consensus on every correspondence.
         Method::NetworkRobust => {
-            let scores = pruner
-                .network_only(&pair.correspondences)?
-                .sampling_scores();
+            let scores = pruner.network_only(&matches)?.sampling_scores();
             Ok(robust(Some(&scores)))
         }
         Method::Robust => Ok(robust(None)),
@@ -166,15 +170,11 @@ pub fn estimate(
                 Method::Fundamental => None,
                 _ if pruner.network().architecture().fundamental() => Some(
                     pruner
-                        .prune_fundamental(&px, &k1, &k2, None)?
+                        .prune_fundamental(&WithSideChannels::new(&px[..], &sides), &k1, &k2, None)?
                         .network
                         .sampling_scores(),
                 ),
-                _ => Some(
-                    pruner
-                        .network_only(&pair.correspondences)?
-                        .sampling_scores(),
-                ),
+                _ => Some(pruner.network_only(&matches)?.sampling_scores()),
             };
             let mut opts = *fundamental;
             opts.seed = seed;

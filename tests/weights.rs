@@ -212,9 +212,8 @@ fn the_architecture_entry_selects_the_network() {
 fn oanet_files_that_do_not_match_are_refused_by_key() {
     use serde_json::json;
     let plain = common::testdata().join("oanet-model/plain.safetensors");
-    let edited = |edit: &dyn Fn(&mut Vec<common::TensorEntry>, &mut HashMap<String, String>)| {
-        temp_file(&common::rewrite_weights(&plain, |t, m| edit(t, m)))
-    };
+    type Edit<'a> = &'a dyn Fn(&mut Vec<common::TensorEntry>, &mut HashMap<String, String>);
+    let edited = |edit: Edit| temp_file(&common::rewrite_weights(&plain, |t, m| edit(t, m)));
     let with_config = |key: &str, value: serde_json::Value| {
         edited(&|_, m| {
             let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).expect("config");

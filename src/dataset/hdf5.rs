@@ -24,6 +24,10 @@ const GROUPS: [&str; 4] = ["xs", "ys", "Rs", "ts"];
 /// of the fundamental-matrix mode write them.
 const CAMERA_GROUPS: [&str; 6] = ["cx1s", "cy1s", "cx2s", "cy2s", "f1s", "f2s"];
 
+/// The side-information groups, read where the file holds them: each correspondence's
+/// ratio test value and mutual-nearest-neighbour flag (OANet's `ratios`, `mutuals`).
+const SIDE_GROUPS: [&str; 2] = ["ratios", "mutuals"];
+
 /// The reader caches the header of every dataset it opens and never evicts one, so the
 /// file is opened afresh after this many pairs: memory then stays flat however long the
 /// file is, at the cost of re-reading four group indexes now and then.
@@ -33,8 +37,8 @@ const REOPEN_EVERY: usize = 1024;
 pub struct OanetFile {
     path: PathBuf,
     groups: [Group; 4],
-    /// [`CAMERA_GROUPS`], where the file has every one of them (boxed: a group is large).
-    cameras: Option<Box<[Group; 6]>>,
+    /// The groups read where the file has them (boxed: a group is large).
+    optional: Box<OptionalGroups>,
     len: usize,
     reads_since_open: usize,
 }
@@ -57,9 +61,15 @@ fn file_error(
     DatasetError::new(path, group, None, kind, reason)
 }
 
-type CameraGroups = Option<Box<[Group; 6]>>;
+/// The groups an OANet-format file may lack.
+struct OptionalGroups {
+    /// [`CAMERA_GROUPS`], where the file has every one of them.
+    cameras: Option<[Group; 6]>,
+    /// [`SIDE_GROUPS`], each where the file has it.
+    sides: [Option<Group>; 2],
+}
 
-fn open_groups(path: &Path) -> Result<([Group; 4], CameraGroups), DatasetError> {
+fn open_groups(path: &Path) -> Result<([Group; 4], Box<OptionalGroups>), DatasetError> {
     let file = Hdf5File::open(path).map_err(|e| {
         file_error(
             path,
@@ -89,7 +99,10 @@ fn open_groups(path: &Path) -> Result<([Group; 4], CameraGroups), DatasetError> 
             open(GROUPS[2])?,
             open(GROUPS[3])?,
         ],
-        cameras.and_then(|g| <[Group; 6]>::try_from(g).ok().map(Box::new)),
+        Box::new(OptionalGroups {
+            cameras: cameras.and_then(|g| <[Group; 6]>::try_from(g).ok()),
+            sides: SIDE_GROUPS.map(|name| file.group(name).ok()),
+        }),
     ))
 }
 
@@ -97,7 +110,7 @@ impl OanetFile {
     /// Opens the file and checks that the four groups exist with equally many pairs.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, DatasetError> {
         let path = path.as_ref();
-        let (groups, cameras) = open_groups(path)?;
+        let (groups, optional) = open_groups(path)?;
         let mut len = None;
         for (group, name) in groups.iter().zip(GROUPS) {
             let (_, datasets) = group.member_names().map_err(|e| {
@@ -127,7 +140,7 @@ impl OanetFile {
         Ok(Self {
             path: path.to_path_buf(),
             groups,
-            cameras,
+            optional,
             len: len.unwrap_or(0),
             reads_since_open: 0,
         })
@@ -151,7 +164,7 @@ impl OanetFile {
     /// Reads pair `index`: the datasets named `index` of `xs`, `ys`, `Rs` and `ts`.
     pub fn read(&mut self, index: usize) -> Result<Pair, DatasetError> {
         if self.reads_since_open >= REOPEN_EVERY {
-            (self.groups, self.cameras) = open_groups(&self.path)?;
+            (self.groups, self.optional) = open_groups(&self.path)?;
             self.reads_since_open = 0;
         }
         self.reads_since_open += 1;
@@ -182,7 +195,7 @@ impl OanetFile {
         if !squeezed_eq(&t_shape, &[3]) {
             return Err(bad_shape("ts", &t_shape, "[3, 1]"));
         }
-        let k = match &self.cameras {
+        let k = match &self.optional.cameras {
             Some(groups) => {
                 let mut values = Vec::with_capacity(6);
                 for (group, group_name) in groups.iter().zip(CAMERA_GROUPS) {
@@ -217,6 +230,14 @@ impl OanetFile {
             }
             None => None,
         };
+        let mut sides = [None, None];
+        for ((slot, group), group_name) in
+            sides.iter_mut().zip(&self.optional.sides).zip(SIDE_GROUPS)
+        {
+            if let Some(group) = group {
+                *slot = Some((group_name, self.dataset(group, group_name, &name)?.1));
+            }
+        }
         RawPair {
             file: &self.path,
             name: name.clone(),
@@ -225,6 +246,7 @@ impl OanetFile {
             r: ("Rs", r),
             t: ("ts", t),
             k,
+            sides,
         }
         .finish()
     }

@@ -30,6 +30,7 @@ pub const LABEL_THRESHOLD: f64 = 1e-4;
 
 /// One image pair with its ground truth.
 #[derive(Debug, Clone)]
+#[non_exhaustive]
 pub struct Pair {
     /// The file the pair came from (the HDF5 file, or the pair's own `.npz`).
     pub file: PathBuf,
@@ -45,12 +46,75 @@ pub struct Pair {
     /// HDF5: `cx1s`, `cy1s`, `cx2s`, `cy2s`, `f1s`, `f2s`), which the fundamental-matrix
     /// methods of evaluation need: pixels are `K [x, y, 1]`.
     pub intrinsics: Option<(Intrinsics, Intrinsics)>,
+    /// Per correspondence, where the pair holds them (HDF5 groups `ratios`, `mutuals`, as
+    /// OANet's dump scripts write them; `.npz` keys of the same names): the ratio of the
+    /// nearest to the second-nearest descriptor distance, and the mutual-nearest-neighbour
+    /// flag (0 or 1). A checkpoint with side channels reads them
+    /// ([`Pair::side_channels`]).
+    pub ratios: Option<Vec<f64>>,
+    /// See [`Pair::ratios`].
+    pub mutuals: Option<Vec<f64>>,
 }
 
 impl Pair {
     /// A [`DatasetError`] about this pair.
     pub fn error(&self, group: &str, kind: DatasetErrorKind, reason: String) -> DatasetError {
         DatasetError::new(&self.file, Some(group), Some(&self.name), kind, reason)
+    }
+
+    /// The side channels of a checkpoint that reads `count` of them per correspondence,
+    /// row-major `[N * count]`: with two, the ratio then the mutual flag (OANet's order).
+    /// An error naming the group where the pair lacks one, or holds other than one
+    /// finite value per correspondence; a checkpoint with one does not record which of
+    /// the two it reads, so one is an error too.
+    pub fn side_channels(&self, count: usize) -> Result<Vec<f64>, DatasetError> {
+        if count == 0 {
+            return Ok(Vec::new());
+        }
+        let n = self.correspondences.len();
+        let need = |group: &str, values: &Option<Vec<f64>>| {
+            let v = values.clone().ok_or_else(|| {
+                self.error(
+                    group,
+                    DatasetErrorKind::Missing,
+                    format!("the checkpoint reads {count} side channel(s) per correspondence, and the pair has no `{group}`"),
+                )
+            })?;
+            if v.len() != n {
+                return Err(self.error(
+                    group,
+                    DatasetErrorKind::BadShape,
+                    format!(
+                        "{} values for {n} correspondences (one each expected)",
+                        v.len()
+                    ),
+                ));
+            }
+            match v.iter().position(|x| !x.is_finite()) {
+                Some(i) => Err(self.error(
+                    group,
+                    DatasetErrorKind::NonFinite,
+                    format!("entry {i} is not finite ({})", v[i]),
+                )),
+                None => Ok(v),
+            }
+        };
+        if count != 2 {
+            return Err(self.error(
+                "ratios",
+                DatasetErrorKind::BadValue,
+                format!("the checkpoint reads {count} side channel(s); a pair gives two (ratios, mutuals), and a checkpoint with one does not record which"),
+            ));
+        }
+        let (ratios, mutuals) = (
+            need("ratios", &self.ratios)?,
+            need("mutuals", &self.mutuals)?,
+        );
+        Ok(ratios
+            .iter()
+            .zip(&mutuals)
+            .flat_map(|(&r, &m)| [r, m])
+            .collect())
     }
 }
 
@@ -116,6 +180,8 @@ struct RawPair<'a> {
     t: (&'a str, Vec<f64>),
     /// `(group, K1, K2)`, each `K` row-major, where the pair has intrinsics.
     k: Option<(&'a str, Vec<f64>, Vec<f64>)>,
+    /// `(group, values)` of the ratios and of the mutual flags, where the pair has them.
+    sides: [Option<(&'a str, Vec<f64>)>; 2],
 }
 
 impl RawPair<'_> {
@@ -170,6 +236,9 @@ impl RawPair<'_> {
                 Some((camera(k1)?, camera(k2)?))
             }
         };
+        // Checked where a checkpoint reads them (`Pair::side_channels`): a network without
+        // side channels evaluates pairs whatever they hold.
+        let [ratios, mutuals] = self.sides.clone().map(|s| s.map(|(_, v)| v));
         let r = nalgebra::Matrix3::from_row_slice(&self.r.1);
         let t = nalgebra::Vector3::from_column_slice(&self.t.1);
         Ok(Pair {
@@ -182,6 +251,8 @@ impl RawPair<'_> {
             labels: self.labels.1,
             gt: crate::geometry::Pose { r, t },
             intrinsics,
+            ratios,
+            mutuals,
         })
     }
 }

@@ -158,6 +158,12 @@ impl NpzDir {
                 ));
             }
         };
+        let mut sides = [None, None];
+        for (slot, key) in sides.iter_mut().zip(["ratios", "mutuals"]) {
+            if let Some(a) = get(key) {
+                *slot = Some((key, floats(key, a)?));
+            }
+        }
         RawPair {
             file,
             name: name.clone(),
@@ -166,6 +172,7 @@ impl NpzDir {
             r: ("R", floats("R", r)?),
             t: ("t", floats("t", t)?),
             k,
+            sides,
         }
         .finish()
     }

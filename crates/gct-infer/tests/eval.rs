@@ -127,8 +127,50 @@ fn hdf5_reader_returns_what_h5py_wrote_in_both_layouts() {
             assert_eq!(r, expected(&arrays, &format!("Rs_{i}")), "{file} pair {i}");
             let t: Vec<f64> = pair.gt.t.iter().copied().collect();
             assert_eq!(t, expected(&arrays, &format!("ts_{i}")), "{file} pair {i}");
+            let (ratios, mutuals) = (
+                expected(&arrays, &format!("ratios_{i}")),
+                expected(&arrays, &format!("mutuals_{i}")),
+            );
+            assert_eq!(pair.ratios.as_ref(), Some(&ratios), "{file} pair {i}");
+            assert_eq!(pair.mutuals.as_ref(), Some(&mutuals), "{file} pair {i}");
+            // As a checkpoint with both side channels reads them: ratio, then mutual.
+            let sides = pair.side_channels(2).unwrap_or_else(|e| panic!("{e}"));
+            let want: Vec<f64> = ratios
+                .iter()
+                .zip(&mutuals)
+                .flat_map(|(&r, &m)| [r, m])
+                .collect();
+            assert_eq!(sides, want);
+            assert!(pair.side_channels(0).unwrap().is_empty());
+            let one = pair.side_channels(1).unwrap_err();
+            assert_eq!(one.kind, DatasetErrorKind::BadValue, "{one}");
         }
     }
+}
+
+/// A checkpoint with side channels is evaluated on the ratios and mutual flags of an
+/// OANet-format file; a pair without them is refused, naming the group it lacks.
+#[test]
+fn eval_gives_a_side_channel_checkpoint_the_pairs_ratios_and_mutual_flags() {
+    let weights = common::testdata().join("oanet-model/sides.safetensors");
+    let weights = weights.to_str().expect("UTF-8");
+    let data = oanet("synthetic-default.hdf5");
+    let summary = eval_json(&[data.to_str().unwrap(), "--weights", weights]);
+    assert!(
+        summary.to_string().contains("\"network+robust\""),
+        "{summary}"
+    );
+    let out = bin()
+        .args(["eval", "--weights", weights])
+        .arg(common::testdata().join("stereo_pairs"))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(
+        stderr(&out).contains("the pair has no `ratios`"),
+        "{}",
+        stderr(&out)
+    );
 }
 
 #[test]
