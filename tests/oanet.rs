@@ -286,3 +286,81 @@ fn the_pruner_runs_oanet_checkpoints() {
         "{refused:?}"
     );
 }
+
+/// A fundamental-matrix OANet checkpoint (`"fundamental": true`, as OANet's GL3D models
+/// are trained) runs through `prune_fundamental`: the network sees each image's pixels in
+/// its normalising frame, and its F in pixels is `T2^T F_n T1` of the F_n it computes
+/// there; camera-normalised matches are refused.
+#[test]
+fn a_fundamental_matrix_checkpoint_sees_normalised_pixels() {
+    let fixture = Fixture { name: "plain" };
+    let bytes = common::rewrite_weights(&fixture.path(), |_, m| {
+        let mut cfg: serde_json::Value = serde_json::from_str(&m["config"]).expect("config");
+        cfg["fundamental"] = serde_json::json!(true);
+        m.insert("config".into(), cfg.to_string());
+    });
+    let weights = Weights::from_bytes(bytes, "plain-fundamental").unwrap_or_else(|e| panic!("{e}"));
+    assert!(weights.architecture().fundamental());
+    let pruner = Pruner::builder()
+        .weights(weights.clone())
+        .precision(Precision::F64)
+        .build()
+        .unwrap_or_else(|e| panic!("{e}"));
+    // The fixture's first pair in pixels of a 640 x 480 camera with a 500-pixel focal.
+    let k = gctnet::Intrinsics::new(500.0, 500.0, 320.0, 240.0);
+    let corr: Vec<[f64; 4]> = fixture
+        .input(DType::F64)
+        .get(0)
+        .and_then(|t| t.to_vec2::<f64>())
+        .expect("pair 0")
+        .into_iter()
+        .map(|r| [r[0], r[1], r[2], r[3]])
+        .collect();
+    let px: Vec<[f64; 4]> = corr
+        .iter()
+        .map(|c| {
+            [
+                k.fx * c[0] + k.cx,
+                k.fy * c[1] + k.cy,
+                k.fx * c[2] + k.cx,
+                k.fy * c[3] + k.cy,
+            ]
+        })
+        .collect();
+    let pruned = pruner
+        .prune_fundamental(&px[..], &k, &k, None)
+        .unwrap_or_else(|e| panic!("{e}"));
+    let f = pruned
+        .fundamental
+        .as_ref()
+        .and_then(|f| f.network)
+        .expect("the network's F in pixels");
+    // The same network on the normalised pixels, by hand.
+    let normalised =
+        gctnet::model::normalise_pixel_pairs(std::slice::from_ref(&px)).expect("normalise");
+    let rows: Vec<f64> = normalised[0]
+        .correspondences
+        .iter()
+        .flatten()
+        .copied()
+        .collect();
+    let x = Tensor::from_vec(rows, (1, px.len(), 4), &Device::Cpu).expect("x");
+    let net = Network::build(&weights, Precision::F64, &Backend::Fused, None).expect("net");
+    let f_n = net.forward(&x).expect("forward").essential[0].expect("F_n");
+    let t = normalised[0].transforms;
+    let want = t.t2.transpose() * f_n * t.t1;
+    let flat = |m: &gctnet::nalgebra::Matrix3<f64>| {
+        let m = m / m.norm();
+        (0..3)
+            .flat_map(move |i| (0..3).map(move |j| m[(i, j)]))
+            .collect::<Vec<_>>()
+    };
+    assert!(rel_err_up_to_sign(&flat(&f), &flat(&want)) < 1e-12);
+    match pruner.prune(&corr[..]) {
+        Err(Error::Unsupported(Unsupported::ModelMismatch {
+            trained: "fundamental",
+            ..
+        })) => {}
+        other => panic!("camera-normalised matches to an F-mode checkpoint: {other:?}"),
+    }
+}
