@@ -46,7 +46,7 @@ pub use constants::{MIN_DISTINCT_POINTS, PIXEL_LIKE_MAGNITUDE};
 pub use fundamental::{
     normalise_pixel_pairs, unnormalise_fundamental, ImageTransforms, NormalisedPair,
 };
-pub use fused::kernels::{amx_available, keep_freed_memory, Bf16Kernel, Terms};
+pub use fused::kernels::{amx_available, keep_freed_memory, Bf16Kernel, Kernels, Terms};
 pub use fused::{GctNet, OaNet};
 pub use input::degeneracy;
 pub use output::{DsOutput, ForwardOutput};

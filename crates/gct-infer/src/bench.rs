@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::Result;
 use clap::Args;
 use gctnet::candle_core::{Device, Tensor};
-use gctnet::io::read_correspondences;
+use gctnet::io::read_correspondences_with_sides;
 use gctnet::Trace;
 use serde_json::json;
 
@@ -31,7 +31,8 @@ pub struct BenchArgs {
     /// Timed runs.
     #[arg(long, default_value_t = 10, value_parser = at_least_one)]
     runs: usize,
-    /// Time this [N, 4] or [B, N, 4] .npy instead of seeded random matches in [-1, 1].
+    /// Time this [N, 4] or [B, N, 4] .npy instead of seeded random matches in [-1, 1]
+    /// ([.., 4 + S] for a checkpoint with S side channels, whose random ones lie in [0, 1]).
     #[arg(long, value_name = "FILE")]
     input: Option<PathBuf>,
     /// Print one JSON object instead of text.
@@ -81,20 +82,37 @@ fn quantile(sorted: &[f64], q: f64) -> f64 {
 
 pub fn run(args: &BenchArgs) -> Result<()> {
     let pruner = load(&args.model)?.build()?;
+    // A checkpoint with side channels reads them after each row's coordinates: from the
+    // file, or (random input) uniform in [0, 1] beside the random matches.
+    let side_channels = pruner.network().architecture().side_channels();
+    let width = 4 + side_channels;
     let (b, n, values) = match &args.input {
         Some(path) => {
             // At least one pair: an empty batch is refused when read.
-            let pairs = read_correspondences(path)?;
-            let n = pairs[0].len();
+            let pairs = read_correspondences_with_sides(path, side_channels)?;
+            let n = pairs[0].0.len();
             let flat: Vec<f64> = pairs
                 .iter()
-                .flat_map(|p| p.iter().flatten().copied())
+                .flat_map(|(corr, sides)| {
+                    corr.iter().enumerate().flat_map(move |(i, c)| {
+                        let own = &sides[i * side_channels..(i + 1) * side_channels];
+                        c.iter().chain(own).copied()
+                    })
+                })
                 .collect();
             (pairs.len(), n, flat)
         }
-        None => (args.batch, args.n, random_matches(args.batch * args.n * 4)),
+        None => {
+            let mut values = random_matches(args.batch * args.n * width);
+            for (i, v) in values.iter_mut().enumerate() {
+                if i % width >= 4 {
+                    *v = (*v + 1.0) / 2.0;
+                }
+            }
+            (args.batch, args.n, values)
+        }
     };
-    let x = Tensor::from_vec(values, (b, n, 4), &Device::Cpu)?;
+    let x = Tensor::from_vec(values, (b, n, width), &Device::Cpu)?;
     let terminal = std::io::stderr().is_terminal();
     let ticker = |what: String| terminal.then(|| Ticker::on_stderr(format!("B={b} N={n} {what}")));
     for i in 0..args.warmup {
@@ -133,6 +151,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 "median_ms": median, "p25_ms": p25, "p75_ms": p75,
                 "min_ms": times[0], "max_ms": times[times.len() - 1],
                 "times_ms": times, "peak_rss_mib": peak,
+                "kernels": gctnet::model::Kernels::detect().to_string(),
                 "profile": profile.iter().map(|(name, ms)| json!({"name": name, "median_ms": ms})).collect::<Vec<_>>(),
             })
         );
@@ -150,6 +169,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             args.warmup,
             peak.map_or("unknown".to_string(), |m| format!("{m:.0} MiB")),
         );
+        println!("kernels: {}", gctnet::model::Kernels::detect());
         let total: f64 = profile.iter().map(|(_, ms)| ms).sum();
         // Steps finished together with the one before them (after a join) show ~0.
         for (name, ms) in profile.iter().filter(|(_, ms)| *ms >= 0.005) {

@@ -334,9 +334,20 @@ def machine() -> dict:
         text=True,
         cwd=REPO,
     ).stdout.strip()
+    # The kernels the fused engine picks on this machine, as gct-infer reports them.
+    kernels = "unknown"
+    if BIN.exists():
+        done = subprocess.run(
+            [str(BIN), "bench", "--n", "64", "--runs", "1", "--warmup", "0", "--json"],
+            capture_output=True,
+            text=True,
+        )
+        if done.returncode == 0:
+            kernels = json.loads(done.stdout).get("kernels", kernels)
     return {
         "cpu": cpu,
         "cores": os.cpu_count(),
+        "kernels": kernels,
         "avx512f": " avx512f" in flags,
         "amx_bf16": " amx_bf16" in flags,
         "os": platform.platform(),
@@ -515,7 +526,8 @@ def main(argv=None) -> int:
     scaling = sorted(scaling, key=lambda r: r["n"])
     md = [
         f"Machine: {info['cpu']}, {info['cores']} cores (AVX-512: {info['avx512f']}, "
-        f"AMX-BF16: {info['amx_bf16']}), {info['os']}; torch {info['torch']}, "
+        f"AMX-BF16: {info['amx_bf16']}; gct-infer's kernels: {info['kernels']}), "
+        f"{info['os']}; torch {info['torch']}, "
         f"OpenVINO {info['openvino']}, ONNX Runtime {info['onnxruntime']}, "
         f"{info['rustc']}; commit {info['commit']}; "
         f"threads: {args.threads} per engine; load average {info['loadavg_start'][0]:.2f} at start, "

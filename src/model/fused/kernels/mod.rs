@@ -41,25 +41,53 @@ pub use simd::simd;
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;
 
-#[cfg(test)]
-mod tests {
-    use super::bf16::Bf16Kernel;
+/// The kernels the fused engine runs on this machine, picked at run time: the vector
+/// unit of the element-wise kernels, the kernel a bf16 network's products get, and
+/// whether the CPU and the OS grant AMX. Its `Display` is the one line CI and the
+/// benchmark record (`simd: avx512, bf16: emulated, amx: no`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub struct Kernels {
+    /// `avx512`, `avx2` or `baseline`.
+    pub simd: &'static str,
+    /// What [`Bf16Kernel::best`] picks.
+    pub bf16: Bf16Kernel,
+    /// [`amx_available`].
+    pub amx: bool,
+}
 
-    /// Which kernels this machine runs, one line for CI's log (`.ci/run` runs it with
-    /// `--nocapture`): the vector unit of the element-wise kernels, the bf16 kernel a
-    /// bf16 network gets, and whether AMX is available.
-    #[test]
-    fn kernels_report() {
-        let simd = match super::simd::unit() {
-            super::simd::Unit::Avx512 => "avx512",
-            super::simd::Unit::Avx2 => "avx2",
-            super::simd::Unit::Baseline => "baseline",
-        };
-        let bf16 = match Bf16Kernel::best() {
+impl Kernels {
+    /// This machine's.
+    pub fn detect() -> Self {
+        Self {
+            simd: match simd::unit() {
+                simd::Unit::Avx512 => "avx512",
+                simd::Unit::Avx2 => "avx2",
+                simd::Unit::Baseline => "baseline",
+            },
+            bf16: Bf16Kernel::best(),
+            amx: amx_available(),
+        }
+    }
+}
+
+impl std::fmt::Display for Kernels {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let bf16 = match self.bf16 {
             Bf16Kernel::Amx => "amx",
             Bf16Kernel::Emulated => "emulated",
         };
-        let amx = if super::amx_available() { "yes" } else { "no" };
-        println!("kernels: simd: {simd}, bf16: {bf16}, amx: {amx}");
+        let amx = if self.amx { "yes" } else { "no" };
+        write!(f, "simd: {}, bf16: {bf16}, amx: {amx}", self.simd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Which kernels this machine runs, one line for CI's log (`.ci/run` runs it with
+    /// `--nocapture`).
+    #[test]
+    fn kernels_report() {
+        println!("kernels: {}", super::Kernels::detect());
     }
 }
