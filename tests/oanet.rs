@@ -97,6 +97,30 @@ fn stage_e(out: &ForwardOutput, stage: usize) -> Vec<f64> {
         .collect()
 }
 
+/// Stage `s` (named `stage`) of a forward pass against `want`'s `{stage}.logits` and
+/// `{stage}.E` (up to sign), each within `tol`; `source` ends each row's name.
+fn check_stage(
+    report: &mut Report,
+    out: &ForwardOutput,
+    want: &BTreeMap<String, Array>,
+    (s, stage): (usize, &str),
+    tol: f64,
+    source: &str,
+) {
+    let logits = want[&format!("{stage}.logits")].to_f64();
+    report.check(
+        &format!("{stage}.logits{source}"),
+        rel_err(&values(&out.logits[s]), &logits),
+        tol,
+    );
+    let e = want[&format!("{stage}.E")].to_f64();
+    report.check(
+        &format!("{stage}.E{source} (up to sign)"),
+        rel_err_up_to_sign(&stage_e(out, s), &e),
+        tol,
+    );
+}
+
 /// f64, both backends: every traced layer (each block's output, the eight-point weights
 /// and system, E up to sign, the residual) against the reference's goldens, and each
 /// stage's logits, E and the last residual against OANet's own outputs.
@@ -138,18 +162,13 @@ fn f64_every_layer_matches_the_reference_and_oanets_code() {
             assert_eq!(out.logits.len(), stages.len());
             assert!(out.keep.is_empty() && out.sample.is_empty() && out.w2.is_none());
             for (s, stage) in stages.iter().enumerate() {
-                let logits = values(&out.logits[s]);
-                let want = oanet[&format!("{stage}.logits")].to_f64();
-                report.check(
-                    &format!("{stage}.logits (OANet's code)"),
-                    rel_err(&logits, &want),
+                check_stage(
+                    &mut report,
+                    &out,
+                    &oanet,
+                    (s, stage),
                     TOL_F64,
-                );
-                let want = oanet[&format!("{stage}.E")].to_f64();
-                report.check(
-                    &format!("{stage}.E (OANet's code, up to sign)"),
-                    rel_err_up_to_sign(&stage_e(&out, s), &want),
-                    TOL_F64,
+                    " (OANet's code)",
                 );
             }
             let last = stages.last().expect("a stage");
@@ -193,18 +212,7 @@ fn f32_stays_near_f64() {
             for (s, stage) in fixture.stages().iter().enumerate() {
                 let tol = if s == 0 { FIRST_STAGE } else { LATER_STAGES };
                 assert_eq!(out.logits[s].dtype(), DType::F32);
-                let want = goldens[&format!("{stage}.logits")].to_f64();
-                report.check(
-                    &format!("{stage}.logits"),
-                    rel_err(&values(&out.logits[s]), &want),
-                    tol,
-                );
-                let want = goldens[&format!("{stage}.E")].to_f64();
-                report.check(
-                    &format!("{stage}.E (up to sign)"),
-                    rel_err_up_to_sign(&stage_e(&out, s), &want),
-                    tol,
-                );
+                check_stage(&mut report, &out, &goldens, (s, stage), tol, "");
             }
             report.finish(&format!(
                 "OANet {} f32 on {}",
