@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 
 use gctnet::geometry::Intrinsics;
 use gctnet::matching::{self, GrayImage, Keypoint, MatchOptions};
-use gctnet::{EpipolarModel, Pruner};
+use gctnet::{EpipolarModel, Pruner, WithSideChannels};
 use numpy::ndarray::Array2;
 use numpy::{IntoPyArray, PyArray1, PyArray2};
 use pyo3::prelude::*;
@@ -74,6 +74,18 @@ impl PyImageMatches {
     #[getter]
     fn distances<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
         PyArray1::from_slice(py, &self.matches.distances)
+    }
+
+    /// Each match's descriptor distance over the second-nearest's `[M]` (Lowe's ratio).
+    #[getter]
+    fn ratios<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
+        PyArray1::from_slice(py, &self.matches.ratios)
+    }
+
+    /// Whether each match is mutual `[M]`: also the nearest neighbour the other way.
+    #[getter]
+    fn mutual<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<bool>> {
+        PyArray1::from_slice(py, &self.matches.mutual)
     }
 
     /// Keypoints of image 1 `[K1, 5]`: `(x, y, size, angle, response)`, strongest first.
@@ -191,7 +203,13 @@ pub fn match_images(
             let (matches, pruned) = match model {
                 EpipolarModel::Fundamental => {
                     let matches = matching::detect_and_match(&img1, &img2, &options)?;
-                    let pruned = pruner.prune_fundamental(&matches.pixels(), &k[0], &k[1], None)?;
+                    // A checkpoint with side channels reads each match's ratio and
+                    // mutual check.
+                    let sides =
+                        matches.side_channels(pruner.network().architecture().side_channels())?;
+                    let pixels = matches.pixels();
+                    let with_sides = WithSideChannels::new(&pixels[..], &sides);
+                    let pruned = pruner.prune_fundamental(&with_sides, &k[0], &k[1], None)?;
                     (matches, pruned)
                 }
                 _ => pruner.prune_images(&img1, &img2, &k[0], &k[1], &options)?,

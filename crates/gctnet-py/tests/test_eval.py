@@ -110,6 +110,25 @@ def test_match_images_equals_the_cli_match(tmp_path):
         assert np.array_equal(got.pruned.R, cli["R"])
 
 
+def test_match_images_gives_a_side_channel_checkpoint_each_matchs_ratio_and_mutual_check():
+    """An OANet checkpoint that reads the ratio test and the mutual check after each
+    match's coordinates gets them from the matcher, with or without intrinsics."""
+    left, right = (
+        TESTDATA / "chessboard" / "left.png",
+        TESTDATA / "chessboard" / "right.png",
+    )
+    pruner = gctnet.Pruner(TESTDATA / "oanet-model" / "sides.safetensors")
+    got = gctnet.match_images(left, right, max_keypoints=500, pruner=pruner)
+    assert got.pruned.model == "fundamental"
+    assert len(got.pruned.logits) == 3 and got.pruned.keep == ()
+    assert got.ratios.shape == got.mutual.shape == (len(got),)
+    assert got.ratios.min() > 0 and got.ratios.max() <= 1
+    assert got.mutual.dtype == np.bool_ and 0 < got.mutual.sum() < len(got)
+    k = np.load(TESTDATA / "chessboard" / "K1K2.npy")
+    calibrated = gctnet.match_images(left, right, k[0], k[1], pruner=pruner)
+    assert calibrated.pruned.model == "essential"
+
+
 def test_match_images_without_intrinsics_says_they_were_guessed(tmp_path):
     left, right = (
         TESTDATA / "chessboard" / "left.png",
