@@ -67,6 +67,17 @@ impl Fixture {
         x.to_dtype(dtype).expect("dtype")
     }
 
+    /// The first pair's correspondences (its coordinates only), in f64.
+    fn first_pair(&self) -> Vec<[f64; 4]> {
+        self.input(DType::F64)
+            .get(0)
+            .and_then(|t| t.to_vec2::<f64>())
+            .expect("pair 0")
+            .into_iter()
+            .map(|r| [r[0], r[1], r[2], r[3]])
+            .collect()
+    }
+
     fn network(&self, dtype: DType, backend: &Backend) -> Network {
         common::load_network_from(self.path(), dtype, backend)
     }
@@ -230,14 +241,7 @@ fn f32_stays_near_f64() {
 #[test]
 fn the_pruner_runs_oanet_checkpoints() {
     let fixture = Fixture { name: "plain" };
-    let input = fixture.input(DType::F64);
-    let corr: Vec<[f64; 4]> = input
-        .get(0)
-        .and_then(|t| t.to_vec2::<f64>())
-        .expect("pair 0")
-        .into_iter()
-        .map(|r| [r[0], r[1], r[2], r[3]])
-        .collect();
+    let corr = fixture.first_pair();
     let pruner = Pruner::builder()
         .weights(fixture.weights())
         .precision(Precision::F64)
@@ -316,14 +320,7 @@ fn a_fundamental_matrix_checkpoint_sees_normalised_pixels() {
         .unwrap_or_else(|e| panic!("{e}"));
     // The fixture's first pair in pixels of a 640 x 480 camera with a 500-pixel focal.
     let k = gctnet::Intrinsics::new(500.0, 500.0, 320.0, 240.0);
-    let corr: Vec<[f64; 4]> = fixture
-        .input(DType::F64)
-        .get(0)
-        .and_then(|t| t.to_vec2::<f64>())
-        .expect("pair 0")
-        .into_iter()
-        .map(|r| [r[0], r[1], r[2], r[3]])
-        .collect();
+    let corr = fixture.first_pair();
     let px: Vec<[f64; 4]> = corr
         .iter()
         .map(|c| {
