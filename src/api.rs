@@ -25,7 +25,8 @@ use nalgebra::{Matrix3, Point2};
 use crate::error::{Error, GeometryStage, InputError, Result, Unsupported};
 use crate::geometry::{self, Correspondence, Intrinsics, RecoveredPose};
 pub use crate::geometry::{
-    robust_essential, robust_fundamental, RobustEstimate, RobustFundamental, RobustOptions,
+    robust_essential, robust_fundamental, Guidance, RobustEstimate, RobustFundamental,
+    RobustOptions,
 };
 use crate::model::{self, Architecture, Bf16Kernel, ForwardOutput, GctNet, OaNetConfig, Trace};
 use crate::weights::Weights;
@@ -208,7 +209,9 @@ fn precision_on_device(precision: Precision, location: candle_core::DeviceLocati
 #[non_exhaustive]
 pub enum PoseFrom {
     /// Robust estimation ([`robust_essential`]) on all correspondences, minimal samples
-    /// drawn in the order of the network's confidence ([`sampling_scores`]); the default
+    /// drawn in the order of the network's confidence ([`sampling_scores`]) and each
+    /// correspondence's term in the score weighted by the network's inlier probability
+    /// ([`inlier_probabilities`], floored at [`RobustOptions::prior_floor`]); the default
     /// (docs/geometry.md, "The robust stage").
     Robust(RobustOptions),
     /// The authors' evaluation protocol (docs/architecture.md, "Pose, as the authors'
@@ -412,6 +415,11 @@ impl NetworkOutput {
     /// The order in which the guided robust stage draws samples ([`sampling_scores`]).
     pub fn sampling_scores(&self) -> Vec<f64> {
         sampling_scores(&self.logits, &self.keep)
+    }
+
+    /// The inlier prior of the guided robust stage ([`inlier_probabilities`]).
+    pub fn inlier_probabilities(&self) -> Vec<f64> {
+        inlier_probabilities(&self.logits, &self.keep)
     }
 }
 
@@ -1008,7 +1016,8 @@ impl Pruner {
     /// [`Pruner::prune`] with a matcher's own confidence per match (`scores`, higher =
     /// more likely an inlier: LightGlue's match probabilities, ratio-test margins) as the
     /// order in which the robust stage draws samples, in place of the network's
-    /// ([`sampling_scores`]). The network's outputs are those of [`Pruner::prune`]. Only
+    /// ([`sampling_scores`]); the network's inlier probabilities still weight the score
+    /// ([`inlier_probabilities`]). The network's outputs are those of [`Pruner::prune`]. Only
     /// for the guided robust pose ([`PoseFrom::Robust`]), the one that draws samples in
     /// an order: any other is an [`Error::InvalidOption`].
     pub fn prune_with_scores<M: Matches + ?Sized>(
@@ -1059,7 +1068,8 @@ impl Pruner {
     /// robust F ([`robust_fundamental`] with [`Options::fundamental`], threshold in
     /// pixels) runs on the pixels themselves, its samples drawn in the order of the
     /// network's scores, or of `scores` where given (a matcher's confidence, one per
-    /// match). `E = K2^T F K1` and its pose follow with `k1`, `k2`, and are as right as
+    /// match), and its score weighted by the network's inlier probabilities
+    /// ([`inlier_probabilities`]). `E = K2^T F K1` and its pose follow with `k1`, `k2`, and are as right as
     /// they are. [`Options::pose_from`] does not apply: the network's own outputs are in
     /// [`Pruned::network`], the estimate in [`Pruned::fundamental`].
     pub fn prune_fundamental<M: Matches + ?Sized>(
@@ -1101,14 +1111,16 @@ impl Pruner {
                 None => None,
             };
             let network_scores;
-            let guide = match scores {
+            let order = match scores {
                 Some(s) => s,
                 None => {
                     network_scores = network.sampling_scores();
                     &network_scores
                 }
             };
-            let estimate = robust_fundamental(&px, Some(guide), &self.options.fundamental)
+            let prior = network.inlier_probabilities();
+            let guidance = Guidance::order(order).with_inlier_probability(&prior);
+            let estimate = robust_fundamental(&px, guidance, &self.options.fundamental)
                 .map_err(geometry_err(GeometryStage::Robust))?;
             let mut fundamental = FundamentalOutcome::new(estimate, &px, k1, k2)
                 .map_err(geometry_err(GeometryStage::Pose))?;
@@ -1306,14 +1318,16 @@ impl Pruner {
             }
             PoseFrom::Robust(opts) => {
                 let network_scores;
-                let scores = match guide {
+                let order = match guide {
                     Some(s) => s,
                     None => {
                         network_scores = network.sampling_scores();
                         &network_scores
                     }
                 };
-                let est = robust_essential(corr, Some(scores), &opts)
+                let prior = network.inlier_probabilities();
+                let guidance = Guidance::order(order).with_inlier_probability(&prior);
+                let est = robust_essential(corr, guidance, &opts)
                     .map_err(geometry_err(GeometryStage::Robust))?;
                 (None, Some(est))
             }
@@ -1405,6 +1419,26 @@ pub fn sampling_scores(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f6
     scores
 }
 
+/// The inlier prior of [`PoseFrom::Robust`]: each correspondence's inlier probability at
+/// the latest stage that saw it. For GCT-Net, `sigmoid(w1)` of the second DS block
+/// (`stage_logits[3]`) for the correspondences the first one kept, `sigmoid(w1)` of the
+/// first (`stage_logits[1]`) for the others; for a network that prunes nothing, its last
+/// stage's probability.
+pub fn inlier_probabilities(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f64> {
+    let sigmoid = |w: f64| 1.0 / (1.0 + (-w).exp());
+    let ([_, w1, _, w1_kept], [first, _]) = (stage_logits, keep) else {
+        return stage_logits
+            .last()
+            .map(|l| l.iter().map(|&w| sigmoid(w)).collect())
+            .unwrap_or_default();
+    };
+    let mut p: Vec<f64> = w1.iter().map(|&w| sigmoid(w)).collect();
+    for (j, &i) in first.iter().enumerate() {
+        p[i] = sigmoid(w1_kept[j]);
+    }
+    p
+}
+
 /// [`PoseFrom::RobustPrefiltered`]: uniform robust estimation on the network's inliers,
 /// the mask mapped back to every correspondence. `None` is the protocol's failed pair
 /// (fewer than five inliers, or degenerate ones).
@@ -1415,7 +1449,7 @@ fn prefiltered(
 ) -> std::result::Result<Option<RobustEstimate>, geometry::GeometryError> {
     let index: Vec<usize> = (0..corr.len()).filter(|&i| network_inliers[i]).collect();
     let subset: Vec<Correspondence> = index.iter().map(|&i| corr[i]).collect();
-    let mut est = match robust_essential(&subset, None, opts) {
+    let mut est = match robust_essential(&subset, Guidance::default(), opts) {
         Ok(est) => est,
         Err(
             geometry::GeometryError::TooFewPoints { .. }

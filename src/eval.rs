@@ -26,7 +26,7 @@ use crate::dataset::Pair;
 use crate::error::{DatasetErrorKind, Error, Result};
 use crate::geometry::{
     map_at, median, pose_auc, pose_error, precision_recall_f1, robust_essential,
-    robust_fundamental, Correspondence, Pose, Prf, RobustOptions, FAILED_POSE_ERROR,
+    robust_fundamental, Correspondence, Guidance, Pose, Prf, RobustOptions, FAILED_POSE_ERROR,
 };
 
 /// How a pose and an inlier decision are obtained from a pair's correspondences.
@@ -110,7 +110,7 @@ pub fn estimate(
     // A robust search that finds no model (too few distinct points, a degenerate sample
     // set) is a failed pair, as a missing evaluation pose is, not an error of the run.
     let robust =
-        |scores: Option<&[f64]>| match robust_essential(&pair.correspondences, scores, &opts) {
+        |guidance: Guidance<'_>| match robust_essential(&pair.correspondences, guidance, &opts) {
             Ok(r) => Estimate {
                 pose: Some(r.pose.pose),
                 inlier_mask: r.inlier_mask,
@@ -140,13 +140,16 @@ pub fn estimate(
             }),
             Err(e) => Err(e),
         },
-        // What `PoseFrom::Robust` computes: samples ordered by the network's scores,
-        // consensus on every correspondence.
+        // What `PoseFrom::Robust` computes: samples ordered by the network's scores, the
+        // score weighted by its inlier probabilities, consensus on every correspondence.
         Method::NetworkRobust => {
-            let scores = pruner.network_only(&matches)?.sampling_scores();
-            Ok(robust(Some(&scores)))
+            let network = pruner.network_only(&matches)?;
+            let (order, prior) = (network.sampling_scores(), network.inlier_probabilities());
+            Ok(robust(
+                Guidance::order(&order).with_inlier_probability(&prior),
+            ))
         }
-        Method::Robust => Ok(robust(None)),
+        Method::Robust => Ok(robust(Guidance::default())),
         Method::NetworkFundamental | Method::Fundamental => {
             let (k1, k2) = pair.intrinsics.ok_or_else(|| {
                 pair.error(
@@ -166,19 +169,26 @@ pub fn estimate(
                 .collect();
             // The network's scores as `prune_fundamental` computes them: an E-mode
             // network sees the camera-normalised matches, an F-mode one the pixels.
-            let scores = match method {
+            let network = match method {
                 Method::Fundamental => None,
                 _ if pruner.network().architecture().fundamental() => Some(
                     pruner
                         .prune_fundamental(&WithSideChannels::new(&px[..], &sides), &k1, &k2, None)?
-                        .network
-                        .sampling_scores(),
+                        .network,
                 ),
-                _ => Some(pruner.network_only(&matches)?.sampling_scores()),
+                _ => Some(pruner.network_only(&matches)?),
             };
+            let guide = network
+                .as_ref()
+                .map(|n| (n.sampling_scores(), n.inlier_probabilities()));
+            let guidance = guide
+                .as_ref()
+                .map_or_else(Guidance::default, |(order, prior)| {
+                    Guidance::order(order).with_inlier_probability(prior)
+                });
             let mut opts = *fundamental;
             opts.seed = seed;
-            let outcome = robust_fundamental(&px, scores.as_deref(), &opts)
+            let outcome = robust_fundamental(&px, guidance, &opts)
                 .ok()
                 .and_then(|est| FundamentalOutcome::new(est, &px, &k1, &k2).ok());
             Ok(match outcome {

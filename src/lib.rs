@@ -55,7 +55,7 @@ pub use error::{
     Result, Unsupported, WeightsError,
 };
 pub use geometry::{
-    robust_essential, robust_fundamental, Intrinsics, RobustEstimate, RobustFundamental,
+    robust_essential, robust_fundamental, Guidance, Intrinsics, RobustEstimate, RobustFundamental,
     RobustOptions,
 };
 pub use model::{

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use gctnet::geometry::Intrinsics;
 use gctnet::nalgebra::Point2;
-use gctnet::{Error, InputError, PoseFrom, Precision, Pruner, RobustOptions, Weights};
+use gctnet::{Error, Guidance, InputError, PoseFrom, Precision, Pruner, RobustOptions, Weights};
 
 fn fixture() -> Weights {
     Weights::open(common::fixture("gctnet-random.safetensors")).expect("fixture")
@@ -343,7 +343,13 @@ fn a_pair_without_a_network_e_still_gets_the_robust_pose() {
     assert!(net.essential.is_none() && net.epipolar_distance.is_none() && net.pose.is_none());
     assert!(net.inlier_mask.iter().all(|&m| !m));
     let est = pruned.robust.as_ref().expect("the robust estimate");
-    let want = robust_essential(&corr, Some(&net.sampling_scores()), &opts).expect("robust");
+    let (order, prior) = (net.sampling_scores(), net.inlier_probabilities());
+    let want = robust_essential(
+        &corr,
+        Guidance::order(&order).with_inlier_probability(&prior),
+        &opts,
+    )
+    .expect("robust");
     assert_eq!(est.essential, want.essential);
     assert_eq!(pruned.essential(), Some(est.essential));
     assert_eq!(pruned.inlier_mask(), want.inlier_mask);
@@ -492,8 +498,13 @@ fn a_matchers_scores_order_the_robust_stage_in_place_of_the_networks() {
     // outputs are those of `prune`.
     let order: Vec<f64> = (0..corr.len()).map(|i| -(i as f64)).collect();
     let guided = robust.prune_with_scores(&corr, &order).expect("scores");
-    let alone = gctnet::robust_essential(&corr, Some(&order), &RobustOptions::default())
-        .expect("robust alone");
+    let prior = base.network.inlier_probabilities();
+    let alone = gctnet::robust_essential(
+        &corr,
+        Guidance::order(&order).with_inlier_probability(&prior),
+        &RobustOptions::default(),
+    )
+    .expect("robust alone");
     assert_eq!(guided.essential(), Some(alone.essential));
     assert_eq!(
         guided.robust.as_ref().map(|r| r.iterations),
@@ -573,23 +584,38 @@ fn the_fundamental_matrix_of_pixels_does_not_depend_on_the_intrinsics_guess() {
     // findFundamentalMat (1 px) gives t 2.6 (USAC_MAGSAC) to 8.8 (USAC_ACCURATE)
     // degrees off, PoseLib 2.0.5 4.6 degrees; the E mode 0.24 degrees.
     assert!(err_r.to_degrees() < 1.0 && err_t.to_degrees() < 10.0);
-    // F is estimated on the pixels: with the same sampling order, other intrinsics
-    // (a guess from the image size) give the same F bit for bit.
+    // F is estimated on the pixels; the intrinsics reach it only through the network's
+    // guidance. With the same sampling order and the network's prior ignored (a floor of
+    // 1), other intrinsics (a guess from the image size) give the same F bit for bit.
     let order = calibrated.network.sampling_scores();
     let (g1, g2) = (Intrinsics::guess(741, 500), Intrinsics::guess(741, 500));
-    let a = pruner
+    let mut no_prior = RobustOptions::fundamental();
+    no_prior.prior_floor = 1.0;
+    let unweighted = Pruner::builder()
+        .fundamental_options(no_prior)
+        .build()
+        .expect("bundled weights");
+    let a = unweighted
         .prune_fundamental(&px, &k1, &k2, Some(&order))
         .unwrap();
-    let b = pruner
+    let b = unweighted
         .prune_fundamental(&px, &g1, &g2, Some(&order))
         .unwrap();
     let (fa, fb) = (a.fundamental.unwrap(), b.fundamental.unwrap());
     assert_eq!(fa.estimate, fb.estimate);
-    assert_eq!(fa.estimate, f.estimate);
-    // And it is what the robust stage alone finds in that order.
-    let alone = gctnet::robust_fundamental(&px, Some(&order), &RobustOptions::fundamental())
+    let alone = gctnet::robust_fundamental(&px, Guidance::order(&order), &no_prior)
         .expect("robust F alone");
     assert_eq!(fa.estimate, alone);
+    // With the prior, it is what the robust stage alone finds with the network's order
+    // and inlier probabilities.
+    let prior = calibrated.network.inlier_probabilities();
+    let guided = gctnet::robust_fundamental(
+        &px,
+        Guidance::order(&order).with_inlier_probability(&prior),
+        &RobustOptions::fundamental(),
+    )
+    .expect("robust F alone");
+    assert_eq!(f.estimate, guided);
     match pruner.prune_fundamental(&px, &k1, &k2, Some(&order[..5])) {
         Err(Error::Input(InputError::UnpairedScores { scores: 5, .. })) => {}
         other => panic!("expected UnpairedScores, got {other:?}"),

@@ -1063,7 +1063,7 @@ fn robust_fundamental_is_as_accurate_as_opencvs_up_to_80_percent_outliers() {
     println!("case  kind  outliers   ours   FM_RANSAC  USAC_MAGSAC  USAC_ACCURATE  (RMS Sampson px of the true inliers)  recall precision planar");
     let (mut ours_sum, mut opencv_sum, mut general) = (0.0, [0.0; 3], 0);
     for (i, c) in cases.iter().enumerate() {
-        let est = robust_fundamental(&c.corr, None, &opts).expect("robust F");
+        let est = robust_fundamental(&c.corr, Guidance::default(), &opts).expect("robust F");
         assert!(
             est.fundamental.determinant().abs() < 1e-12,
             "case {i}: rank 2"
@@ -1136,10 +1136,13 @@ fn robust_fundamental_same_seed_same_result_and_scores_guide_the_search() {
         .find(|c| c.kind == 0 && c.outlier_share == 0.7)
         .expect("case");
     let opts = RobustOptions::fundamental();
-    let a = robust_fundamental(&c.corr, None, &opts).unwrap();
-    assert_eq!(a, robust_fundamental(&c.corr, None, &opts).unwrap());
+    let a = robust_fundamental(&c.corr, Guidance::default(), &opts).unwrap();
+    assert_eq!(
+        a,
+        robust_fundamental(&c.corr, Guidance::default(), &opts).unwrap()
+    );
     let good: Vec<f64> = c.is_inlier.iter().map(|&b| b as u8 as f64).collect();
-    let guided = robust_fundamental(&c.corr, Some(&good), &opts).unwrap();
+    let guided = robust_fundamental(&c.corr, Guidance::order(&good), &opts).unwrap();
     let (ea, eg) = (
         rms_sampson(&a.fundamental, &c.clean),
         rms_sampson(&guided.fundamental, &c.clean),
@@ -1158,14 +1161,14 @@ fn robust_fundamental_degenerate_inputs_are_named_or_flagged_never_a_panic() {
         .iter()
         .map(|p| p.map(|v| v + rng.uniform(-0.3, 0.3)))
         .collect();
-    let est = robust_fundamental(&noisy, None, &opts).expect("a flagged result");
+    let est = robust_fundamental(&noisy, Guidance::default(), &opts).expect("a flagged result");
     assert!(
         est.planar,
         "{} of {} on a plane",
         est.plane_inliers, est.num_inliers
     );
     // Exactly on a plane: no sample has an isolated solution, and the error says why.
-    match robust_fundamental(&plane, None, &opts) {
+    match robust_fundamental(&plane, Guidance::default(), &opts) {
         Err(GeometryError::Degenerate { what }) => assert!(what.contains("plane"), "{what}"),
         other => panic!("exact plane: expected Degenerate, got {other:?}"),
     }
@@ -1175,28 +1178,28 @@ fn robust_fundamental_degenerate_inputs_are_named_or_flagged_never_a_panic() {
             [10.0 + s, 20.0 + 2.0 * s, 5.0 + 3.0 * s, 7.0 - s]
         })
         .collect();
-    match robust_fundamental(&line, None, &opts) {
+    match robust_fundamental(&line, Guidance::default(), &opts) {
         Err(GeometryError::Degenerate { what }) => assert!(what.contains("one line"), "{what}"),
         other => panic!("collinear: expected Degenerate, got {other:?}"),
     }
     assert_eq!(
-        robust_fundamental(&noisy[..6], None, &opts),
+        robust_fundamental(&noisy[..6], Guidance::default(), &opts),
         Err(GeometryError::TooFewPoints { needed: 7, got: 6 })
     );
     let mut bad = noisy.clone();
     bad[5][1] = f64::INFINITY;
     assert!(matches!(
-        robust_fundamental(&bad, None, &opts),
+        robust_fundamental(&bad, Guidance::default(), &opts),
         Err(GeometryError::NonFinite { .. })
     ));
     assert!(matches!(
-        robust_fundamental(&noisy, Some(&[1.0; 3]), &opts),
+        robust_fundamental(&noisy, Guidance::order(&[1.0; 3]), &opts),
         Err(GeometryError::LengthMismatch { .. })
     ));
     let mut bad_opts = opts;
     bad_opts.sampson_threshold = -1.0;
     assert!(matches!(
-        robust_fundamental(&noisy, None, &bad_opts),
+        robust_fundamental(&noisy, Guidance::default(), &bad_opts),
         Err(GeometryError::InvalidOption {
             what: "sampson_threshold",
             ..

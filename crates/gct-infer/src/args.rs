@@ -34,6 +34,12 @@ pub(crate) struct RobustArgs {
     /// winner): plain RANSAC with MSAC scoring.
     #[arg(long)]
     pub(crate) no_local_optimisation: bool,
+    /// The least weight, in [0, 1], of a correspondence's term in the guided robust
+    /// stage's score: each weighs `F + (1 - F) p`, `p` the network's inlier probability
+    /// (docs/geometry.md). 1 ignores the network's probabilities (its order still guides
+    /// the sampling).
+    #[arg(long, value_name = "F", default_value_t = RobustOptions::default().prior_floor)]
+    pub(crate) robust_prior_floor: f64,
 }
 
 /// `--model`: which epipolar geometry a pair is estimated as.
@@ -140,6 +146,7 @@ impl RobustArgs {
         robust.min_iterations = self.robust_min_iterations;
         robust.max_iterations = self.robust_max_iterations;
         robust.local_optimisation = !self.no_local_optimisation;
+        robust.prior_floor = self.robust_prior_floor;
         robust.seed = seed;
         if !(robust.sampson_threshold > 0.0 && robust.sampson_threshold.is_finite()) {
             usage!(
@@ -151,6 +158,12 @@ impl RobustArgs {
             usage!(
                 "--robust-confidence must lie strictly between 0 and 1, got {}",
                 robust.confidence
+            );
+        }
+        if !(0.0..=1.0).contains(&robust.prior_floor) {
+            usage!(
+                "--robust-prior-floor must lie between 0 and 1, got {}",
+                robust.prior_floor
             );
         }
         if robust.max_iterations == 0 {

@@ -8,7 +8,7 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use gctnet::geometry::{
-    robust_essential, robust_fundamental, Correspondence, Intrinsics, RobustOptions,
+    robust_essential, robust_fundamental, Correspondence, Guidance, Intrinsics, RobustOptions,
 };
 use gctnet::io::read_correspondences_with_sides;
 use gctnet::{EpipolarModel, FundamentalOutcome, InputError, PoseFrom, Pruner};
@@ -195,7 +195,8 @@ fn fundamental_outcomes(
                         .with_context(context)?,
                 )),
                 None => {
-                    let estimate = robust_fundamental(px, None, robust).with_context(context)?;
+                    let estimate = robust_fundamental(px, Guidance::default(), robust)
+                        .with_context(context)?;
                     output::Outcome::FundamentalOnly(Box::new(
                         FundamentalOutcome::new(estimate, px, &k1, &k2).with_context(context)?,
                     ))
@@ -273,7 +274,7 @@ fn infer_file(
             .iter()
             .enumerate()
             .map(|(p, corr)| {
-                robust_essential(corr, None, robust)
+                robust_essential(corr, Guidance::default(), robust)
                     .map(|e| output::Outcome::RobustOnly(Box::new(e)))
                     .with_context(|| format!("{} pair {p}", file.display()))
             })

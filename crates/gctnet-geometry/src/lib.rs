@@ -53,7 +53,7 @@ pub use pose::{
 };
 pub use refine::{refine_pose, Loss, RefineOptions, RefinedPose, MIN_REFINE_POINTS};
 pub use robust::{
-    essential_from_fundamental, robust_essential, robust_fundamental, RobustEstimate,
+    essential_from_fundamental, robust_essential, robust_fundamental, Guidance, RobustEstimate,
     RobustFundamental, RobustOptions, FUNDAMENTAL_THRESHOLD_PX,
 };
 pub use solutions::MinimalSolutions;
@@ -97,6 +97,14 @@ pub enum GeometryError {
     /// A weight below zero; the eight-point system needs `w >= 0`.
     #[error("negative weight {value} at index {index}")]
     NegativeWeight {
+        /// The entry at fault.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// An inlier probability outside `[0, 1]` ([`robust::Guidance::inlier_probability`]).
+    #[error("inlier probability {value} at index {index} is not in [0, 1]")]
+    NotAProbability {
         /// The entry at fault.
         index: usize,
         /// Its value.

@@ -125,12 +125,17 @@ pub fn side_channels(obj: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<f64>> {
 
 /// Per-correspondence scores `[N]`.
 pub fn scores(obj: &Bound<'_, PyAny>, n: usize) -> PyResult<Vec<f64>> {
-    let values = floats(obj, "scores")?;
+    per_correspondence(obj, "scores", n)
+}
+
+/// One float per correspondence, `what` naming the array in errors.
+pub fn per_correspondence(obj: &Bound<'_, PyAny>, what: &str, n: usize) -> PyResult<Vec<f64>> {
+    let values = floats(obj, what)?;
     if values.len() != n {
         return Err(raise(
             Kind::Input,
             format!(
-                "scores: {} values for {n} correspondences (one per correspondence)",
+                "{what}: {} values for {n} correspondences (one per correspondence)",
                 values.len()
             ),
         ));

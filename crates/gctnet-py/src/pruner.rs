@@ -364,6 +364,13 @@ impl PyPruned {
         PyArray1::from_slice(py, &self.inner.network.sampling_scores())
     }
 
+    /// The inlier prior of the guided robust stage: each match's inlier probability at
+    /// the latest stage that saw it.
+    #[getter]
+    fn inlier_probabilities<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f64>> {
+        PyArray1::from_slice(py, &self.inner.network.inlier_probabilities())
+    }
+
     /// The network's E `[3, 3]` (weighted eight-point); None where the head gave every
     /// match it saw zero weight.
     #[getter]

@@ -2,7 +2,7 @@
 //! stage on its own (gctnet_geometry's `robust_essential`, `robust_fundamental`).
 
 use gctnet::geometry::GeometryError;
-use gctnet::{RobustEstimate, RobustFundamental, RobustOptions};
+use gctnet::{Guidance, RobustEstimate, RobustFundamental, RobustOptions};
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -11,7 +11,7 @@ use crate::arrays;
 use crate::errors::{raise, Kind};
 
 /// The keyword options of the robust stage, by `RobustOptions`' field names.
-pub const OPTION_NAMES: [&str; 8] = [
+pub const OPTION_NAMES: [&str; 9] = [
     "sampson_threshold",
     "confidence",
     "min_iterations",
@@ -20,6 +20,7 @@ pub const OPTION_NAMES: [&str; 8] = [
     "local_optimisation",
     "selection_factor",
     "cheirality",
+    "prior_floor",
 ];
 
 /// `RobustOptions::default()` (E's) with the entries of `options` set; an unknown name
@@ -73,6 +74,7 @@ fn options_on(
             "local_optimisation" => opts.local_optimisation = flag()?,
             "selection_factor" => opts.selection_factor = float()?,
             "cheirality" => opts.cheirality = flag()?,
+            "prior_floor" => opts.prior_floor = float()?,
             _ => {
                 return Err(raise(
                     Kind::InvalidOption,
@@ -157,26 +159,61 @@ impl PyRobustEstimate {
 /// Robust essential matrix and pose of camera-normalised correspondences `xs` `[N, 4]`
 /// (float32 or float64): LO-RANSAC on the five-point solver, without the network.
 /// `scores` (one per correspondence, higher first) orders the minimal samples (PROSAC);
-/// without, they are drawn uniformly. Options, with the library's defaults:
-/// `sampson_threshold=1e-3`, `confidence=0.9999`, `min_iterations=1000`,
-/// `max_iterations=100000`, `seed=0`, `local_optimisation=True`,
-/// `selection_factor=1.0`, `cheirality=True`. Raises `InputError` for unusable input
-/// and `GeometryError` when no model is found.
+/// without, they are drawn uniformly. `inlier_probability` (one per correspondence, in
+/// [0, 1]) weights each correspondence's term in the score (guided MSAC, floored at
+/// `prior_floor`). Options, with the library's defaults: `sampson_threshold=1e-3`,
+/// `confidence=0.9999`, `min_iterations=1000`, `max_iterations=100000`, `seed=0`,
+/// `local_optimisation=True`, `selection_factor=1.0`, `cheirality=True`,
+/// `prior_floor=0.1`. Raises `InputError` for unusable input and `GeometryError` when
+/// no model is found.
 #[pyfunction]
-#[pyo3(signature = (xs, scores=None, **options))]
+#[pyo3(signature = (xs, scores=None, inlier_probability=None, **options))]
 pub fn robust_essential(
     py: Python<'_>,
     xs: &Bound<'_, PyAny>,
     scores: Option<&Bound<'_, PyAny>>,
+    inlier_probability: Option<&Bound<'_, PyAny>>,
     options: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<PyRobustEstimate> {
     let corr = arrays::correspondences(xs, "xs")?;
-    let scores = scores.map(|s| arrays::scores(s, corr.len())).transpose()?;
+    let guide = GuidanceArrays::read(scores, inlier_probability, corr.len())?;
     let opts = self::options(options)?;
     let est = py
-        .detach(|| gctnet::robust_essential(&corr, scores.as_deref(), &opts))
+        .detach(|| gctnet::robust_essential(&corr, guide.guidance(), &opts))
         .map_err(search_error)?;
     Ok(PyRobustEstimate { inner: est })
+}
+
+/// The sampling order and the inlier prior of a robust search, read from Python.
+struct GuidanceArrays {
+    scores: Option<Vec<f64>>,
+    prior: Option<Vec<f64>>,
+}
+
+impl GuidanceArrays {
+    fn read(
+        scores: Option<&Bound<'_, PyAny>>,
+        inlier_probability: Option<&Bound<'_, PyAny>>,
+        n: usize,
+    ) -> PyResult<Self> {
+        Ok(Self {
+            scores: scores.map(|s| arrays::scores(s, n)).transpose()?,
+            prior: inlier_probability
+                .map(|p| arrays::per_correspondence(p, "inlier_probability", n))
+                .transpose()?,
+        })
+    }
+
+    fn guidance(&self) -> Guidance<'_> {
+        let guidance = self
+            .scores
+            .as_deref()
+            .map_or_else(Guidance::default, Guidance::order);
+        match &self.prior {
+            Some(p) => guidance.with_inlier_probability(p),
+            None => guidance,
+        }
+    }
 }
 
 /// A robust search's error as the Python exception it is: unusable input is the
@@ -186,6 +223,7 @@ fn search_error(e: GeometryError) -> PyErr {
         GeometryError::TooFewPoints { .. }
         | GeometryError::LengthMismatch { .. }
         | GeometryError::NonFinite { .. }
+        | GeometryError::NotAProbability { .. }
         | GeometryError::NegativeWeight { .. } => Kind::Input,
         GeometryError::InvalidOption { .. } => Kind::InvalidOption,
         _ => Kind::Geometry,
@@ -272,23 +310,24 @@ impl PyRobustFundamental {
 
 /// Robust fundamental matrix of pixel correspondences `px` `[N, 4]` (rows
 /// `(u1, v1, u2, v2)`): LO-RANSAC on the seven-point solver with DEGENSAC's plane test,
-/// without the network. `scores` orders the samples as for `robust_essential`. Options
-/// as for `robust_essential`, with `sampson_threshold=1.0` in pixels by default. Raises
-/// `InputError` for unusable input and `GeometryError` when no model is found (exactly
-/// planar input among them).
+/// without the network. `scores` and `inlier_probability` guide the search as for
+/// `robust_essential`. Options as for `robust_essential`, with `sampson_threshold=1.0`
+/// in pixels by default. Raises `InputError` for unusable input and `GeometryError`
+/// when no model is found (exactly planar input among them).
 #[pyfunction]
-#[pyo3(signature = (px, scores=None, **options))]
+#[pyo3(signature = (px, scores=None, inlier_probability=None, **options))]
 pub fn robust_fundamental(
     py: Python<'_>,
     px: &Bound<'_, PyAny>,
     scores: Option<&Bound<'_, PyAny>>,
+    inlier_probability: Option<&Bound<'_, PyAny>>,
     options: Option<&Bound<'_, PyDict>>,
 ) -> PyResult<PyRobustFundamental> {
     let corr = arrays::correspondences(px, "px")?;
-    let scores = scores.map(|s| arrays::scores(s, corr.len())).transpose()?;
+    let guide = GuidanceArrays::read(scores, inlier_probability, corr.len())?;
     let opts = fundamental_options(options)?;
     let est = py
-        .detach(|| gctnet::robust_fundamental(&corr, scores.as_deref(), &opts))
+        .detach(|| gctnet::robust_fundamental(&corr, guide.guidance(), &opts))
         .map_err(search_error)?;
     Ok(PyRobustFundamental { inner: est })
 }

@@ -193,6 +193,16 @@ def test_robust_essential_errors(xs):
         errors.GeometryError, match="all points of image 1 lie on one line"
     ):
         gctnet.robust_essential(collinear)
+    prior = np.full(len(xs), 0.5)
+    with pytest.raises(errors.InputError, match="inlier_probability: 4 values"):
+        gctnet.robust_essential(xs, inlier_probability=prior[:4])
+    prior[3] = 1.5
+    with pytest.raises(
+        errors.InputError, match=r"inlier probability 1.5 at index 3 is not in \[0, 1\]"
+    ):
+        gctnet.robust_essential(xs, inlier_probability=prior)
+    with pytest.raises(errors.InvalidOptionError, match="prior_floor"):
+        gctnet.robust_essential(xs, prior_floor=-0.5)
 
 
 def test_images_and_sets_that_cannot_be_read_are_named(tmp_path):

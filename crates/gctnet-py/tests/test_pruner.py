@@ -152,9 +152,24 @@ def test_scores_order_the_robust_stage_as_robust_essential_does(pruner, motorcyc
     assert np.array_equal(same.essential, base.essential)
     order = np.linspace(1.0, 0.0, len(motorcycle))
     guided = pruner.prune(motorcycle, scores=order)
-    alone = gctnet.robust_essential(motorcycle, scores=order)
+    # The network's inlier prior weights the score either way.
+    prior = base.inlier_probabilities
+    alone = gctnet.robust_essential(motorcycle, scores=order, inlier_probability=prior)
     assert np.array_equal(guided.essential, alone.essential)
     assert np.array_equal(guided.w1, base.w1)
+    default = gctnet.robust_essential(
+        motorcycle, scores=base.sampling_scores, inlier_probability=prior
+    )
+    assert np.array_equal(default.essential, base.essential)
+
+
+def test_inlier_probabilities_are_the_latest_stage_sigmoid(pruner, motorcycle):
+    out = pruner.prune(motorcycle)
+    sigmoid = lambda w: 1.0 / (1.0 + np.exp(-w))
+    want = sigmoid(out.logits[1])
+    want[out.keep[0]] = sigmoid(out.logits[3])
+    assert np.allclose(out.inlier_probabilities, want, rtol=0, atol=1e-15)
+    assert np.all((out.inlier_probabilities >= 0) & (out.inlier_probabilities <= 1))
 
 
 def test_batch_equals_one_pair_at_a_time(pruner, motorcycle):

@@ -2,9 +2,9 @@
 //! search so that they give an error instead of a meaningless model. Degenerate minimal
 //! samples are left to the solver, which returns no model for them.
 
-use super::super::eight_point::{check_finite_corr, check_per_correspondence};
+use super::super::eight_point::check_finite_corr;
 use super::super::{Correspondence, GeometryError};
-
+use super::Guidance;
 /// Smallest over largest eigenvalue of a point set's scatter at or below which it counts
 /// as a line: a spread across the line of 1e-6 of the spread along it, well above the
 /// rounding error of points computed on a line and well below any image noise.
@@ -43,7 +43,7 @@ fn scatter_eigenvalues(corr: &[Correspondence], image: usize) -> [f64; 2] {
 /// camera centre: every model of that pencil fits them).
 pub fn check_input(
     corr: &[Correspondence],
-    scores: Option<&[f64]>,
+    guidance: &Guidance<'_>,
     sample_size: usize,
 ) -> Result<(), GeometryError> {
     if corr.len() < sample_size {
@@ -53,9 +53,7 @@ pub fn check_input(
         });
     }
     check_finite_corr(corr)?;
-    if let Some(s) = scores {
-        check_per_correspondence("scores", s, corr.len())?;
-    }
+    guidance.check(corr.len())?;
     let mut distinct: Vec<[u64; 4]> = corr
         .iter()
         .map(|p| p.map(|v| (v + 0.0).to_bits()))

@@ -24,7 +24,7 @@ use super::inner::inner_samples;
 use super::local_optimisation::REACH;
 use super::planar::{plane_support, recover_from_plane};
 use super::scorer::{Model, Scorer};
-use super::{search, RobustOptions};
+use super::{search, Guidance, RobustOptions};
 
 /// Correspondences per minimal sample of F.
 const SEVEN_POINT_SAMPLE: usize = 7;
@@ -249,19 +249,20 @@ pub fn essential_from_fundamental(
 /// the best of plane and parallax (DEGENSAC, Chum, Werner & Matas, CVPR 2005), and the
 /// result says whether its inliers are planar ([`RobustFundamental::planar`]).
 ///
-/// `scores` order the samples as for E. Errors on fewer than seven correspondences,
-/// non-finite values, fewer than seven distinct correspondences, all points on one
-/// line in either image, invalid options, or when no sample yields a fundamental
-/// matrix.
+/// `guidance` orders the samples and weights the score as for E. Errors on fewer than
+/// seven correspondences, non-finite values, guidance of the wrong length or a
+/// probability outside `[0, 1]`, fewer than seven distinct correspondences, all points
+/// on one line in either image, invalid options, or when no sample yields a
+/// fundamental matrix.
 pub fn robust_fundamental(
     corr: &[Correspondence],
-    scores: Option<&[f64]>,
+    guidance: Guidance<'_>,
     opts: &RobustOptions,
 ) -> Result<RobustFundamental, GeometryError> {
     let estimator = Fundamental {
         oriented: opts.cheirality,
     };
-    let (best, iterations) = search(&estimator, corr, scores, opts).map_err(|e| match e {
+    let (best, iterations) = search(&estimator, corr, guidance, opts).map_err(|e| match e {
         // Seven points related by a homography leave a three-dimensional null space,
         // so exactly planar input gives the seven-point solver nothing.
         GeometryError::Degenerate { what } if what.starts_with("no minimal sample") => {

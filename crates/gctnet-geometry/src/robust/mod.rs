@@ -7,9 +7,9 @@
 //!
 //! | part | here |
 //! |---|---|
-//! | sampler | `UniformSampler`, or `OrderedSampler` (PROSAC, Chum & Matas 2005) when per-match scores are given |
+//! | sampler | `UniformSampler`, or `OrderedSampler` (PROSAC, Chum & Matas 2005) when an order is given ([`Guidance::order`]) |
 //! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; `five_point` on a sample of indices) |
-//! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds (`Scorer`) |
+//! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds, each term weighted by the inlier prior where one is given (guided MSAC, [`Guidance::inlier_probability`]; `Scorer`) |
 //! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences (`Sprt`, Chum & Matas 2008) |
 //! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers (`sample_in_front`, [`in_front`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards (`check_input`); degenerate samples yield no model |
@@ -24,9 +24,10 @@
 //! 1 000 to 100 000 samples).
 //!
 //! ```
-//! use gctnet_geometry::{robust_essential, RobustOptions};
-//! # fn demo(corr: &[[f64; 4]], scores: &[f64]) -> Result<(), gctnet_geometry::GeometryError> {
-//! let est = robust_essential(corr, Some(scores), &RobustOptions::default())?;
+//! use gctnet_geometry::{robust_essential, Guidance, RobustOptions};
+//! # fn demo(corr: &[[f64; 4]], probability: &[f64]) -> Result<(), gctnet_geometry::GeometryError> {
+//! let guidance = Guidance::probabilities(probability);
+//! let est = robust_essential(corr, guidance, &RobustOptions::default())?;
 //! println!("{} inliers after {} iterations, t = {}", est.num_inliers, est.iterations, est.pose.pose.t);
 //! # Ok(()) }
 //! ```
@@ -37,6 +38,7 @@ mod essential;
 mod estimator;
 mod five_point;
 mod fundamental;
+mod guidance;
 mod inner;
 mod local_optimisation;
 mod planar;
@@ -54,6 +56,7 @@ pub use five_point::{five_point_essentials, FivePointSolutions, MAX_SOLUTIONS};
 pub use sampler::SAMPLE_SIZE;
 
 pub use fundamental::{essential_from_fundamental, robust_fundamental, RobustFundamental};
+pub use guidance::Guidance;
 
 // The search's parts: tested here, not offered as API.
 pub(crate) use degeneracy::check_input;
@@ -108,6 +111,11 @@ pub struct RobustOptions {
     /// best model with its inliers behind either camera counted as outliers
     /// (`Scorer::cheiral_score`).
     pub cheirality: bool,
+    /// The least weight, in `[0, 1]`, of a correspondence's term in the score under an
+    /// inlier prior ([`Guidance::inlier_probability`]): the weight is
+    /// `prior_floor + (1 - prior_floor) p`. At 0 a correspondence the prior rules out
+    /// takes no part in choosing the model; at 1 the prior is ignored.
+    pub prior_floor: f64,
 }
 
 impl Default for RobustOptions {
@@ -121,6 +129,7 @@ impl Default for RobustOptions {
             local_optimisation: true,
             selection_factor: 1.0,
             cheirality: true,
+            prior_floor: 0.1,
         }
     }
 }
@@ -179,6 +188,9 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
     if !(opts.selection_factor >= 1.0 && opts.selection_factor.is_finite()) {
         return bad("selection_factor", opts.selection_factor);
     }
+    if !(0.0..=1.0).contains(&opts.prior_floor) {
+        return bad("prior_floor", opts.prior_floor);
+    }
     if opts.max_iterations == 0 {
         return bad("max_iterations", 0.0);
     }
@@ -196,24 +208,29 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
 /// [`RobustOptions::min_iterations`] samples); the winner is refined once more on all its
 /// inliers (`final_refinement`).
 ///
-/// With `scores` (one per correspondence, higher = more likely an inlier, e.g. a
-/// matcher's confidence or the network's weights) minimal samples are drawn most
-/// confident first (`OrderedSampler`); without, uniformly. Either way every candidate
-/// is scored on all correspondences and the search stops by the same confidence bound,
-/// so poor scores can slow the search down but do not change what counts as best.
+/// `guidance` ([`Guidance`]) may give an order (one score per correspondence, higher =
+/// more likely an inlier, e.g. a matcher's confidence or the network's): minimal
+/// samples are then drawn most confident first (`OrderedSampler`); without one,
+/// uniformly. Every candidate is scored on all correspondences and the search stops by
+/// the same confidence bound, so a poor order can slow the search down but does not
+/// change what counts as best. An inlier prior does: each correspondence's term in the
+/// score is weighted by it (floored at [`RobustOptions::prior_floor`]), so the
+/// correspondences the prior trusts choose the model; the inlier mask and
+/// [`RobustEstimate::score`] stay unweighted.
 ///
-/// Errors on fewer than five correspondences, non-finite values, fewer than five
-/// distinct correspondences, all points on one line in either image, invalid options,
-/// or when no sample yields an essential matrix.
+/// Errors on fewer than five correspondences, non-finite values, guidance of the wrong
+/// length or a probability outside `[0, 1]`, fewer than five distinct
+/// correspondences, all points on one line in either image, invalid options, or when
+/// no sample yields an essential matrix.
 pub fn robust_essential(
     corr: &[Correspondence],
-    scores: Option<&[f64]>,
+    guidance: Guidance<'_>,
     opts: &RobustOptions,
 ) -> Result<RobustEstimate, GeometryError> {
     let estimator = Essential {
         cheirality: opts.cheirality,
     };
-    let (best, iterations) = search(&estimator, corr, scores, opts)?;
+    let (best, iterations) = search(&estimator, corr, guidance, opts)?;
     let inlier_mask = Scorer::new(corr, opts.sampson_threshold).inlier_mask(&best.matrix);
     let pose = recover_pose(&best.matrix, corr, Some(&inlier_mask))?;
     Ok(RobustEstimate {
@@ -233,12 +250,12 @@ pub fn robust_essential(
 fn search<P: Estimator>(
     estimator: &P,
     corr: &[Correspondence],
-    scores: Option<&[f64]>,
+    guidance: Guidance<'_>,
     opts: &RobustOptions,
 ) -> Result<(Model, usize), GeometryError> {
     check_options(opts)?;
-    check_input(corr, scores, P::SAMPLE_SIZE)?;
-    let mut sampler: Box<dyn Sampler> = match scores {
+    check_input(corr, &guidance, P::SAMPLE_SIZE)?;
+    let mut sampler: Box<dyn Sampler> = match guidance.order {
         Some(s) => Box::new(OrderedSampler::new(
             s,
             P::SAMPLE_SIZE,
@@ -252,6 +269,7 @@ fn search<P: Estimator>(
         opts.sampson_threshold,
         opts.selection_factor,
         opts.seed,
+        guidance.weights(opts.prior_floor),
     );
     let mut sprt = Sprt::new(P::MODEL_COST);
     let mut best: Option<Model> = None;

@@ -1,6 +1,7 @@
 //! MSAC scoring (Torr & Zisserman, 2000) on the squared Sampson error, over every
 //! correspondence: one formula for E on camera-normalised coordinates and for F on
-//! pixels.
+//! pixels. With an inlier prior ([`Guidance`](super::Guidance)) each term is weighted
+//! by it (guided MSAC).
 
 use nalgebra::Matrix3;
 use rand::rngs::StdRng;
@@ -18,7 +19,8 @@ use super::sprt::{Sprt, Step};
 pub struct Model {
     /// Unit Frobenius norm.
     pub matrix: Matrix3<f64>,
-    /// `sum_i min(d_i, t^2)`, lower is better, `t` the scorer's truncation.
+    /// `sum_i w_i min(d_i, t^2)`, lower is better, `t` the scorer's truncation, `w_i` the
+    /// correspondence's weight (one without a prior).
     pub score: f64,
     /// How many correspondences have `d_i <= threshold^2`.
     pub inliers: usize,
@@ -39,6 +41,15 @@ pub struct Scorer<'a> {
     score_sq: f64,
     /// The search's seed, for the random draws of its refinements ([`Scorer::rng_for`]).
     seed: u64,
+    /// Each correspondence's weight in the score (`Guidance::weights`), in input order
+    /// and in `order`'s; `None`: all one.
+    weights: Option<Weights>,
+}
+
+#[derive(Debug, Clone)]
+struct Weights {
+    by_input: Vec<f64>,
+    by_order: Vec<f64>,
 }
 
 impl<'a> Scorer<'a> {
@@ -51,28 +62,45 @@ impl<'a> Scorer<'a> {
             threshold_sq: threshold * threshold,
             score_sq: threshold * threshold,
             seed: 0,
+            weights: None,
         }
     }
 
     /// As [`Scorer::new`], with the score truncated at `selection_factor` thresholds
-    /// instead of one, scoring in an order shuffled by `seed` (for [`Scorer::verify`]).
+    /// instead of one, each term weighted by `weights` (one per correspondence, where
+    /// given), scoring in an order shuffled by `seed` (for [`Scorer::verify`]).
     pub fn shuffled(
         corr: &'a [Correspondence],
         threshold: f64,
         selection_factor: f64,
         seed: u64,
+        weights: Option<Vec<f64>>,
     ) -> Self {
-        let mut order = corr.to_vec();
+        let mut shuffle: Vec<usize> = (0..corr.len()).collect();
         // A stream apart from the sampler's, which is seeded by `seed` itself.
-        order.shuffle(&mut StdRng::seed_from_u64(seed ^ 0x5eed_0f5c_07e5));
+        shuffle.shuffle(&mut StdRng::seed_from_u64(seed ^ 0x5eed_0f5c_07e5));
         let truncation = threshold * selection_factor;
         Self {
             corr,
-            order,
+            order: shuffle.iter().map(|&i| corr[i]).collect(),
             threshold_sq: threshold * threshold,
             score_sq: truncation * truncation,
             seed,
+            weights: weights.map(|by_input| Weights {
+                by_order: shuffle.iter().map(|&i| by_input[i]).collect(),
+                by_input,
+            }),
         }
+    }
+
+    /// The weight of the `k`-th correspondence in scoring order.
+    fn weight_in_order(&self, k: usize) -> f64 {
+        self.weights.as_ref().map_or(1.0, |w| w.by_order[k])
+    }
+
+    /// Each correspondence's weight in the score, in input order (`None`: all one).
+    pub fn weights(&self) -> Option<&[f64]> {
+        self.weights.as_ref().map(|w| &w.by_input[..])
     }
 
     /// A generator for a random step on `model` (local optimisation's inner sampling),
@@ -109,10 +137,10 @@ impl<'a> Scorer<'a> {
         let matrix = e / norm;
         let bound = bound.unwrap_or(f64::INFINITY);
         let (mut score, mut inliers) = (0.0, 0);
-        for p in &self.order {
+        for (k, p) in self.order.iter().enumerate() {
             let d = sampson_error(p, &matrix);
             inliers += (d <= self.threshold_sq) as usize;
-            score += d.min(self.score_sq);
+            score += self.weight_in_order(k) * d.min(self.score_sq);
             if score >= bound {
                 return None;
             }
@@ -141,7 +169,7 @@ impl<'a> Scorer<'a> {
             let d = sampson_error(p, &matrix);
             let consistent = d <= self.threshold_sq;
             inliers += consistent as usize;
-            score += d.min(self.score_sq);
+            score += self.weight_in_order(k) * d.min(self.score_sq);
             if score >= bound {
                 return None;
             }
@@ -186,20 +214,23 @@ impl<'a> Scorer<'a> {
         let Ok(poses) = decompose_essential(e) else {
             return f64::INFINITY;
         };
-        let inliers: Vec<(&Correspondence, f64)> = self
+        let weight = |i: usize| self.weights().map_or(1.0, |w| w[i]);
+        let inliers: Vec<(&Correspondence, f64, f64)> = self
             .corr
             .iter()
-            .map(|p| (p, sampson_error(p, e)))
-            .filter(|&(_, d)| d <= self.threshold_sq)
+            .enumerate()
+            .map(|(i, p)| (p, sampson_error(p, e), weight(i)))
+            .filter(|&(_, d, _)| d <= self.threshold_sq)
             .collect();
-        // An inlier's term in the score is d; as an outlier it is the truncation.
+        // An inlier's term in the score is w d; as an outlier it is w times the
+        // truncation.
         let outlier = self.score_sq.max(self.threshold_sq);
         let mut best = f64::INFINITY;
         for pose in &poses {
             let mut penalty = 0.0;
-            for (p, d) in &inliers {
+            for (p, d, w) in &inliers {
                 if !in_front(pose, p) {
-                    penalty += outlier - d;
+                    penalty += w * (outlier - d);
                     if penalty >= best {
                         break;
                     }

@@ -159,7 +159,7 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
     println!("share  ours(<1deg)  RANSAC  USAC_ACCURATE  PoseLib  (stored by make_robust_cases.py, make_robust_poselib.py)");
     let mut by_share = std::collections::BTreeMap::<u64, [Vec<f64>; 4]>::new();
     for c in &cases {
-        let est = robust_essential(&c.corr, None, &opts).expect("robust estimate");
+        let est = robust_essential(&c.corr, Guidance::default(), &opts).expect("robust estimate");
         let err = degrees(pose_error(&est.pose.pose, &c.gt));
         // The inlier decisions agree with the labels where the labels are clear.
         let tp = est
@@ -237,7 +237,8 @@ fn scores_order_the_search_but_do_not_decide_it() {
             .into_iter()
             .enumerate()
         {
-            let est = robust_essential(&c.corr, scores, &opts).expect("robust estimate");
+            let guidance = scores.map_or_else(Guidance::default, Guidance::order);
+            let est = robust_essential(&c.corr, guidance, &opts).expect("robust estimate");
             iters[k] += est.iterations;
             within[k] += (degrees(pose_error(&est.pose.pose, &c.gt)) < 1.0) as usize;
         }
@@ -285,8 +286,8 @@ fn same_seed_same_result() {
         seed: 7,
         ..Default::default()
     };
-    let a = robust_essential(&c.corr, None, &opts).unwrap();
-    let b = robust_essential(&c.corr, None, &opts).unwrap();
+    let a = robust_essential(&c.corr, Guidance::default(), &opts).unwrap();
+    let b = robust_essential(&c.corr, Guidance::default(), &opts).unwrap();
     assert_eq!(a, b);
 }
 
@@ -351,7 +352,7 @@ fn sprt_rejects_wrong_models_early_and_keeps_the_true_one() {
         .find(|c| (c.outlier_share - 0.5).abs() < 1e-9)
         .expect("a case with half outliers");
     let truth = c.gt.t.cross_matrix() * c.gt.r;
-    let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, 0);
+    let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, 0, None);
     let exact = scorer.score_below(&truth, None).expect("true model scores");
     let mut passed = 0;
     let mut sprt = Sprt::default();
@@ -359,7 +360,7 @@ fn sprt_rejects_wrong_models_early_and_keeps_the_true_one() {
     sprt.set_epsilon(exact.inliers as f64 / c.corr.len() as f64);
     assert!(sprt.threshold().is_finite() && sprt.threshold() > 1.0);
     for seed in 0..20 {
-        let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, seed);
+        let scorer = Scorer::shuffled(&c.corr, 1e-3, 1.0, seed, None);
         if let Some(m) = scorer.verify(&truth, None, &mut sprt.clone()) {
             assert!((m.score - exact.score).abs() <= 1e-12 * exact.score.max(1e-300));
             assert_eq!(m.inliers, exact.inliers);
@@ -401,7 +402,12 @@ fn short_and_degenerate_input_is_an_error() {
     let cases = robust_cases();
     let good = &cases[0].corr;
     let err = |corr: &[Correspondence], scores: Option<&[f64]>, o: &RobustOptions| {
-        robust_essential(corr, scores, o).expect_err("must be an error")
+        robust_essential(
+            corr,
+            scores.map_or_else(Guidance::default, Guidance::order),
+            o,
+        )
+        .expect_err("must be an error")
     };
     assert_eq!(
         err(&good[..4], None, &opts),
@@ -599,6 +605,181 @@ fn cheirality_checks_accept_the_true_pose_only() {
         cheirality: true,
         ..Default::default()
     };
-    let est = robust_essential(&c.corr, None, &opts).unwrap();
+    let est = robust_essential(&c.corr, Guidance::default(), &opts).unwrap();
     assert!(degrees(pose_error(&est.pose.pose, &c.gt)) < 1.0);
+}
+
+/// `n` correspondences of random points 2-10 units in front of both cameras of the
+/// motion `(r, t)`, with Gaussian-like noise of about `noise` on each coordinate.
+fn scene(rng: &mut rand::rngs::StdRng, pose: &Pose, n: usize, noise: f64) -> Vec<Correspondence> {
+    use rand::Rng;
+    (0..n)
+        .map(|_| loop {
+            let x = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                1.0,
+            ) * rng.random_range(2.0..10.0);
+            let y = pose.r * x + pose.t;
+            if y[2] > 0.5 {
+                // The sum of three uniforms: near Gaussian, standard deviation `noise`.
+                let mut jitter =
+                    || noise * (0..3).map(|_| rng.random_range(-1.0..1.0)).sum::<f64>();
+                break [
+                    x[0] / x[2] + jitter(),
+                    x[1] / x[2] + jitter(),
+                    y[0] / y[2] + jitter(),
+                    y[1] / y[2] + jitter(),
+                ];
+            }
+        })
+        .collect()
+}
+
+/// Two coherent motions and uniform outliers: 300 correspondences of the true motion,
+/// 450 of another (a moving object, or repeated structure matched consistently), 250
+/// uniform. MSAC alone must choose the larger group; a prior that trusts the true
+/// group's correspondences must choose the true motion.
+fn two_motions() -> (Vec<Correspondence>, Vec<f64>, Pose, Pose) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let truth = Pose {
+        r: nalgebra::Rotation3::from_euler_angles(0.05, 0.2, -0.03).into_inner(),
+        t: Vector3::new(1.0, 0.1, 0.2).normalize(),
+    };
+    let other = Pose {
+        r: nalgebra::Rotation3::from_euler_angles(-0.1, -0.15, 0.08).into_inner(),
+        t: Vector3::new(-0.2, 1.0, 0.1).normalize(),
+    };
+    let mut corr = scene(&mut rng, &truth, 300, 2e-4);
+    corr.extend(scene(&mut rng, &other, 450, 2e-4));
+    corr.extend((0..250).map(|_| std::array::from_fn(|_| rng.random_range(-0.8..0.8))));
+    let prior: Vec<f64> = (0..corr.len())
+        .map(|i| match i {
+            0..300 => 0.9,
+            300..750 => 0.1,
+            _ => 0.3,
+        })
+        .collect();
+    (corr, prior, truth, other)
+}
+
+#[test]
+fn an_inlier_prior_decides_between_two_motions() {
+    let (corr, prior, truth, other) = two_motions();
+    let opts = RobustOptions::default();
+    let unguided = robust_essential(&corr, Guidance::default(), &opts).unwrap();
+    let to = |est: &RobustEstimate, pose: &Pose| degrees(pose_error(&est.pose.pose, pose));
+    assert!(
+        to(&unguided, &other) < 1.0 && to(&unguided, &truth) > 10.0,
+        "without a prior the larger group wins: {:.2} deg from it, {:.2} from the true motion",
+        to(&unguided, &other),
+        to(&unguided, &truth)
+    );
+    for guidance in [
+        Guidance::default().with_inlier_probability(&prior),
+        Guidance::probabilities(&prior),
+    ] {
+        let guided = robust_essential(&corr, guidance, &opts).unwrap();
+        assert!(
+            to(&guided, &truth) < 1.0,
+            "with the prior: {:.2} deg from the true motion",
+            to(&guided, &truth)
+        );
+        // The inlier mask stays the plain threshold test: the true group's
+        // correspondences, and no uniform outlier beyond chance.
+        let true_group = guided.inlier_mask[..300].iter().filter(|&&m| m).count();
+        assert!(
+            true_group >= 280,
+            "{true_group} of 300 true correspondences"
+        );
+        assert_eq!(
+            guided.score,
+            Scorer::new(&corr, opts.sampson_threshold).msac(&guided.essential),
+            "the reported score is the unweighted MSAC"
+        );
+    }
+    // A floor of 1 ignores the prior: the result is the unguided one, bit for bit.
+    let ignored = RobustOptions {
+        prior_floor: 1.0,
+        ..opts
+    };
+    assert_eq!(
+        robust_essential(
+            &corr,
+            Guidance::default().with_inlier_probability(&prior),
+            &ignored
+        )
+        .unwrap(),
+        unguided
+    );
+}
+
+#[test]
+fn a_prior_of_ones_is_no_prior() {
+    // Weight 1 on every term is the plain MSAC score, so every decision is the same.
+    let cases = robust_cases();
+    let c = cases
+        .iter()
+        .find(|c| c.outlier_share > 0.4)
+        .expect("a case");
+    let opts = RobustOptions::default();
+    let ones = vec![1.0; c.corr.len()];
+    assert_eq!(
+        robust_essential(
+            &c.corr,
+            Guidance::default().with_inlier_probability(&ones),
+            &opts
+        )
+        .unwrap(),
+        robust_essential(&c.corr, Guidance::default(), &opts).unwrap()
+    );
+}
+
+#[test]
+fn a_bad_prior_is_an_error_naming_it() {
+    let cases = robust_cases();
+    let corr = &cases[0].corr;
+    let opts = RobustOptions::default();
+    let with = |p: &[f64], o: &RobustOptions| {
+        robust_essential(corr, Guidance::default().with_inlier_probability(p), o)
+            .expect_err("must be an error")
+    };
+    let mut p = vec![0.5; corr.len()];
+    assert_eq!(
+        with(&p[1..], &opts),
+        GeometryError::LengthMismatch {
+            what: "inlier_probability",
+            expected: corr.len(),
+            got: corr.len() - 1
+        }
+    );
+    p[7] = f64::NAN;
+    assert_eq!(
+        with(&p, &opts),
+        GeometryError::NonFinite {
+            array: "inlier_probability",
+            index: 7
+        }
+    );
+    p[7] = 1.5;
+    assert_eq!(
+        with(&p, &opts),
+        GeometryError::NotAProbability {
+            index: 7,
+            value: 1.5
+        }
+    );
+    p[7] = 0.5;
+    let floor = RobustOptions {
+        prior_floor: 1.5,
+        ..opts
+    };
+    assert_eq!(
+        with(&p, &floor),
+        GeometryError::InvalidOption {
+            what: "prior_floor",
+            value: 1.5
+        }
+    );
 }

@@ -76,6 +76,8 @@ class Pruned:
     @property
     def sampling_scores(self) -> F64: ...
     @property
+    def inlier_probabilities(self) -> F64: ...
+    @property
     def network_essential(self) -> Optional[F64]: ...
     @property
     def epipolar_distance(self) -> Optional[F64]: ...
@@ -164,6 +166,7 @@ class Pruner:
 def robust_essential(
     xs: ArrayLike,
     scores: Optional[ArrayLike] = None,
+    inlier_probability: Optional[ArrayLike] = None,
     *,
     sampson_threshold: float = 1e-3,
     confidence: float = 0.9999,
@@ -173,10 +176,12 @@ def robust_essential(
     local_optimisation: bool = True,
     selection_factor: float = 1.0,
     cheirality: bool = True,
+    prior_floor: float = 0.1,
 ) -> RobustEstimate: ...
 def robust_fundamental(
     px: ArrayLike,
     scores: Optional[ArrayLike] = None,
+    inlier_probability: Optional[ArrayLike] = None,
     *,
     sampson_threshold: float = 1.0,
     confidence: float = 0.9999,
@@ -186,6 +191,7 @@ def robust_fundamental(
     local_optimisation: bool = True,
     selection_factor: float = 1.0,
     cheirality: bool = True,
+    prior_floor: float = 0.1,
 ) -> RobustFundamental: ...
 
 class ImageMatches:
