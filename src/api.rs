@@ -1381,7 +1381,7 @@ impl Pruner {
             .iter()
             .rev()
             .find(|l| l.len() == corr.len())
-            .map(|l| l.iter().map(|&w| 1.0 / (1.0 + (-w).exp())).collect())
+            .map(|l| l.iter().map(|&w| sigmoid(w)).collect())
             .unwrap_or_default();
         Ok(NetworkOutput {
             logits,
@@ -1402,19 +1402,14 @@ impl Pruner {
 /// network that prunes nothing (OANet, `keep` empty): by its last stage's probability.
 /// Only the order matters to the sampler.
 pub fn sampling_scores(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f64> {
-    let sigmoid = |w: f64| 1.0 / (1.0 + (-w).exp());
-    let ([_, w1, _, w1_kept], [first, second]) = (stage_logits, keep) else {
-        return stage_logits
-            .last()
-            .map(|l| l.iter().map(|&w| sigmoid(w)).collect())
-            .unwrap_or_default();
-    };
-    let mut scores: Vec<f64> = w1.iter().map(|&w| sigmoid(w)).collect();
-    for (j, &i) in first.iter().enumerate() {
-        scores[i] = 1.0 + sigmoid(w1_kept[j]);
-    }
-    for &j in second {
-        scores[first[j]] += 1.0;
+    let mut scores = inlier_probabilities(stage_logits, keep);
+    if let ([_, _, _, _], [first, second]) = (stage_logits, keep) {
+        for &i in first {
+            scores[i] += 1.0;
+        }
+        for &j in second {
+            scores[first[j]] += 1.0;
+        }
     }
     scores
 }
@@ -1425,7 +1420,6 @@ pub fn sampling_scores(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f6
 /// first (`stage_logits[1]`) for the others; for a network that prunes nothing, its last
 /// stage's probability.
 pub fn inlier_probabilities(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> Vec<f64> {
-    let sigmoid = |w: f64| 1.0 / (1.0 + (-w).exp());
     let ([_, w1, _, w1_kept], [first, _]) = (stage_logits, keep) else {
         return stage_logits
             .last()
@@ -1437,6 +1431,11 @@ pub fn inlier_probabilities(stage_logits: &[Vec<f64>], keep: &[Vec<usize>]) -> V
         p[i] = sigmoid(w1_kept[j]);
     }
     p
+}
+
+/// The logistic function, a logit's inlier probability.
+fn sigmoid(w: f64) -> f64 {
+    1.0 / (1.0 + (-w).exp())
 }
 
 /// [`PoseFrom::RobustPrefiltered`]: uniform robust estimation on the network's inliers,
