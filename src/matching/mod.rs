@@ -1,7 +1,8 @@
-//! Images in, putative matches out: SIFT detection and description
-//! ([kornia-imgproc](https://docs.rs/kornia-imgproc), a pure-Rust port of OpenCV's SIFT)
-//! and nearest-neighbour matching, the way the authors' data pipeline builds GCT-Net's
-//! input (docs/architecture.md, "Input"; paper, "Implementation details": N = 2000 SIFT correspondences).
+//! Images in, putative matches out: SIFT detection and description (Lowe 2004, computed
+//! as OpenCV's `SIFT_create` computes it: `sift`, `scale_space`, `sift_descriptor`) and
+//! nearest-neighbour matching, the way the authors' data pipeline builds GCT-Net's input
+//! (docs/architecture.md, "Input"; paper, "Implementation details": N = 2000 SIFT
+//! correspondences).
 //!
 //! This module feeds [`crate::api`] and knows nothing of the network: its output is
 //! matches in pixels, which [`crate::Pruner::prune_pixels`] normalises and prunes. Each
@@ -22,6 +23,9 @@
 //! Only built with the `images` feature (on by default).
 
 pub mod draw;
+mod scale_space;
+mod sift;
+mod sift_descriptor;
 
 use std::path::{Path, PathBuf};
 
@@ -30,13 +34,10 @@ use image::DynamicImage;
 /// The image crate of [`GrayImage::from_image`], re-exported so that callers use the same
 /// version.
 pub use image;
-use kornia_imgproc::features::{
-    sift_detect_and_compute, FirstOctave, SiftConfig, SiftWorkspace, DESCR_LEN,
-};
 use nalgebra::DMatrix;
 
 /// Length of a SIFT descriptor.
-pub const DESCRIPTOR_LEN: usize = DESCR_LEN;
+pub const DESCRIPTOR_LEN: usize = sift::DESCRIPTOR_LEN;
 
 /// The smallest side, in pixels, an image may have. SIFT's first octave needs a 16-pixel
 /// plane and keypoints keep a border from the edge; anything smaller has no keypoints.
@@ -372,7 +373,9 @@ impl ImageMatches {
     }
 }
 
-/// Detects SIFT keypoints, keeps the `max_keypoints` strongest and describes them.
+/// Detects SIFT keypoints, keeps the `max_keypoints` strongest and describes them,
+/// strongest first (ties by x, then y). One detection uses the rayon thread pool where
+/// it has more than one thread.
 pub fn detect(img: &GrayImage, options: &MatchOptions) -> Result<Features, ImageError> {
     options.check()?;
     if img.width < MIN_SIDE || img.height < MIN_SIDE {
@@ -383,63 +386,35 @@ pub fn detect(img: &GrayImage, options: &MatchOptions) -> Result<Features, Image
             min: MIN_SIDE,
         });
     }
-    let cfg = SiftConfig {
-        n_features: options.max_keypoints,
-        contrast_threshold: options.contrast_threshold,
-        ..SiftConfig::default()
-    };
-    let first_octave = if options.upsample {
-        FirstOctave::Double
-    } else {
-        FirstOctave::Native
-    };
-    let sift = sift_detect_and_compute(
-        &mut SiftWorkspace::new(),
+    let (keypoints, descriptors) = sift::detect_and_describe(
         &img.pixels,
         img.width,
         img.height,
-        &cfg,
-        first_octave,
-        usize::MAX,
-        false,
-    )
-    .map_err(|e| ImageError::Invalid {
-        image: img.name.clone(),
-        reason: e.to_string(),
-    })?;
-    if sift.is_empty() {
+        &sift::SiftParams {
+            max_keypoints: options.max_keypoints,
+            contrast_threshold: options.contrast_threshold,
+            upsample: options.upsample,
+        },
+    );
+    if keypoints.is_empty() {
         return Err(ImageError::NoKeypoints {
             image: img.name.clone(),
         });
     }
-    // SIFT keeps every keypoint tied with the last one's response, so there may be a
-    // few more than asked; a stable order on (-response, x, y) picks the same ones as
-    // convert/make_motorcycle.py does from OpenCV's output.
-    let mut order: Vec<usize> = (0..sift.len()).collect();
-    let kp = &sift.keypoints;
-    order.sort_by(|&a, &b| {
-        kp[b]
-            .response
-            .total_cmp(&kp[a].response)
-            .then(kp[a].x.total_cmp(&kp[b].x))
-            .then(kp[a].y.total_cmp(&kp[b].y))
-    });
-    order.truncate(options.max_keypoints);
-    let mut out = Features::default();
-    for i in order {
-        let k = &kp[i];
-        out.keypoints.push(Keypoint {
+    let keypoints = keypoints
+        .iter()
+        .map(|k| Keypoint {
             x: f64::from(k.x),
             y: f64::from(k.y),
             size: f64::from(k.size),
             angle: f64::from(k.angle),
             response: f64::from(k.response),
-        });
-        let mut d = [0.0f32; DESCRIPTOR_LEN];
-        d.copy_from_slice(&sift.descriptors[i * DESCRIPTOR_LEN..(i + 1) * DESCRIPTOR_LEN]);
-        out.descriptors.push(d);
-    }
-    Ok(out)
+        })
+        .collect();
+    Ok(Features {
+        keypoints,
+        descriptors,
+    })
 }
 
 /// Matches each keypoint of `f1` to its L2 nearest neighbour in `f2` (first on ties),
@@ -524,7 +499,7 @@ const BLOCK: usize = 256;
 /// Squared distances come from `|a|^2 + |b|^2 - 2 a.b` with the products as one matrix
 /// product per block, far cheaper than one distance at a time (README, "Time per stage").
 /// In f64 this is exact for SIFT descriptors, which hold integers below 256 (OpenCV
-/// rounds them; so does kornia), so the choice equals the direct computation's.
+/// rounds them; so does [`detect`]), so the choice equals the direct computation's.
 fn nearest_neighbours(f1: &Features, f2: &Features) -> Nearest {
     use rayon::prelude::*;
     let (n1, n2) = (f1.len(), f2.len());
@@ -597,9 +572,9 @@ pub fn detect_and_match(
     img2: &GrayImage,
     options: &MatchOptions,
 ) -> Result<ImageMatches, ImageError> {
-    let f1 = detect(img1, options)?;
-    let f2 = detect(img2, options)?;
-    match_features(&f1, &f2, options)
+    // The two images in parallel where the thread pool has room.
+    let (f1, f2) = rayon::join(|| detect(img1, options), || detect(img2, options));
+    match_features(&f1?, &f2?, options)
 }
 
 /// The usual guess for an uncalibrated camera ([`Intrinsics::guess`]).

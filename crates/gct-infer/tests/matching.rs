@@ -1,6 +1,7 @@
 //! Images in, matches and pose out (feature `images`): the matches follow the known
-//! motion of a rendered pair, kornia's SIFT reproduces OpenCV's on the bundled
-//! Motorcycle pair, and bad images give errors that name the file, never a panic.
+//! motion of a rendered pair, the crate's SIFT reproduces OpenCV's (its matches on the
+//! bundled Motorcycle pair, its keypoints and descriptors on the chessboard image), and
+//! bad images give errors that name the file, never a panic.
 
 #[path = "../../../tests/common/mod.rs"]
 mod common;
@@ -213,7 +214,7 @@ fn a_side_channel_checkpoint_reads_the_matchers_ratio_and_mutual_check() {
 }
 
 #[test]
-fn kornia_sift_reproduces_opencv_on_motorcycle() {
+fn sift_matches_reproduce_opencv_on_motorcycle() {
     // testdata/motorcycle/pairs_px.npy holds OpenCV's SIFT nearest-neighbour matches on
     // these images, made by convert/make_motorcycle.py with the same options.
     let m = matching::detect_and_match(
@@ -238,6 +239,116 @@ fn kornia_sift_reproduces_opencv_on_motorcycle() {
         "{same} of {} matches equal OpenCV's",
         cv.len()
     );
+}
+
+/// The keypoints and descriptors of OpenCV's SIFT on the chessboard image
+/// (testdata/chessboard/sift_left.npz, made by convert/make_sift_golden.py with OpenCV
+/// 5.1.0 and the options of `MatchOptions::default()`).
+#[test]
+fn sift_keypoints_and_descriptors_reproduce_opencv_on_chessboard() {
+    let ours = matching::detect(
+        &GrayImage::open(data("chessboard", "left.png")).unwrap(),
+        &MatchOptions::default(),
+    )
+    .unwrap();
+    let golden = gctnet::io::read_npz(data("chessboard", "sift_left.npz")).unwrap();
+    let array = |name: &str| {
+        let (_, a) = golden.iter().find(|(n, _)| n == name).expect(name);
+        a.to_f64()
+    };
+    let (cv_kp, cv_desc) = (array("keypoints"), array("descriptors"));
+    let cv_kp: Vec<&[f64]> = cv_kp.chunks_exact(6).collect();
+    let cv_desc: Vec<&[f64]> = cv_desc.chunks_exact(128).collect();
+    assert_eq!(cv_kp.len(), 2000);
+    assert_eq!(ours.len(), cv_kp.len());
+
+    // Repeatability: OpenCV's keypoint and one of ours at the same place (0.01 px), the
+    // same scale (0.1 %, far finer than the factor 2^(1/3) between layers) and the same
+    // orientation (0.1 degree).
+    let angle_gap = |a: f64, b: f64| ((a - b + 540.0) % 360.0 - 180.0).abs();
+    let mut l1 = Vec::new();
+    for (k, d) in cv_kp.iter().zip(&cv_desc) {
+        let same = ours.keypoints.iter().position(|o| {
+            (o.x - k[0]).abs() < 0.01
+                && (o.y - k[1]).abs() < 0.01
+                && (o.size / k[2] - 1.0).abs() < 1e-3
+                && angle_gap(o.angle, k[3]) < 0.1
+        });
+        if let Some(i) = same {
+            let ours = &ours.descriptors[i];
+            l1.push(
+                ours.iter()
+                    .zip(*d)
+                    .map(|(&a, &b)| (f64::from(a) - b).abs())
+                    .sum::<f64>(),
+            );
+        }
+    }
+    let repeated = l1.len() as f64 / cv_kp.len() as f64;
+    assert!(
+        repeated > 0.99,
+        "{:.4} of OpenCV's keypoints repeated",
+        repeated
+    );
+
+    // Descriptors: integers 0..=255 like OpenCV's, nearly all equal to OpenCV's, every
+    // one far closer to it than to other keypoints' (typically hundreds apart in L1).
+    assert!(ours
+        .descriptors
+        .iter()
+        .flatten()
+        .all(|&v| v == v.round() && (0.0..=255.0).contains(&v)));
+    let equal = l1.iter().filter(|&&d| d == 0.0).count() as f64 / l1.len() as f64;
+    let close = l1.iter().filter(|&&d| d <= 8.0).count() as f64 / l1.len() as f64;
+    let worst = l1.iter().copied().fold(0.0, f64::max);
+    assert!(
+        equal > 0.98 && close > 0.995 && worst <= 64.0,
+        "descriptors: {equal:.4} equal to OpenCV's, {close:.4} within L1 8, worst L1 {worst}"
+    );
+
+    // Ordered as documented: by descending response.
+    assert!(ours
+        .keypoints
+        .windows(2)
+        .all(|p| p[0].response >= p[1].response));
+}
+
+/// Images at the smallest size and at extreme shapes, doubled or not, detect without a
+/// panic: every octave of the pyramid, down to a few pixels, is built.
+#[test]
+fn sift_runs_on_small_and_narrow_images() {
+    let checker = |w: usize, h: usize| {
+        let px = (0..w * h)
+            .map(|i| {
+                if ((i % w) / 3 + (i / w) / 3) % 2 == 0 {
+                    40.0
+                } else {
+                    200.0
+                }
+            })
+            .collect();
+        GrayImage::new("checker", w, h, px).unwrap()
+    };
+    for (w, h) in [(16, 16), (16, 400), (400, 16), (17, 33)] {
+        for upsample in [true, false] {
+            let opts = MatchOptions {
+                upsample,
+                ..MatchOptions::default()
+            };
+            match matching::detect(&checker(w, h), &opts) {
+                Ok(f) => {
+                    assert!(f.len() <= 2000 && f.len() == f.descriptors.len());
+                    assert!(f
+                        .keypoints
+                        .iter()
+                        .all(|k| k.x >= 0.0 && k.y >= 0.0 && k.x < w as f64 && k.y < h as f64));
+                }
+                Err(e) => assert!(matches!(e, ImageError::NoKeypoints { .. }), "{e:?}"),
+            }
+        }
+    }
+    let e = matching::detect(&checker(15, 40), &MatchOptions::default()).unwrap_err();
+    assert!(matches!(e, ImageError::TooSmall { .. }), "{e:?}");
 }
 
 #[test]
