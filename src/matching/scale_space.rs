@@ -9,14 +9,14 @@
 //! comparison that decides whether it survives: the row pass accumulates every tap in
 //! order with a fused multiply-add, the column pass adds each symmetric pair of rows
 //! before its multiply-add, borders reflect without repeating the edge (`BORDER_REFLECT_101`).
-//! The loops run on blocks of [`LANES`] columns inside [`simd`], so LLVM compiles them to
+//! The loops run on blocks of [`LANES`] columns inside `simd_each!`, so LLVM compiles them to
 //! the CPU's widest vector FMA.
 
 use std::cell::RefCell;
 
 use rayon::prelude::*;
 
-use crate::model::fused::kernels::simd;
+use crate::model::fused::kernels::simd_each;
 
 /// Columns per vector block of the blur loops: four AVX-512 registers of accumulators.
 const LANES: usize = 64;
@@ -222,6 +222,22 @@ fn column_filter(centre: &[f32], pairs: &[(&[f32], &[f32])], kernel: &[f32], out
     }
 }
 
+/// `out = a - b`.
+#[inline(always)]
+fn difference(a: &[f32], b: &[f32], out: &mut [f32]) {
+    for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+        *o = a - b;
+    }
+}
+
+/// `out = a (1 - f) + b f`, as OpenCV's linear resize writes it (no fused multiply-add).
+#[inline(always)]
+fn lerp(a: &[f32], b: &[f32], f: f32, out: &mut [f32]) {
+    for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
+        *o = a * (1.0 - f) + b * f;
+    }
+}
+
 /// `GaussianBlur(src, sigma)` into `dst` (which has `src`'s size), through `tmp` (the
 /// row pass's output, at least as large). With `dog`, also `dog = dst - src`, the
 /// difference of Gaussians, from the rows while they are in cache.
@@ -240,7 +256,7 @@ fn blur(src: &Plane, sigma: f64, tmp: &mut [f32], dst: &mut Plane, dog: Option<&
                 for p in (0..half).chain(half + w..w + 2 * half) {
                     pad[p] = s[reflect_101(p as isize - half as isize, w)];
                 }
-                simd(|| row_filter(&pad, &kernel, out));
+                simd_each!(row_filter(&pad, &kernel, out));
             }
         });
     let tmp = &*tmp;
@@ -256,14 +272,10 @@ fn blur(src: &Plane, sigma: f64, tmp: &mut [f32], dst: &mut Plane, dog: Option<&
             pairs.clear();
             pairs.extend((1..=half as isize).map(|j| (row(y as isize + j), row(y as isize - j))));
             let d = dog.as_mut().map(|d| d.next().unwrap());
-            simd(|| {
-                column_filter(row(y as isize), &pairs, &kernel, out);
-                if let Some(d) = d {
-                    for ((d, &a), &b) in d.iter_mut().zip(&*out).zip(src.row(y)) {
-                        *d = a - b;
-                    }
-                }
-            });
+            simd_each!(column_filter(row(y as isize), &pairs, &kernel, out));
+            if let Some(d) = d {
+                simd_each!(difference(out, src.row(y), d));
+            }
         }
     };
     let chunk = w * ROWS_PER_TASK;
@@ -321,11 +333,7 @@ fn upsample(src: &Plane) -> Plane {
         .for_each(|(y, out)| {
             let (sy, f) = tap(y, sh);
             let (a, b) = (horizontal.row(sy), horizontal.row((sy + 1).min(sh - 1)));
-            simd(|| {
-                for ((o, &a), &b) in out.iter_mut().zip(a).zip(b) {
-                    *o = a * (1.0 - f) + b * f;
-                }
-            });
+            simd_each!(lerp(a, b, f, out));
         });
     dst
 }
@@ -446,11 +454,22 @@ mod tests {
 
     #[test]
     fn gaussian_kernel_is_opencvs() {
-        // cv2.getGaussianKernel(11, 1.2489995996796797, cv2.CV_32F), OpenCV 5.1.
-        let k = gaussian_kernel(1.2489995996796797);
+        // The bits of cv2.getGaussianKernel(11, sigma, cv2.CV_32F)[:6] (OpenCV 5.1.0) for
+        // the first octave's initial blur, sqrt(1.6^2 - 1) in f32.
+        let k = gaussian_kernel(f64::from((1.6f32 * 1.6 - 1.0).sqrt()));
+        let want = [
+            954063186u32,
+            989341112,
+            1016214781,
+            1035305401,
+            1047356056,
+            1050905062,
+        ];
         assert_eq!(k.len(), 11);
-        let sum: f32 = k.iter().sum();
-        assert!((sum - 1.0).abs() < 1e-6);
-        assert!(k.windows(2).take(5).all(|p| p[0] < p[1]));
+        assert_eq!(k[..6].iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want);
+        assert_eq!(
+            k[..5].iter().rev().collect::<Vec<_>>(),
+            k[6..].iter().collect::<Vec<_>>()
+        );
     }
 }

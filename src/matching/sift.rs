@@ -16,11 +16,9 @@
 use rayon::prelude::*;
 
 use super::scale_space::{self, cv_round, Octave, Plane, ScaleSpaceParams};
+pub use super::sift_descriptor::DESCRIPTOR_LEN;
 use super::sift_descriptor::{describe, fast_atan2_deg, DescriptorScratch};
-use crate::model::fused::kernels::simd;
-
-/// Length of a SIFT descriptor: 4 x 4 spatial bins of 8 orientations.
-pub const DESCRIPTOR_LEN: usize = 128;
+use crate::model::fused::kernels::simd_each;
 
 /// Layers per octave (Lowe's s = 3).
 const LAYERS: usize = 3;
@@ -122,6 +120,7 @@ fn is_extremum(dogs: &[Plane], layer: usize, r: usize, c: usize, v: f32) -> bool
 
 /// OpenCV's `adjustLocalExtrema`: Newton steps on the DoG's quadratic fit until the
 /// offset is under half a pixel in x, y and scale, then the contrast and edge tests.
+#[inline(always)]
 fn refine(
     oct: &Octave,
     octave: usize,
@@ -257,7 +256,7 @@ fn extrema(oct: &Octave, octave: usize, layer: usize, params: &SiftParams) -> Ve
             while c0 < w - BORDER {
                 let n = (w - BORDER - c0).min(SCAN);
                 if n == SCAN {
-                    simd(|| scan(&planes, c0, threshold, &mut flags));
+                    simd_each!(scan(&planes, c0, threshold, &mut flags));
                 } else {
                     for (i, f) in flags[..n].iter_mut().enumerate() {
                         let v = cur[c0 + i];
@@ -265,7 +264,7 @@ fn extrema(oct: &Octave, octave: usize, layer: usize, params: &SiftParams) -> Ve
                     }
                 }
                 for (i, _) in flags[..n].iter().enumerate().filter(|(_, &f)| f) {
-                    if let Some(e) = simd(|| refine(oct, octave, layer, r, c0 + i, contrast)) {
+                    if let Some(e) = simd_each!(refine(oct, octave, layer, r, c0 + i, contrast)) {
                         found.push(e);
                     }
                 }
@@ -436,17 +435,10 @@ fn orient(
     let scale_octave = e.size * 0.5 / (1u32 << e.octave) as f32;
     let radius = cv_round(ORI_RADIUS * scale_octave);
     let mut hist = [0.0f32; ORI_BINS];
-    let max = simd(|| {
-        orientation_histogram(
-            img,
-            e.col,
-            e.row,
-            radius,
-            ORI_SIG_FCTR * scale_octave,
-            scratch,
-            &mut hist,
-        )
-    });
+    let sigma = ORI_SIG_FCTR * scale_octave;
+    let max = simd_each!(orientation_histogram(
+        img, e.col, e.row, radius, sigma, scratch, &mut hist
+    ));
     let threshold = max * ORI_PEAK_RATIO;
     // Back in the input image's pixels (OpenCV scales by 2^firstOctave at the end).
     let back = if first_octave < 0 { 0.5f32 } else { 1.0 };
@@ -515,16 +507,44 @@ pub(crate) fn detect_and_describe(
     found.dedup_by(|a, b| (a.octave, a.layer, a.row, a.col) == (b.octave, b.layer, b.row, b.col));
 
     // Orientations in order of response until the strongest `max_keypoints` are known,
-    // ties with the last one included (OpenCV's `retainBest`).
+    // ties with the last one included (OpenCV's `retainBest`); in batches across the
+    // thread pool, the first about as many extrema as keypoints wanted (most give one).
     let mut keypoints: Vec<SiftKeypoint> = Vec::new();
-    let mut scratch = OrientationScratch::default();
-    for (i, e) in found.iter().enumerate() {
-        orient(e, &octaves, first_octave, &mut scratch, &mut keypoints);
-        if keypoints.len() >= params.max_keypoints
-            && found.get(i + 1).is_none_or(|n| n.response < e.response)
-        {
-            break;
+    let mut start = 0;
+    'batches: while start < found.len() {
+        let size = if start == 0 {
+            params.max_keypoints * 7 / 8
+        } else {
+            params.max_keypoints / 8
+        };
+        let end = (start + size.max(64)).min(found.len());
+        let oriented: Vec<Vec<(usize, SiftKeypoint)>> = found[start..end]
+            .par_chunks(16)
+            .enumerate()
+            .map_init(OrientationScratch::default, |scratch, (chunk, extrema)| {
+                let mut out = Vec::new();
+                let mut one = Vec::new();
+                for (k, e) in extrema.iter().enumerate() {
+                    one.clear();
+                    orient(e, &octaves, first_octave, scratch, &mut one);
+                    out.extend(one.iter().map(|&kp| (start + 16 * chunk + k, kp)));
+                }
+                out
+            })
+            .collect();
+        let mut oriented = oriented.into_iter().flatten().peekable();
+        for i in start..end {
+            while let Some((_, kp)) = oriented.next_if(|&(j, _)| j == i) {
+                keypoints.push(kp);
+            }
+            let e = &found[i];
+            if keypoints.len() >= params.max_keypoints
+                && found.get(i + 1).is_none_or(|n| n.response < e.response)
+            {
+                break 'batches;
+            }
         }
+        start = end;
     }
     // The `max_keypoints` strongest, ties broken by position so that the choice is
     // fixed (convert/make_motorcycle.py sorts OpenCV's output the same way).
@@ -540,7 +560,14 @@ pub(crate) fn detect_and_describe(
         .par_iter()
         .map_init(DescriptorScratch::default, |s, k| {
             let oct = &octaves[(k.octave - first_octave) as usize];
-            simd(|| describe(&oct.gaussians[k.layer], k, s))
+            simd_each!(describe(
+                &oct.gaussians[k.layer],
+                (k.x, k.y),
+                k.size,
+                k.angle,
+                k.octave,
+                s
+            ))
         })
         .collect();
     (keypoints, descriptors)

@@ -5,7 +5,9 @@
 //! clamped at 0.2, renormalised and scaled by 512 to integers in 0..=255.
 
 use super::scale_space::{cv_round, Plane};
-use super::sift::{SiftKeypoint, DESCRIPTOR_LEN};
+
+/// Length of a SIFT descriptor: 4 x 4 spatial bins of 8 orientations.
+pub const DESCRIPTOR_LEN: usize = WIDTH * WIDTH * BINS;
 
 /// Spatial bins per side (Lowe's 4 x 4).
 const WIDTH: usize = 4;
@@ -55,22 +57,27 @@ pub(crate) struct DescriptorScratch {
     window: Vec<f32>,
 }
 
-/// The descriptor of `kp` from its Gaussian layer `img` (the octave's own pixels).
+/// The descriptor of the keypoint at `(x, y)` (pixels of the input image) of diameter
+/// `size` and orientation `angle` (degrees, OpenCV's), detected in octave `octave`
+/// (OpenCV's numbering), from its Gaussian layer `img` (the octave's own pixels).
 #[inline(always)]
 pub(crate) fn describe(
     img: &Plane,
-    kp: &SiftKeypoint,
+    (x, y): (f32, f32),
+    size: f32,
+    angle: f32,
+    octave: i32,
     s: &mut DescriptorScratch,
 ) -> [f32; DESCRIPTOR_LEN] {
     // Into the octave's pixels, as OpenCV's `calcDescriptors` unpacks the octave.
-    let scale = if kp.octave >= 0 {
-        1.0 / (1u32 << kp.octave) as f32
+    let scale = if octave >= 0 {
+        1.0 / (1u32 << octave) as f32
     } else {
-        (1u32 << -kp.octave) as f32
+        (1u32 << -octave) as f32
     };
-    let (px, py) = (kp.x * scale, kp.y * scale);
-    let scl = kp.size * scale * 0.5;
-    let mut ori = 360.0 - kp.angle;
+    let (px, py) = (x * scale, y * scale);
+    let scl = size * scale * 0.5;
+    let mut ori = 360.0 - angle;
     if (ori - 360.0).abs() < f32::EPSILON {
         ori = 0.0;
     }

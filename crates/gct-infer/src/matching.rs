@@ -308,10 +308,12 @@ pub fn run(args: &MatchArgs) -> Result<()> {
         Ok((img1, img2, grey1, grey2))
     })?;
     let (f1, f2) = timing.time("detect", || {
-        Ok((
-            matching::detect(&grey1, &options)?,
-            matching::detect(&grey2, &options)?,
-        ))
+        // The two images in parallel where `--threads` allows.
+        let (f1, f2) = rayon::join(
+            || matching::detect(&grey1, &options),
+            || matching::detect(&grey2, &options),
+        );
+        Ok((f1?, f2?))
     })?;
     let matches = timing.time("match", || {
         Ok(matching::match_features(&f1, &f2, &options)?)

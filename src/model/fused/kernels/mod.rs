@@ -38,6 +38,11 @@ pub use norm::{layer_norm_rows, moments, norm_rows, row_means, scale_rows};
 pub use param::{Buf, Real};
 pub use scratch::{keep_freed_memory, Scratch};
 pub use simd::simd;
+// For `simd_each!`, which the image matching's SIFT kernels use.
+#[cfg(feature = "images")]
+pub(crate) use simd::simd_each;
+#[cfg(feature = "images")]
+pub use simd::{on_avx2, on_avx512, unit as vector_unit, Unit};
 pub use softmax::softmax_rows;
 pub use topk::top_k_of;
 

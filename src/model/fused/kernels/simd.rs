@@ -50,6 +50,74 @@ pub fn simd<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Runs `f` compiled for AVX-512, calling it once (see [`simd_each!`], the caller).
+///
+/// # Panics
+/// Where [`unit`] is not `Avx512`.
+#[cfg(feature = "images")]
+#[inline(always)]
+pub fn on_avx512<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        assert_eq!(unit(), Unit::Avx512, "AVX-512 kernel on a CPU without it");
+        // SAFETY: `unit` returns `Avx512` only when `has_avx512` found every feature that
+        // `with_avx512` is compiled with.
+        unsafe { with_avx512(f) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        drop(f);
+        panic!("AVX-512 kernel on a CPU without it")
+    }
+}
+
+/// Runs `f` compiled for AVX2, calling it once (see [`simd_each!`], the caller).
+///
+/// # Panics
+/// Where [`unit`] is neither `Avx512` nor `Avx2`.
+#[cfg(feature = "images")]
+#[inline(always)]
+pub fn on_avx2<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        assert!(
+            matches!(unit(), Unit::Avx512 | Unit::Avx2),
+            "AVX2 kernel on a CPU without it"
+        );
+        // SAFETY: `unit` returns `Avx512` or `Avx2` only when `has_avx2` found every
+        // feature that `with_avx2` is compiled with (`has_avx512` checks a superset).
+        unsafe { with_avx2(f) }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        drop(f);
+        panic!("AVX2 kernel on a CPU without it")
+    }
+}
+
+/// [`simd`] for a large body: `simd_each!(expr)` evaluates `expr` compiled for the CPU's
+/// widest vector unit. [`simd`] calls its closure from three places (one per unit), and
+/// LLVM keeps a closure too large to inline at each out of line, compiled for the
+/// baseline, so its loops lose the wide units (and `f32::mul_add` becomes a library
+/// call); this builds one closure per unit, each called once, in the match arm of its
+/// unit, so that each is inlined into its unit's wrapper.
+#[cfg(feature = "images")]
+macro_rules! simd_each {
+    ($body:expr) => {
+        match $crate::model::fused::kernels::vector_unit() {
+            $crate::model::fused::kernels::Unit::Avx512 => {
+                $crate::model::fused::kernels::on_avx512(|| $body)
+            }
+            $crate::model::fused::kernels::Unit::Avx2 => {
+                $crate::model::fused::kernels::on_avx2(|| $body)
+            }
+            $crate::model::fused::kernels::Unit::Baseline => $body,
+        }
+    };
+}
+#[cfg(feature = "images")]
+pub(crate) use simd_each;
+
 /// Defines a wrapper compiled with the listed target features and the detector of exactly
 /// those features, from one list, so that what is enabled and what is checked cannot
 /// drift apart (a CPU or VM may report AVX-512F without VL, DQ or BW).
