@@ -320,7 +320,7 @@ fn sift_runs_on_small_and_narrow_images() {
     let checker = |w: usize, h: usize| {
         let px = (0..w * h)
             .map(|i| {
-                if ((i % w) / 3 + (i / w) / 3) % 2 == 0 {
+                if ((i % w) / 3 + (i / w) / 3).is_multiple_of(2) {
                     40.0
                 } else {
                     200.0
