@@ -374,71 +374,68 @@ pub(crate) fn octave_count(width: usize, height: usize, upsample: bool) -> usize
     n.max(1) as usize
 }
 
-/// Builds the Gaussian and DoG pyramid of a `width` x `height` image.
-pub(crate) fn build(
+/// The first octave of the pyramid of a `width` x `height` image: the image (doubled
+/// where `p.upsample`), blurred to sigma, and its layers.
+pub(crate) fn first_octave(
     pixels: &[f32],
     width: usize,
     height: usize,
     p: &ScaleSpaceParams,
-) -> Vec<Octave> {
-    let mut image = Plane::new(width, height);
-    image.pixels_mut().copy_from_slice(pixels);
+) -> Octave {
     // The image is assumed blurred by 0.5 px (1 px once doubled); the first layer
     // adds what is missing to reach sigma (OpenCV's `createInitialImage`, in f32).
     const INIT_SIGMA: f32 = 0.5;
     let sigma = p.sigma as f32;
+    let mut image = Plane::new(width, height);
+    image.pixels_mut().copy_from_slice(pixels);
     let (source, assumed) = if p.upsample {
         (upsample(&image), INIT_SIGMA * INIT_SIGMA * 4.0)
     } else {
         (image, INIT_SIGMA * INIT_SIGMA)
     };
     let sig_diff = (sigma * sigma - assumed).max(0.01).sqrt();
-    let mut tmp = Plane::new(source.width, source.height);
     let mut base = Plane::new(source.width, source.height);
-    blur(
-        &source,
-        f64::from(sig_diff),
-        tmp.pixels_mut(),
-        &mut base,
-        None,
-    );
+    {
+        let mut tmp = Plane::new(source.width, source.height);
+        blur(
+            &source,
+            f64::from(sig_diff),
+            tmp.pixels_mut(),
+            &mut base,
+            None,
+        );
+    }
     drop(source);
+    layers(base, p)
+}
 
+/// The next octave, from layer `p.layers` of the previous one (blurred by twice the
+/// previous octave's sigma) taken at every second pixel.
+pub(crate) fn next_octave(previous: &Plane, p: &ScaleSpaceParams) -> Octave {
+    layers(downsample(previous), p)
+}
+
+/// An octave's Gaussian layers from its first, and their differences.
+fn layers(first: Plane, p: &ScaleSpaceParams) -> Octave {
     // The blur that takes layer i - 1 to layer i: sigma k^i in all, k = 2^(1 / layers).
     let k = 2f64.powf(1.0 / p.layers as f64);
-    let steps: Vec<f64> = (0..p.layers + 3)
-        .map(|i| {
-            if i == 0 {
-                return p.sigma;
-            }
-            let prev = k.powi(i as i32 - 1) * p.sigma;
-            let total = prev * k;
-            (total * total - prev * prev).sqrt()
-        })
-        .collect();
-
-    let n_octaves = octave_count(width, height, p.upsample);
-    let mut octaves: Vec<Octave> = Vec::with_capacity(n_octaves);
-    for _ in 0..n_octaves {
-        let first = match octaves.last() {
-            None => std::mem::take(&mut base),
-            Some(prev) => downsample(&prev.gaussians[p.layers]),
-        };
-        let (w, h) = (first.width, first.height);
-        let mut gaussians = Vec::with_capacity(p.layers + 3);
-        gaussians.push(first);
-        let mut dogs = Vec::with_capacity(p.layers + 2);
-        for &s in &steps[1..] {
-            let prev = gaussians.last().unwrap();
-            let mut next = Plane::new(w, h);
-            let mut dog = Plane::new(w, h);
-            blur(prev, s, tmp.pixels_mut(), &mut next, Some(&mut dog));
-            dogs.push(dog);
-            gaussians.push(next);
-        }
-        octaves.push(Octave { gaussians, dogs });
+    let (w, h) = (first.width, first.height);
+    let mut tmp = Plane::new(w, h);
+    let mut gaussians = Vec::with_capacity(p.layers + 3);
+    gaussians.push(first);
+    let mut dogs = Vec::with_capacity(p.layers + 2);
+    for i in 1..p.layers + 3 {
+        let prev_sigma = k.powi(i as i32 - 1) * p.sigma;
+        let total = prev_sigma * k;
+        let step = (total * total - prev_sigma * prev_sigma).sqrt();
+        let prev = gaussians.last().unwrap();
+        let mut next = Plane::new(w, h);
+        let mut dog = Plane::new(w, h);
+        blur(prev, step, tmp.pixels_mut(), &mut next, Some(&mut dog));
+        dogs.push(dog);
+        gaussians.push(next);
     }
-    octaves
+    Octave { gaussians, dogs }
 }
 
 #[cfg(test)]

@@ -426,12 +426,12 @@ fn orientation_histogram(
 /// three bins).
 fn orient(
     e: &Extremum,
-    octaves: &[Octave],
+    described: &[Vec<Plane>],
     first_octave: i32,
     scratch: &mut OrientationScratch,
     out: &mut Vec<SiftKeypoint>,
 ) {
-    let img = &octaves[e.octave].gaussians[e.layer];
+    let img = &described[e.octave][e.layer - 1];
     let scale_octave = e.size * 0.5 / (1u32 << e.octave) as f32;
     let radius = cv_round(ORI_RADIUS * scale_octave);
     let mut hist = [0.0f32; ORI_BINS];
@@ -479,24 +479,39 @@ pub(crate) fn detect_and_describe(
     height: usize,
     params: &SiftParams,
 ) -> (Vec<SiftKeypoint>, Vec<[f32; DESCRIPTOR_LEN]>) {
-    let octaves = scale_space::build(
-        pixels,
-        width,
-        height,
-        &ScaleSpaceParams {
-            layers: LAYERS,
-            sigma: SIGMA,
-            upsample: params.upsample,
-        },
-    );
+    let sp = ScaleSpaceParams {
+        layers: LAYERS,
+        sigma: SIGMA,
+        upsample: params.upsample,
+    };
     let first_octave = if params.upsample { -1 } else { 0 };
 
+    // Octave by octave: its extrema, then only the Gaussian layers keypoints are
+    // described in are kept, and the rest of its planes go back to the pool for the next
+    // octave (a fresh process pays for every new page it writes).
+    let n_octaves = scale_space::octave_count(width, height, params.upsample);
+    let mut described: Vec<Vec<Plane>> = Vec::with_capacity(n_octaves);
     let mut found: Vec<Extremum> = Vec::new();
-    for (o, oct) in octaves.iter().enumerate() {
+    let mut oct = scale_space::first_octave(pixels, width, height, &sp);
+    for o in 0..n_octaves {
         for layer in 1..=LAYERS {
-            found.extend(extrema(oct, o, layer, params));
+            found.extend(extrema(&oct, o, layer, params));
         }
+        let Octave {
+            mut gaussians,
+            dogs,
+        } = oct;
+        drop(dogs);
+        gaussians.truncate(LAYERS + 1);
+        gaussians.remove(0);
+        if o + 1 < n_octaves {
+            oct = scale_space::next_octave(&gaussians[LAYERS - 1], &sp);
+        } else {
+            oct = Octave::default();
+        }
+        described.push(gaussians);
     }
+    drop(oct);
     // Several starting pixels can converge on one extremum; OpenCV's
     // `removeDuplicatedSorted` keeps one of the identical keypoints they give.
     found.sort_unstable_by(|a, b| {
@@ -526,7 +541,7 @@ pub(crate) fn detect_and_describe(
                 let mut one = Vec::new();
                 for (k, e) in extrema.iter().enumerate() {
                     one.clear();
-                    orient(e, &octaves, first_octave, scratch, &mut one);
+                    orient(e, &described, first_octave, scratch, &mut one);
                     out.extend(one.iter().map(|&kp| (start + 16 * chunk + k, kp)));
                 }
                 out
@@ -559,9 +574,9 @@ pub(crate) fn detect_and_describe(
     let descriptors = keypoints
         .par_iter()
         .map_init(DescriptorScratch::default, |s, k| {
-            let oct = &octaves[(k.octave - first_octave) as usize];
+            let layers = &described[(k.octave - first_octave) as usize];
             simd_each!(describe(
-                &oct.gaussians[k.layer],
+                &layers[k.layer - 1],
                 (k.x, k.y),
                 k.size,
                 k.angle,
