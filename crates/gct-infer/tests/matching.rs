@@ -314,7 +314,8 @@ fn sift_keypoints_and_descriptors_reproduce_opencv_on_chessboard() {
 }
 
 /// Images at the smallest size and at extreme shapes, doubled or not, detect without a
-/// panic: every octave of the pyramid, down to a few pixels, is built.
+/// panic (every octave of the pyramid, down to a few pixels, is built), and so do
+/// extreme intensities.
 #[test]
 fn sift_runs_on_small_and_narrow_images() {
     let checker = |w: usize, h: usize| {
@@ -349,6 +350,17 @@ fn sift_runs_on_small_and_narrow_images() {
     }
     let e = matching::detect(&checker(15, 40), &MatchOptions::default()).unwrap_err();
     assert!(matches!(e, ImageError::TooSmall { .. }), "{e:?}");
+
+    // Intensities that are not numbers are refused; finite ones near f32's limit, whose
+    // blurred sums overflow, detect or fail with an error, never a panic.
+    let mut px = vec![10.0f32; 32 * 32];
+    px[100] = f32::NAN;
+    let e = GrayImage::new("nan", 32, 32, px).unwrap_err();
+    assert!(matches!(e, ImageError::Invalid { .. }), "{e:?}");
+    let huge = checker(64, 64);
+    let px = huge.pixels().iter().map(|v| v * 1.3e36).collect();
+    let huge = GrayImage::new("huge", 64, 64, px).unwrap();
+    let _ = matching::detect(&huge, &MatchOptions::default());
 }
 
 #[test]
