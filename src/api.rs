@@ -1257,6 +1257,7 @@ impl Pruner {
     /// The network's outputs and decisions for one pair, without a pose (so without the
     /// failure of a pose method where the network has no E): what the evaluation's
     /// guided methods order their samples by.
+    #[cfg(feature = "eval")]
     pub(crate) fn network_only<M: Matches + ?Sized>(&self, matches: &M) -> Result<NetworkOutput> {
         self.check_essential_mode()?;
         let corr = matches.correspondences()?;
