@@ -15,7 +15,7 @@ from gctnet_tools import REPO, reference  # noqa: E402
 from gctnet_tools.bench import agreement, export_onnx, onnxruntime_forward  # noqa: E402
 from gctnet_tools.bench.torch_forward import load  # noqa: E402
 
-WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"
+WEIGHTS = REPO / "crates" / "gctnet-weights" / "gctnet-default.safetensors"
 
 
 def test_topk_keeps_the_stable_order_of_ties_under_onnxruntime(tmp_path):

@@ -50,7 +50,7 @@ SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
 # demonstration weights, trained on synthetic pairs (crates/gctnet-weights/README.md).
 AGREEMENT_N = 2000
 MOTORCYCLE = REPO / "testdata" / "motorcycle" / "pairs.npy"
-DEMO_WEIGHTS = REPO / "testdata" / "models" / "gctnet-default.safetensors"
+DEMO_WEIGHTS = REPO / "crates" / "gctnet-weights" / "gctnet-default.safetensors"
 # Engine key (results.json, --engines) -> its name in the tables, in the order the engines
 # alternate.
 LABELS = {
