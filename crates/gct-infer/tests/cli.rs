@@ -333,6 +333,11 @@ fn bad_inputs_give_one_line_errors_and_exit_codes() {
         "--robust-confidence must lie strictly between 0 and 1",
     );
     fails(
+        &[pairs, "--robust-prior-floor=1.5"],
+        2,
+        "--robust-prior-floor must lie between 0 and 1, got 1.5",
+    );
+    fails(
         &[pairs, "--no-network", "--pose", "evaluation"],
         2,
         "--no-network estimates the pose robustly",
@@ -924,6 +929,12 @@ fn robust_is_the_default_and_keeps_the_network_fields() {
     assert_eq!(r["robust"]["num_inliers"], r["num_inliers"]);
     assert!(r["robust"]["iterations"].as_u64().unwrap() >= 1);
     assert_eq!(r["robust"]["threshold"].as_f64(), Some(1e-3));
+    assert_eq!(r["robust"]["prior_floor"].as_f64(), Some(0.1));
+    let unweighted = json_of(&[args.as_slice(), &["--robust-prior-floor", "1"]].concat());
+    assert_eq!(
+        unweighted["results"][0]["robust"]["prior_floor"].as_f64(),
+        Some(1.0)
+    );
     // The network's own decision is still there, under its own name: ed < 1e-4.
     let ed = floats(&r["epipolar_distance"]);
     let net = bools(&r["network_inlier_mask"]);
