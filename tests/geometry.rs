@@ -8,6 +8,7 @@ use std::f64::consts::PI;
 use std::path::PathBuf;
 
 mod common;
+mod scene;
 
 use common::npz_read as read;
 use gctnet::geometry::*;
@@ -1227,4 +1228,90 @@ fn essential_from_fundamental_is_k2t_f_k1() {
     let e = essential_from_fundamental(&f, &k1, &k2);
     let truth = pose.essential();
     assert!(dist_up_to_sign(&e, &(truth / truth.norm())) < 1e-9);
+}
+
+/// Two coherent motions and uniform outliers: 300 correspondences of the true motion,
+/// 450 of another (a moving object, or repeated structure matched consistently), 250
+/// uniform, with a prior that trusts the true group.
+fn two_motions() -> (Vec<Correspondence>, Vec<f64>, Pose, Pose) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let truth = Pose {
+        r: Rotation3::from_euler_angles(0.05, 0.2, -0.03).into_inner(),
+        t: Vector3::new(1.0, 0.1, 0.2).normalize(),
+    };
+    let other = Pose {
+        r: Rotation3::from_euler_angles(-0.1, -0.15, 0.08).into_inner(),
+        t: Vector3::new(-0.2, 1.0, 0.1).normalize(),
+    };
+    let mut corr = scene::scene(&mut rng, &truth, 300, 2e-4);
+    corr.extend(scene::scene(&mut rng, &other, 450, 2e-4));
+    corr.extend((0..250).map(|_| std::array::from_fn(|_| rng.random_range(-0.6..0.6))));
+    let prior: Vec<f64> = (0..corr.len())
+        .map(|i| match i {
+            0..300 => 0.9,
+            300..750 => 0.1,
+            _ => 0.3,
+        })
+        .collect();
+    (corr, prior, truth, other)
+}
+
+#[test]
+fn an_inlier_prior_decides_between_two_motions() {
+    // MSAC alone must choose the larger group; a prior that trusts the true group's
+    // correspondences must choose the true motion.
+    let (corr, prior, truth, other) = two_motions();
+    let opts = RobustOptions::default();
+    let unguided = robust_essential(&corr, Guidance::default(), &opts).unwrap();
+    let to = |est: &RobustEstimate, pose: &Pose| {
+        let (q, t) = pose_error(&est.pose.pose, pose);
+        q.max(t).to_degrees()
+    };
+    assert!(
+        to(&unguided, &other) < 1.0 && to(&unguided, &truth) > 10.0,
+        "without a prior the larger group wins: {:.2} deg from it, {:.2} from the true motion",
+        to(&unguided, &other),
+        to(&unguided, &truth)
+    );
+    let t2 = opts.sampson_threshold * opts.sampson_threshold;
+    for guidance in [
+        Guidance::default().with_inlier_probability(&prior),
+        Guidance::probabilities(&prior),
+    ] {
+        let guided = robust_essential(&corr, guidance, &opts).unwrap();
+        assert!(
+            to(&guided, &truth) < 1.0,
+            "with the prior: {:.2} deg from the true motion",
+            to(&guided, &truth)
+        );
+        // The mask is the plain threshold test and the score the unweighted MSAC,
+        // recomputed here from the Sampson distances.
+        let d = sampson_distance(&corr, &guided.essential);
+        let mask: Vec<bool> = d.iter().map(|&d| d <= t2).collect();
+        assert_eq!(guided.inlier_mask, mask);
+        let msac: f64 = d.iter().map(|&d| d.min(t2)).sum();
+        assert!(
+            (guided.score - msac).abs() <= 1e-12 * msac,
+            "{} against {msac}",
+            guided.score
+        );
+        let true_group = mask[..300].iter().filter(|&&m| m).count();
+        assert!(
+            true_group >= 280,
+            "{true_group} of 300 true correspondences"
+        );
+    }
+    // A floor of 1 ignores the prior: the result is the unguided one, bit for bit.
+    let mut ignored = opts;
+    ignored.prior_floor = 1.0;
+    assert_eq!(
+        robust_essential(
+            &corr,
+            Guidance::default().with_inlier_probability(&prior),
+            &ignored
+        )
+        .unwrap(),
+        unguided
+    );
 }
