@@ -5,10 +5,12 @@
 #   bench/gpu_check.sh prepare        here: build with --features cuda (bench/cuda_toolkit.sh)
 #                                     and pack the binaries into target/gpu-check/
 #   bench/gpu_check.sh run OUT_DIR    there, in a copy of the repository with target/gpu-check/:
+#                                     the AMX kernel's tests where that machine's CPU has AMX,
 #                                     the parity suites on cuda:0, forward times against the
 #                                     fused CPU engine, peak GPU memory; results in OUT_DIR
 #
-# What travels: gct-infer and the parity test binaries (parity_f64, parity_f32, blocks),
+# What travels: gct-infer, the parity test binaries (parity_f64, parity_f32, blocks) and
+# those that hold the AMX tests (precision, the library's unit tests),
 # stripped and compressed (within 64 MiB), and the repository's tracked files, which hold
 # the weights and goldens the tests read (GCTNET_REPOSITORY points the tests at them).
 #
@@ -25,6 +27,9 @@ cd "$(dirname "$0")/.."
 
 BUNDLE=target/gpu-check
 TESTS="parity_f64 parity_f32 blocks"
+# The test binaries whose AMX tests run where the CPU has AMX (ignored elsewhere); `gctnet`
+# is the library's unit tests.
+AMX_TESTS="precision gctnet"
 
 prepare() {
     echo "== build gct-infer and the parity suites with --features cuda"
@@ -32,12 +37,13 @@ prepare() {
     local listing
     listing=$(mktemp)
     # shellcheck disable=SC2046
-    bench/cuda_toolkit.sh test --release -p gctnet --features cuda --no-run \
-        $(printf -- '--test %s ' $TESTS) --message-format json >"$listing"
+    # eval and bundled-weights: the features the precision tests need.
+    bench/cuda_toolkit.sh test --release -p gctnet --features cuda,eval,bundled-weights --no-run \
+        --lib $(printf -- '--test %s ' $TESTS precision) --message-format json >"$listing"
     rm -rf "$BUNDLE"
     mkdir -p "$BUNDLE/bin"
     cp target/release/gct-infer "$BUNDLE/bin/"
-    for t in $TESTS; do
+    for t in $TESTS $AMX_TESTS; do
         local exe
         exe=$(python3 - "$listing" "$t" <<'PY'
 import json
@@ -47,7 +53,7 @@ for line in open(sys.argv[1]):
     if not line.startswith("{"):
         continue
     m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m["target"]["name"] == sys.argv[2] and m.get("executable"):
+    if m.get("reason") == "compiler-artifact" and m["target"]["name"] == sys.argv[2] and m.get("executable") and m["profile"]["test"]:
         print(m["executable"])
 PY
         )
@@ -166,9 +172,21 @@ run() {
     } 2>&1 | tee "$out/machine.txt"
     find_libraries "$out" "$bin/gct-infer"
 
+    # The AMX kernel is verified only on a CPU that has it (the machines that build this
+    # project so far have none); a GPU machine's host often has.
+    local status=0 suite
+    export GCTNET_REPOSITORY=$PWD
+    if grep -qw amx_tile /proc/cpuinfo; then
+        echo "== AMX kernel tests (this CPU has AMX)" | tee "$out/amx.txt"
+        for suite in $AMX_TESTS; do
+            "$bin/$suite" amx --ignored --nocapture 2>&1 | tee -a "$out/amx.txt" || status=1
+        done
+    else
+        echo "== AMX kernel tests: not run, this CPU has no AMX" | tee "$out/amx.txt"
+    fi
+
     echo "== parity suites on cuda:0"
-    export GCTNET_REPOSITORY=$PWD GCTNET_TEST_DEVICE=cuda:0 GCTNET_TEST_ALL_SEEDS=1
-    local suite status=0
+    export GCTNET_TEST_DEVICE=cuda:0 GCTNET_TEST_ALL_SEEDS=1
     for suite in $TESTS; do
         echo "-- $suite" | tee -a "$out/parity.txt"
         "$bin/$suite" --nocapture --test-threads 1 2>&1 | tee -a "$out/parity.txt" || status=1

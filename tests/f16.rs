@@ -1,6 +1,8 @@
-//! The f16 conversion of the fixture: every tensor equals the f32 one rounded to f16, and
-//! the f16 file runs end to end (computed in f32). How far its outputs move from the f32
-//! goldens is printed as information, not asserted as parity.
+//! f16 weights. The f16 conversion of the fixture: every tensor equals the f32 one
+//! rounded to f16, and the f16 file runs end to end (computed in f32); how far its
+//! outputs move from the f32 goldens is printed as information, not asserted as parity
+//! (the random-weight network is chaotic under rounding). The bundled f16 weights against
+//! the f32 sources they could have been rounded from, on real pairs: bounded.
 
 mod common;
 
@@ -132,4 +134,121 @@ fn bf16_weights_load_and_run() {
     let err = rel_err(&w1, &golden.array("ds_0.w1").to_f64());
     println!("bf16 weights: ds_0.w1 moves {err:.2e} from the f32 golden (information)");
     assert!(w1.iter().all(|v| v.is_finite()));
+}
+
+/// An f32 weights file whose every value lies in the f16 rounding cell of the bundled
+/// weights, near one of its corners: each value moved from the stored one by `0.49` of
+/// the way to a neighbouring f16 value, chosen at random (`seed`). Returns the
+/// file's bytes after checking that every value rounds back to the stored bits.
+fn f32_source_of_bundled(seed: u64) -> Vec<u8> {
+    use half::f16;
+    use rand::{Rng, SeedableRng};
+    use safetensors::tensor::Dtype;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let path = common::repository().join("crates/gctnet-weights/gctnet-default.safetensors");
+    common::rewrite_weights(&path, |tensors, metadata| {
+        metadata.insert("dtype".into(), "f32".into());
+        for (key, dtype, _, bytes) in tensors.iter_mut() {
+            assert_eq!(*dtype, Dtype::F16, "{key}: the bundled weights are f16");
+            let mut source = Vec::with_capacity(2 * bytes.len());
+            for c in bytes.chunks_exact(2) {
+                let stored = f16::from_le_bytes([c[0], c[1]]);
+                assert!(stored.is_finite(), "{key}: {stored}");
+                let v = stored.to_f32();
+                // The neighbour away from zero or towards it (sign-magnitude bits: one
+                // up or one down), at random; a zero's cell lies on its own sign's side.
+                let away = v == 0.0 || rng.random::<bool>();
+                let bits = stored.to_bits();
+                let neighbour = f16::from_bits(if away { bits + 1 } else { bits - 1 }).to_f32();
+                let moved = v + 0.49 * (neighbour - v);
+                assert_eq!(
+                    f16::from_f32(moved).to_bits(),
+                    stored.to_bits(),
+                    "{key}: {moved} does not round to {stored}"
+                );
+                source.extend(moved.to_le_bytes());
+            }
+            *dtype = Dtype::F32;
+            *bytes = source;
+        }
+    })
+}
+
+/// The bundled weights are an f16 rounding of the trained f32 checkpoint, which is not
+/// in the repository. Whatever that source was, each of its values lies in the f16
+/// rounding cell of the stored one; three sources near the cells' corners (every value
+/// 0.49 of an f16 step away, the largest change rounding could hide) run on the bundled
+/// real pairs beside the stored weights, all computing in f32 with the default robust
+/// pose. This bounds what storing the model in f16 costs. Measured (AMD EPYC, AVX-512
+/// kernels): 0.89 % of the network's inlier decisions differ, the poses agree at the
+/// median (0.0000 degrees), and 3 of the 42 pair-sources are 1 degree or more apart,
+/// all chessboards, whose pose turns on rounding (their plane admits a second motion:
+/// 44 and 86 degrees off). The limits leave room for other kernels' summation orders.
+#[test]
+fn bundled_f16_weights_against_the_f32_sources_they_round_from() {
+    use gctnet::dataset::Dataset;
+    use gctnet::geometry::pose_error;
+    use gctnet::Pruner;
+    let pruner = |weights: Weights| Pruner::builder().weights(weights).build().expect("pruner");
+    let stored = pruner(Weights::bundled().expect("bundled weights"));
+    let sources: Vec<Pruner> = (0..3)
+        .map(|seed| {
+            let w = Weights::from_bytes(f32_source_of_bundled(seed), format!("<source {seed}>"))
+                .expect("the source file opens");
+            pruner(w)
+        })
+        .collect();
+    let mut data = Dataset::open(common::testdata().join("stereo_pairs")).expect("pairs");
+    let (mut flips, mut total, mut worst_probability) = (0usize, 0usize, 0.0f64);
+    let mut degrees = Vec::new();
+    println!("f32 sources at the f16 cells' corners against the bundled weights:");
+    for i in 0..data.len() {
+        let pair = data.read(i).expect("pair");
+        let a = stored.prune(&pair.correspondences).expect("stored");
+        for (seed, source) in sources.iter().enumerate() {
+            let b = source.prune(&pair.correspondences).expect("source");
+            let (na, nb) = (&a.network, &b.network);
+            let differ = na
+                .inlier_mask
+                .iter()
+                .zip(&nb.inlier_mask)
+                .filter(|(x, y)| x != y)
+                .count();
+            let probability = na
+                .probability
+                .iter()
+                .zip(&nb.probability)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            let (eq, et) = pose_error(
+                &b.pose().expect("source pose").pose,
+                &a.pose().expect("stored pose").pose,
+            );
+            let deg = eq.max(et).to_degrees();
+            println!(
+                "  {:<16} source {seed}: {differ:>3} decisions differ, probabilities {probability:.4} apart, pose {deg:.3} deg",
+                pair.name,
+            );
+            flips += differ;
+            total += na.inlier_mask.len();
+            worst_probability = worst_probability.max(probability);
+            degrees.push(deg);
+        }
+    }
+    let rate = flips as f64 / total as f64;
+    let over = degrees.iter().filter(|&&d| d >= 1.0).count();
+    degrees.sort_by(f64::total_cmp);
+    let median = degrees[degrees.len() / 2];
+    println!(
+        "  all: {:.3} % of decisions differ, probabilities at most {worst_probability:.4} apart; pose median {median:.4} deg, {over} of {} 1 deg or more apart",
+        100.0 * rate,
+        degrees.len()
+    );
+    assert!(
+        rate < 0.015,
+        "{:.3} % of inlier decisions differ",
+        100.0 * rate
+    );
+    assert!(median < 0.05, "poses {median:.4} deg apart at the median");
+    assert!(over <= 6, "{over} poses 1 deg or more apart");
 }
