@@ -1,6 +1,8 @@
 """The benchmark driver's engine selection and tables (gctnet_tools.bench.run), without
 running an engine."""
 
+import json
+
 import pytest
 
 from gctnet_tools.bench import run
@@ -64,3 +66,27 @@ def test_table_gives_the_ratio_to_gct_infer_f32_or_none():
     assert "**1.00x**" in lines[2]
     alone = run.table([row(2000, pytorch=250.0)], ["pytorch"]).splitlines()
     assert "| **-** |" in alone[2]
+
+
+def test_cpu_kind_names_the_line_and_the_widest_kernel():
+    def kind(cpu, avx512f, amx_bf16):
+        return run.cpu_kind({"cpu": cpu, "avx512f": avx512f, "amx_bf16": amx_bf16})
+
+    assert kind("Intel(R) Xeon(R) Platinum 8480+", True, True) == "intel-xeon-amx"
+    assert kind("AMD EPYC 9R45 96-Core Processor", True, False) == "amd-epyc-avx512"
+    assert kind("AMD EPYC 7B13 64-Core Processor", False, False) == "amd-epyc-avx2"
+    assert kind("Intel(R) Core(TM) i7-12700", False, False) == (
+        "intel-r-core-tm-i7-12700-avx2"
+    )
+    assert kind("", False, False) == "unknown-cpu-avx2"
+
+
+def test_each_stored_result_lies_in_its_machines_folder():
+    # bench/results/ keeps one folder per kind of CPU; a result file's own machine
+    # record says which.
+    files = sorted((run.REPO / "bench" / "results").glob("*/**/results*.json"))
+    assert files, "no stored harness results"
+    for f in files:
+        machine = json.loads(f.read_text())["machine"]
+        folder = f.relative_to(run.REPO / "bench" / "results").parts[0]
+        assert run.cpu_kind(machine) == folder, f

@@ -17,8 +17,9 @@ loaded weights and the engine's libraries).
     .venv/bin/python bench/run.py --quick    # N = 2000, B = 1 only
     .venv/bin/python bench/run.py --engines rust,onnxruntime-f32   # a subset
 
-Writes bench/results/{results.json, results.md, scaling.png} (results-quick.* with
---quick).
+Writes bench/results/CPU/{results.json, results.md, scaling.png} (results-quick.* with
+--quick), CPU the machine's kind (`cpu_kind`: vendor line and widest kernel, e.g.
+amd-epyc-avx2, intel-xeon-amx), so that each kind of CPU keeps its own table.
 """
 
 from __future__ import annotations
@@ -430,6 +431,22 @@ def plot(rows: list, names: list, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def cpu_kind(info: dict) -> str:
+    """The folder name of a machine's results: its CPU line and the widest of the fused
+    engine's kernels it runs (amx, avx512 or avx2), e.g. `amd-epyc-avx512`."""
+    model = info["cpu"].lower()
+    line = next(
+        (
+            name
+            for key, name in (("xeon", "intel-xeon"), ("epyc", "amd-epyc"))
+            if key in model
+        ),
+        re.sub(r"[^a-z0-9]+", "-", model).strip("-")[:40] or "unknown-cpu",
+    )
+    isa = "amx" if info["amx_bf16"] else "avx512" if info["avx512f"] else "avx2"
+    return f"{line}-{isa}"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
@@ -446,7 +463,11 @@ def main(argv=None) -> int:
         help="export (or find cached) the OpenVINO and ONNX graphs of this run's shapes "
         "and exit, so that a later timed run spends no time on them",
     )
-    p.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="output folder (default: bench/results/CPU, CPU this machine's kind)",
+    )
     args = p.parse_args(argv)
     if not args.no_build:
         subprocess.run(
@@ -462,6 +483,8 @@ def main(argv=None) -> int:
     names = parse_engines(args.engines, precisions)
     cmds = engines(names)
     info = machine()
+    if args.out is None:
+        args.out = REPO / "bench" / "results" / cpu_kind(info)
     started = time.time()
     grid = [(2000, 1)] if args.quick else [(n, b) for b in GRID_B for n in GRID_N]
     shapes = grid + ([] if args.quick else [(n, 1) for n in SCALING_N])
