@@ -172,8 +172,8 @@ run() {
     } 2>&1 | tee "$out/machine.txt"
     find_libraries "$out" "$bin/gct-infer"
 
-    # The AMX kernel is verified only on a CPU that has it (the machines that build this
-    # project so far have none); a GPU machine's host often has.
+    # The AMX kernel's tests need a CPU with AMX, which the machines that build this
+    # project often lack and a GPU machine's host often has.
     local status=0 suite
     export GCTNET_REPOSITORY=$PWD
     if grep -qw amx_tile /proc/cpuinfo; then
