@@ -18,7 +18,7 @@ loaded weights and the engine's libraries).
     .venv/bin/python bench/run.py --engines rust,onnxruntime-f32   # a subset
 
 Writes bench/results/CPU/{results.json, results.md, scaling.png} (results-quick.* with
---quick), CPU the machine's kind (`cpu_kind`: vendor line and widest kernel, e.g.
+--quick), CPU the machine's kind (`cpu_kind`: CPU line and widest instruction set, e.g.
 amd-epyc-avx2, intel-xeon-amx), so that each kind of CPU keeps its own table.
 """
 
@@ -432,8 +432,8 @@ def plot(rows: list, names: list, path: Path) -> None:
 
 
 def cpu_kind(info: dict) -> str:
-    """The folder name of a machine's results: its CPU line and the widest of the fused
-    engine's kernels it runs (amx, avx512 or avx2), e.g. `amd-epyc-avx512`."""
+    """The folder name of a machine's results: its CPU line and the widest instruction
+    set its flags show (amx, avx512, otherwise avx2), e.g. `amd-epyc-avx512`."""
     model = info["cpu"].lower()
     line = next(
         (
