@@ -700,8 +700,10 @@ impl Network {
         match (precision.bf16_terms(), backend) {
             (Some(terms), Backend::Fused) => {
                 let kernel = match bf16_kernel {
-                    Some(Bf16Kernel::Amx) if !model::amx_available() => {
-                        return Err(Error::Unsupported(Unsupported::AmxUnavailable))
+                    Some(kernel) if !kernel.is_available() => {
+                        return Err(Error::Unsupported(Unsupported::Bf16KernelUnavailable {
+                            kernel,
+                        }))
                     }
                     Some(kernel) => kernel,
                     None => Bf16Kernel::best(),
@@ -998,11 +1000,15 @@ impl Pruner {
         self.net.architecture().min_points()
     }
 
-    /// Runs `f` on this pruner's thread pool, or where it is called without one.
+    /// Runs `f` on a worker of this pruner's thread pool, or without one, of the pool it
+    /// is called from (rayon's global pool from any other thread). On a worker the
+    /// forward pass's many parallel loops start where they run; called from a thread
+    /// outside the pool, each of them would hand its work over to a worker and wait on
+    /// it, a wake-up per loop that cost a fifth of a small pair's time.
     fn on_pool<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
         match &self.pool {
             Some(pool) => pool.install(f),
-            None => f(),
+            None => rayon::scope(|_| f()),
         }
     }
 

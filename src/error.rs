@@ -430,9 +430,14 @@ pub enum Unsupported {
     /// bf16 precision asked for with an OANet checkpoint.
     #[error("bf16 precision runs GCT-Net checkpoints only; OANet runs in f32 or f64")]
     Bf16OnOaNet,
-    /// The AMX bf16 kernel asked for where the CPU or the operating system lacks AMX.
-    #[error("the AMX bf16 kernel needs a CPU with AMX-BF16 and AMX-TILE and an OS that grants the tile state; this machine has none (use the emulated kernel, or leave the kernel unset)")]
-    AmxUnavailable,
+    /// A bf16 kernel asked for where the CPU or the operating system lacks its
+    /// instructions (AMX: AMX-BF16, AMX-TILE and the OS's tile permission; AVX512-BF16:
+    /// AVX-512F, BW and BF16).
+    #[error("the {} bf16 kernel does not run on this machine: its CPU or operating system lacks the instructions (leave the kernel unset for the best one here, {})", kernel.name(), crate::model::Bf16Kernel::best().name())]
+    Bf16KernelUnavailable {
+        /// The kernel asked for.
+        kernel: crate::model::Bf16Kernel,
+    },
     /// f64 asked for on a Metal device, which has no double precision.
     #[error("f64 does not run on device metal:{gpu} (Apple GPUs, and so candle's Metal backend, have no double precision); use f32")]
     F64OnMetal {

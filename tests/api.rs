@@ -6,6 +6,7 @@ mod common;
 use std::sync::Arc;
 
 use gctnet::geometry::Intrinsics;
+use gctnet::model::Bf16Kernel;
 use gctnet::nalgebra::Point2;
 use gctnet::{Error, Guidance, InputError, PoseFrom, Precision, Pruner, RobustOptions, Weights};
 
@@ -417,21 +418,36 @@ fn the_builder_checks_its_options() {
         matches!(err, Error::Unsupported(Unsupported::Bf16OnCandle)),
         "{err:?}"
     );
-    // AMX asked for where the CPU lacks it: an error at build time, not at the first
-    // forward pass.
-    let amx = Pruner::builder()
-        .weights(fixture())
-        .precision(Precision::Bf16)
-        .bf16_kernel(gctnet::model::Bf16Kernel::Amx)
-        .build();
-    if gctnet::model::amx_available() {
-        let p = amx.expect("AMX where the CPU has it");
-        assert_eq!(p.bf16_kernel(), Some(gctnet::model::Bf16Kernel::Amx));
-    } else {
-        assert!(
-            matches!(amx, Err(Error::Unsupported(Unsupported::AmxUnavailable))),
-            "{amx:?}"
-        );
+    // A kernel asked for where the CPU lacks it: an error at build time, not at the first
+    // forward pass. Whether the CPU has it is read here from /proc/cpuinfo, apart from the
+    // library's own detection (and the variable that turns the kernel off).
+    let cpu = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flag = |f: &str| cpu.split_whitespace().any(|w| w == f);
+    let avx512_bf16 = flag("avx512f")
+        && flag("avx512bw")
+        && flag("avx512_bf16")
+        && std::env::var_os("GCTNET_NO_AVX512_BF16").is_none();
+    for (kernel, present) in [
+        (Bf16Kernel::Amx, gctnet::model::amx_available()),
+        (Bf16Kernel::Avx512Bf16, avx512_bf16),
+        (Bf16Kernel::Emulated, true),
+    ] {
+        let built = Pruner::builder()
+            .weights(fixture())
+            .precision(Precision::Bf16)
+            .bf16_kernel(kernel)
+            .build();
+        if present {
+            let p = built.unwrap_or_else(|e| panic!("{kernel:?} where the CPU has it: {e}"));
+            assert_eq!(p.bf16_kernel(), Some(kernel));
+        } else {
+            let err = built.expect_err("a kernel the CPU lacks");
+            assert!(
+                matches!(err, Error::Unsupported(Unsupported::Bf16KernelUnavailable { kernel: k }) if k == kernel),
+                "{err:?}"
+            );
+            assert!(err.to_string().contains(kernel.name()), "{err}");
+        }
     }
     // A missing file is named at build().
     let err = Pruner::builder()

@@ -8,8 +8,9 @@
 //! (`testdata/stereo_pairs`, Motorcycle among them) with the bundled weights: inlier
 //! decisions and pose against the f32 engine.
 //!
-//! The emulation (operands rounded, products in f32) runs on every machine; the AMX tests
-//! run where the CPU has AMX and say so when they skip. The limits are the measured values
+//! The emulation (operands rounded, products in f32) runs on every machine; the AMX and
+//! AVX512-BF16 tests are ignored by default and run by `.ci/run` where the CPU has the
+//! instructions. The limits are the measured values
 //! (bench/README.md, "bf16 matrix products") with a margin, and all lie well below what
 //! OpenVINO's bf16 mode measured on the same input (34 % of the first block's kept set
 //! differs, E off by 0.37, 3.9 % of inlier decisions differ).
@@ -190,6 +191,23 @@ fn amx_kernel_bf16_against_the_float64_reference() {
     check_against_reference(Bf16Kernel::Amx, Terms::Three, THREE_TERMS);
 }
 
+// Likewise the AVX512-BF16 kernel's (`cargo test --release avx512_bf16_kernel --
+// --ignored` where /proc/cpuinfo lists `avx512_bf16`).
+fn require_avx512_bf16() {
+    assert!(
+        Bf16Kernel::Avx512Bf16.is_available(),
+        "no AVX512-BF16 on this machine: these tests need it"
+    );
+}
+
+#[test]
+#[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+fn avx512_bf16_kernel_bf16_against_the_float64_reference() {
+    require_avx512_bf16();
+    check_against_reference(Bf16Kernel::Avx512Bf16, Terms::One, ONE_TERM);
+    check_against_reference(Bf16Kernel::Avx512Bf16, Terms::Three, THREE_TERMS);
+}
+
 /// AMX and the emulation compute the same exact products and differ only in the order of
 /// f32 additions (the kernel tests in `model::fused::kernels::bf16` hold both to the exact sum).
 /// Through the whole network those differences move discrete choices (kNN neighbours,
@@ -201,15 +219,30 @@ fn amx_kernel_bf16_against_the_float64_reference() {
 #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
 fn amx_kernel_agrees_with_the_emulation() {
     require_amx();
+    agrees_with_the_emulation(Bf16Kernel::Amx);
+}
+
+/// The same for AVX512-BF16, to the same limits. Measured (AMD EPYC, Zen 5), three terms:
+/// `w0` 0.0058 apart on average, 0.7 % of the kept set and 2.55 % of inlier decisions
+/// differ; one term: 0.024, 1.9 %, 3.0 %.
+#[test]
+#[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+fn avx512_bf16_kernel_agrees_with_the_emulation() {
+    require_avx512_bf16();
+    agrees_with_the_emulation(Bf16Kernel::Avx512Bf16);
+}
+
+/// The whole network on `kernel` against the emulation, to the limits above.
+fn agrees_with_the_emulation(kernel: Bf16Kernel) {
     let (x, _) = reference();
     for (terms, w0_mean, keep_diff, inlier_flip) in [
         (Terms::Three, 0.04, 0.02, 0.045),
         (Terms::One, 0.05, 0.03, 0.04),
     ] {
         let emulated = run(&fixture_net(Some((Bf16Kernel::Emulated, terms))), &x);
-        let amx = run(&fixture_net(Some((Bf16Kernel::Amx, terms))), &x);
-        let a = agreement(&amx, &emulated);
-        println!("AMX against the emulation, {terms:?}: {a:?}");
+        let native = run(&fixture_net(Some((kernel, terms))), &x);
+        let a = agreement(&native, &emulated);
+        println!("{} against the emulation, {terms:?}: {a:?}", kernel.name());
         assert!(
             a.w0_mean <= w0_mean && a.keep_diff <= keep_diff && a.inlier_flip <= inlier_flip,
             "{terms:?}: {a:?}"
@@ -220,7 +253,8 @@ fn amx_kernel_agrees_with_the_emulation() {
 /// Inlier decisions and pose of bf16 against f32 on the bundled real pairs, on the kernel
 /// this machine has: a regression guard on an inaccurate mode. Measured with the bundled
 /// model, the emulated kernel (AMD EPYC, AVX2): 1.06 % of decisions differ, poses 0.39
-/// degrees apart at the median, 6 of 14 pairs 1 degree or more apart. With AMX (a
+/// degrees apart at the median, 6 of 14 pairs 1 degree or more apart; AVX512-BF16 (AMD
+/// EPYC, Zen 5): 1.14 %, 0.49 degrees, 6 pairs. With AMX (a
 /// previous bundled model, Sapphire Rapids): 1.48 %, 0.57 degrees, 6 pairs.
 #[test]
 fn bf16_on_real_pairs_against_f32() {

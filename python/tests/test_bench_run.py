@@ -90,3 +90,30 @@ def test_each_stored_result_lies_in_its_machines_folder():
         machine = json.loads(f.read_text())["machine"]
         folder = f.relative_to(run.REPO / "bench" / "results").parts[0]
         assert run.cpu_kind(machine) == folder, f
+
+
+def test_measure_alternates_the_engines_the_given_rounds(monkeypatch, tmp_path):
+    calls = []
+
+    def fake(cmd, inp, weights, threads, runs, env):
+        calls.append((cmd[0], runs))
+        t = {"a": 10.0, "b": 20.0}[cmd[0]]
+        return {"times_ms": [t] * runs, "peak_rss_mib": 50.0}
+
+    monkeypatch.setattr(run, "time_engine", fake)
+    cmds = {"rust": ["a"], "openvino-bf16": ["b"]}
+    r = run.measure(500, 1, tmp_path / "w", 2, tmp_path, {}, cmds, run.SMALL_RUNS)
+    rounds, runs = run.SMALL_RUNS
+    assert calls == [("a", runs), ("b", runs)] * rounds
+    assert (r["rounds"], r["runs_per_round"]) == run.SMALL_RUNS
+    assert len(r["rust"]["times_ms"]) == rounds * runs
+    assert r["openvino-bf16"]["ratio"] == 2.0
+    # Without repeats, the default for the cell's size.
+    calls.clear()
+    run.measure(500, 1, tmp_path / "w", 2, tmp_path, {}, cmds)
+    assert len(calls) == 2 * run.runs_for(500, 1)[0]
+
+
+def test_quick_and_small_are_refused_together():
+    with pytest.raises(SystemExit):
+        run.main(["--quick", "--small", "--no-build"])

@@ -283,11 +283,14 @@ pub(crate) fn load(model: &ModelArgs) -> Result<PrunerBuilder> {
         Ok(b) => b,
         Err(e) => usage!("--backend {backend} --device {}: {e}", model.device),
     };
-    // Without AMX the bf16 products are an emulation: operands rounded to bf16, products
-    // in f32. It gives bf16's values, never f32's speed (docs/performance.md).
-    if matches!(precision, Precision::Bf16 | Precision::Bf16x3) && !gctnet::model::amx_available() {
+    // Without AMX or AVX512-BF16 the bf16 products are an emulation: operands rounded to
+    // bf16, products in f32. It gives bf16's values, never f32's speed
+    // (docs/performance.md).
+    if matches!(precision, Precision::Bf16 | Precision::Bf16x3)
+        && gctnet::model::Bf16Kernel::best() == gctnet::model::Bf16Kernel::Emulated
+    {
         eprintln!(
-            "warning: this CPU has no AMX: --precision {precision} runs as an emulation (bf16 rounding, f32 products), slower than --precision f32 and less accurate"
+            "warning: this CPU has neither AMX nor AVX512-BF16: --precision {precision} runs as an emulation (bf16 rounding, f32 products), slower than --precision f32 and less accurate"
         );
     }
     Ok(Pruner::builder()

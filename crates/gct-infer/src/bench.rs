@@ -146,7 +146,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             json!({
                 "n": n, "batch": b, "dtype": format!("{:?}", args.model.dtype).to_lowercase(),
                 "precision": format!("{:?}", args.model.precision).to_lowercase(),
-                "bf16_kernel": pruner.bf16_kernel().map(|k| format!("{k:?}").to_lowercase()),
+                "bf16_kernel": pruner.bf16_kernel().map(|k| k.name()),
                 "threads": threads, "warmup": args.warmup, "runs": args.runs,
                 "median_ms": median, "p25_ms": p25, "p75_ms": p75,
                 "min_ms": times[0], "max_ms": times[times.len() - 1],
@@ -162,7 +162,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             args.model.precision,
             pruner
                 .bf16_kernel()
-                .map_or(String::new(), |k| format!(" ({k:?})")),
+                .map_or(String::new(), |k| format!(" ({})", k.name())),
             times[0],
             times[times.len() - 1],
             args.runs,

@@ -1026,7 +1026,8 @@ fn bf16_precision_combinations_are_usage_errors() {
     }
 }
 
-/// bf16 on a CPU without AMX says on stderr that it is emulated; with AMX it says nothing.
+/// bf16 on a CPU without AMX or AVX512-BF16 says on stderr that it is emulated; with
+/// either it says nothing.
 #[test]
 fn emulated_bf16_is_announced() {
     let input = motorcycle("pairs.npy");
@@ -1036,7 +1037,7 @@ fn emulated_bf16_is_announced() {
         assert!(o.status.success(), "{}", stderr(&o));
         assert_eq!(
             stderr(&o).contains(warning),
-            !gctnet::model::amx_available(),
+            gctnet::model::Bf16Kernel::best() == gctnet::model::Bf16Kernel::Emulated,
             "{precision}: {}",
             stderr(&o)
         );

@@ -40,14 +40,12 @@ fn pose_name(pose_from: &PoseFrom) -> &'static str {
 }
 
 fn bf16_kernel(name: &str) -> PyResult<Bf16Kernel> {
-    match name {
-        "amx" => Ok(Bf16Kernel::Amx),
-        "emulated" => Ok(Bf16Kernel::Emulated),
-        _ => Err(raise(
+    Bf16Kernel::from_name(name).ok_or_else(|| {
+        raise(
             Kind::InvalidOption,
-            format!("unknown bf16 kernel `{name}`: expected amx or emulated"),
-        )),
-    }
+            format!("unknown bf16 kernel `{name}`: expected amx, avx512-bf16 or emulated"),
+        )
+    })
 }
 
 /// GCT-Net, loaded once: prunes putative matches and estimates E and the relative pose.
@@ -57,7 +55,8 @@ fn bf16_kernel(name: &str) -> PyResult<Bf16Kernel> {
 /// backend: "fused" (the fused CPU engine, fastest on a CPU), "candle" (the candle graph
 ///     on the CPU) or "candle:DEVICE" (cuda, cuda:N, metal, in builds that have them).
 /// precision: "f32", "f64" (comparable with a float64 PyTorch run to about 1e-9),
-///     "bf16" or "bf16x3" (fused engine; AMX where the CPU has it, emulated otherwise).
+///     "bf16" or "bf16x3" (fused engine; AMX where the CPU has it, else AVX512-BF16,
+///     else emulated).
 /// threads: the size of this pruner's own thread pool; None shares one pool of as many
 ///     threads as the machine runs.
 /// pose: "robust" (robust five-point estimation on all matches, samples drawn in the
@@ -67,7 +66,8 @@ fn bf16_kernel(name: &str) -> PyResult<Bf16Kernel> {
 ///     all of its inliers).
 /// epipolar_threshold: the network's inlier decision on the symmetric epipolar distance.
 /// robust: a dict of robust options (the keywords of `robust_essential`).
-/// bf16_kernel: "amx" or "emulated" for the bf16 precisions (default: the best one).
+/// bf16_kernel: "amx", "avx512-bf16" or "emulated" for the bf16 precisions (default: the
+///     best one this CPU runs).
 ///
 /// One Pruner may be shared by several Python threads: calls release the GIL and run
 /// concurrently. Errors are `gctnet.errors` exceptions with the library's messages.
@@ -258,14 +258,11 @@ impl PyPruner {
         self.inner.options().epipolar_threshold
     }
 
-    /// The kernel of the bf16 matrix products ("amx" or "emulated"); None in f32 and
-    /// f64.
+    /// The kernel of the bf16 matrix products ("amx", "avx512-bf16" or "emulated"); None
+    /// in f32 and f64.
     #[getter]
     fn bf16_kernel(&self) -> Option<&'static str> {
-        self.inner.bf16_kernel().map(|k| match k {
-            Bf16Kernel::Amx => "amx",
-            _ => "emulated",
-        })
+        self.inner.bf16_kernel().map(Bf16Kernel::name)
     }
 
     /// The fewest matches the network accepts.

@@ -138,13 +138,39 @@ def test_bad_options_are_refused_at_construction(kwargs, cls, message):
         gctnet.Pruner(**kwargs)
 
 
-def test_amx_where_there_is_none_is_unsupported_or_runs():
+def _cpu_flags():
     try:
-        p = gctnet.Pruner(precision="bf16", bf16_kernel="amx")
+        with open("/proc/cpuinfo") as f:
+            return set(f.read().split())
+    except OSError:
+        return set()
+
+
+@pytest.mark.parametrize(
+    "kernel,flags",
+    [
+        ("amx", {"amx_bf16", "amx_tile"}),
+        ("avx512-bf16", {"avx512f", "avx512bw", "avx512_bf16"}),
+        ("emulated", set()),
+    ],
+)
+def test_a_bf16_kernel_runs_where_the_cpu_has_it_and_is_refused_elsewhere(
+    kernel, flags
+):
+    # AMX also needs the operating system's permission, which /proc/cpuinfo does not
+    # show: there the flags decide only that a refusal is expected.
+    present = flags <= _cpu_flags()
+    try:
+        p = gctnet.Pruner(precision="bf16", bf16_kernel=kernel)
     except errors.UnsupportedError as e:
-        assert "AMX" in str(e)
+        assert kernel in str(e) and (kernel == "amx" or not present), str(e)
     else:
-        assert p.bf16_kernel == "amx"
+        assert present and p.bf16_kernel == kernel
+
+
+def test_an_unknown_bf16_kernel_is_refused():
+    with pytest.raises(errors.InvalidOptionError, match="avx512-bf16"):
+        gctnet.Pruner(precision="bf16", bf16_kernel="tensor-cores")
 
 
 def test_scores_must_match_and_suit_the_pose(pruner, xs):

@@ -290,7 +290,7 @@ def test_the_gil_is_released_while_pruning(motorcycle):
 def test_properties_and_help_describe_the_pruner():
     p = gctnet.Pruner(precision="bf16", threads=1)
     assert (p.precision, p.backend, p.threads, p.pose) == ("bf16", "fused", 1, "robust")
-    assert p.bf16_kernel in ("amx", "emulated")
+    assert p.bf16_kernel in ("amx", "avx512-bf16", "emulated")
     assert p.min_points == 32
     assert "camera-normalised" in gctnet.Pruner.prune.__doc__
     assert "weights" in gctnet.Pruner.__doc__ and "backend" in gctnet.Pruner.__doc__

@@ -15,10 +15,11 @@ loaded weights and the engine's libraries).
 
     .venv/bin/python bench/run.py            # the grid and the scaling run
     .venv/bin/python bench/run.py --quick    # N = 2000, B = 1 only
+    .venv/bin/python bench/run.py --small    # N = 500 and 1000, B = 1, more rounds
     .venv/bin/python bench/run.py --engines rust,onnxruntime-f32   # a subset
 
 Writes bench/results/CPU/{results.json, results.md, scaling.png} (results-quick.* with
---quick), CPU the machine's kind (`cpu_kind`: CPU line and widest instruction set, e.g.
+--quick, results-small.* with --small), CPU the machine's kind (`cpu_kind`: CPU line and widest instruction set, e.g.
 amd-epyc-avx2, intel-xeon-amx), so that each kind of CPU keeps its own table.
 """
 
@@ -46,6 +47,10 @@ DEFAULT_WEIGHTS = REPO / "testdata" / "fixture" / "gctnet-random.safetensors"
 GRID_N = [500, 1000, 2000, 4000, 8000]
 GRID_B = [1, 8]
 SCALING_N = [500, 1000, 2000, 4000, 8000, 16000]
+# --small: the pairs where one forward pass takes tens of milliseconds, so that the load
+# of the machine weighs most; (rounds, timed runs per process) there.
+SMALL_GRID = [(500, 1), (1000, 1)]
+SMALL_RUNS = (8, 10)
 # The agreement columns are measured on the benchmark's own N = 2000, B = 1 input with
 # --weights, and on a real pair (camera-normalised, 36 % inliers) with the bundled
 # demonstration weights, trained on synthetic pairs (crates/gctnet-weights/README.md).
@@ -212,10 +217,19 @@ def export_graph(program: str, inp: Path, weights: Path, env: dict) -> None:
 
 
 def measure(
-    n: int, b: int, weights: Path, threads: int, tmp: Path, env: dict, cmds: dict
+    n: int,
+    b: int,
+    weights: Path,
+    threads: int,
+    tmp: Path,
+    env: dict,
+    cmds: dict,
+    repeats: tuple[int, int] | None = None,
 ) -> dict:
+    """One (N, B) cell: every engine, alternating, `repeats` (rounds, timed runs per
+    process; default `runs_for`)."""
     inp = input_file(n, b, tmp)
-    rounds, runs = runs_for(n, b)
+    rounds, runs = repeats or runs_for(n, b)
     times = {name: [] for name in cmds}
     rss = {name: [] for name in cmds}
     for _ in range(rounds):
@@ -453,6 +467,12 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--quick", action="store_true", help="only N = 2000, B = 1")
     p.add_argument(
+        "--small",
+        action="store_true",
+        help=f"only N = 500 and 1000, B = 1, {SMALL_RUNS[0]} rounds of "
+        f"{SMALL_RUNS[1]} timed runs per engine",
+    )
+    p.add_argument(
         "--engines",
         help=f"comma list of the engines to run (default all): {','.join(LABELS)}",
     )
@@ -469,6 +489,8 @@ def main(argv=None) -> int:
         help="output folder (default: bench/results/CPU, CPU this machine's kind)",
     )
     args = p.parse_args(argv)
+    if args.quick and args.small:
+        p.error("--quick and --small are two different grids: give one")
     if not args.no_build:
         subprocess.run(
             ["cargo", "build", "--release", "--bin", "gct-infer"], cwd=REPO, check=True
@@ -486,8 +508,15 @@ def main(argv=None) -> int:
     if args.out is None:
         args.out = REPO / "bench" / "results" / cpu_kind(info)
     started = time.time()
-    grid = [(2000, 1)] if args.quick else [(n, b) for b in GRID_B for n in GRID_N]
-    shapes = grid + ([] if args.quick else [(n, 1) for n in SCALING_N])
+    if args.quick:
+        grid = [(2000, 1)]
+    elif args.small:
+        grid = SMALL_GRID
+    else:
+        grid = [(n, b) for b in GRID_B for n in GRID_N]
+    full = not (args.quick or args.small)
+    repeats = SMALL_RUNS if args.small else None
+    shapes = grid + ([(n, 1) for n in SCALING_N] if full else [])
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -521,9 +550,11 @@ def main(argv=None) -> int:
             case["input"] = rel(case["input"])
             case["weights"] = rel(case["weights"])
         for n, b in grid:
-            rows.append(measure(n, b, args.weights, args.threads, tmp, env, cmds))
+            rows.append(
+                measure(n, b, args.weights, args.threads, tmp, env, cmds, repeats)
+            )
         scaling = [r for r in rows if r["batch"] == 1]
-        if not args.quick:
+        if full:
             for n in SCALING_N:
                 if not any(r["n"] == n for r in scaling):
                     scaling.append(
@@ -534,7 +565,7 @@ def main(argv=None) -> int:
     info["threads"] = args.threads
     info["weights"] = rel(args.weights)
     args.out.mkdir(parents=True, exist_ok=True)
-    suffix = "-quick" if args.quick else ""
+    suffix = "-quick" if args.quick else "-small" if args.small else ""
     (args.out / f"results{suffix}.json").write_text(
         json.dumps(
             {
@@ -568,7 +599,7 @@ def main(argv=None) -> int:
         "",
         table(rows, names),
     ]
-    if not args.quick:
+    if full:
         md += ["", "### Scaling (B = 1)", "", table(scaling, names)]
         plot(scaling, names, args.out / "scaling.png")
     (args.out / f"results{suffix}.md").write_text("\n".join(md) + "\n")

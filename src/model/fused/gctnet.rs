@@ -62,11 +62,12 @@ impl GctNet {
         if vb.dtype() != DType::F32 {
             candle_core::bail!("bf16 products need an F32 network, not {:?}", vb.dtype());
         }
-        // The tile kernel faults on a CPU without AMX: refused here, at load, rather than
-        // at the first forward pass.
-        if kernel == Bf16Kernel::Amx && !kernels::amx_available() {
+        // The AMX and AVX512-BF16 kernels fault on a CPU without them: refused here, at
+        // load, rather than at the first forward pass.
+        if !kernel.is_available() {
             candle_core::bail!(
-                "the AMX bf16 kernel needs AMX-BF16 and AMX-TILE and the OS's tile permission; this machine has none (use Bf16Kernel::Emulated)"
+                "the {} bf16 kernel does not run on this machine (its CPU or operating system lacks the instructions); use Bf16Kernel::best()",
+                kernel.name()
             );
         }
         let bf16 = Some((kernel, terms));

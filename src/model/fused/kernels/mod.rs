@@ -78,12 +78,9 @@ impl Kernels {
 
 impl std::fmt::Display for Kernels {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let bf16 = match self.bf16 {
-            Bf16Kernel::Amx => "amx",
-            Bf16Kernel::Emulated => "emulated",
-        };
         let amx = if self.amx { "yes" } else { "no" };
-        write!(f, "simd: {}, bf16: {bf16}, amx: {amx}", self.simd)
+        let (simd, bf16) = (self.simd, self.bf16.name());
+        write!(f, "simd: {simd}, bf16: {bf16}, amx: {amx}")
     }
 }
 

@@ -1,6 +1,6 @@
-//! What this machine can run: AVX-512F and BW for the vector conversions, and Intel AMX
-//! for the tile kernel (the CPU's feature bits and the operating system's permission to
-//! use the tile state), each detected once.
+//! What this machine can run: AVX-512F and BW for the vector conversions, AVX512-BF16 for
+//! the vector kernel, and Intel AMX for the tile kernel (the CPU's feature bits and the
+//! operating system's permission to use the tile state), each detected once.
 
 /// Whether the vector conversions can run (detected once).
 pub(super) fn has_avx512bw() -> bool {
@@ -14,6 +14,23 @@ pub(super) fn has_avx512bw() -> bool {
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
+}
+
+/// Whether the AVX512-BF16 kernel can run here: the CPU and the operating system support
+/// AVX-512F, AVX-512BW (the conversions) and AVX512-BF16 (`vdpbf16ps`). The environment
+/// variable `GCTNET_NO_AVX512_BF16` (any value) turns it off.
+pub fn avx512_bf16_available() -> bool {
+    static READY: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *READY.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::env::var_os("GCTNET_NO_AVX512_BF16").is_none()
+                && has_avx512bw()
+                && std::arch::is_x86_feature_detected!("avx512bf16")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        false
+    })
 }
 
 /// Whether AMX bf16 products can run here: the CPU reports AMX-BF16 and AMX-TILE

@@ -2,28 +2,67 @@
 //! setting (per thread, for the time of a network's construction) that makes every weight
 //! matrix loaded prepare itself for them.
 
-use super::detect::amx_available;
+use super::detect::{amx_available, avx512_bf16_available};
 use super::rounding::Part;
 
-/// Which kernel computes the bf16 products.
+/// Which kernel computes the bf16 products. All three compute the same sums of the same
+/// exact products (a product of two bf16 values is exact in f32) and differ only in the
+/// order of the f32 additions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
 pub enum Bf16Kernel {
     /// Intel AMX tiles (`tdpbf16ps`), f32 accumulation.
     Amx,
-    /// Operands rounded to bf16, products in f32 through the ordinary matrix product: the
-    /// same values as [`Bf16Kernel::Amx`] up to the order of the f32 additions, on any CPU.
+    /// AVX512-BF16 vector instructions (`vdpbf16ps`) on the same operand layouts as
+    /// [`Bf16Kernel::Amx`], f32 accumulation: AMD Zen 4 and later, Intel Cooper Lake.
+    Avx512Bf16,
+    /// Operands rounded to bf16, products in f32 through the ordinary matrix product, on
+    /// any CPU.
     Emulated,
 }
 
 impl Bf16Kernel {
-    /// AMX where this CPU has AMX-BF16 and AMX-TILE and the operating system granted the
-    /// tile state, the emulation otherwise.
+    /// The fastest kernel this machine runs: AMX where the CPU has AMX-BF16 and AMX-TILE
+    /// and the operating system granted the tile state, else AVX512-BF16 where the CPU
+    /// has it, else the emulation.
     pub fn best() -> Self {
         if amx_available() {
             Bf16Kernel::Amx
+        } else if avx512_bf16_available() {
+            Bf16Kernel::Avx512Bf16
         } else {
             Bf16Kernel::Emulated
         }
+    }
+
+    /// Whether this kernel runs on this machine (the emulation runs everywhere).
+    pub fn is_available(self) -> bool {
+        match self {
+            Bf16Kernel::Amx => amx_available(),
+            Bf16Kernel::Avx512Bf16 => avx512_bf16_available(),
+            Bf16Kernel::Emulated => true,
+        }
+    }
+
+    /// The kernel's name as the CLI, the Python package and the kernel report spell it:
+    /// `amx`, `avx512-bf16` or `emulated`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Kernel::Amx => "amx",
+            Bf16Kernel::Avx512Bf16 => "avx512-bf16",
+            Bf16Kernel::Emulated => "emulated",
+        }
+    }
+
+    /// The kernel named `name` ([`Bf16Kernel::name`]), if any.
+    pub fn from_name(name: &str) -> Option<Self> {
+        [
+            Bf16Kernel::Amx,
+            Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Emulated,
+        ]
+        .into_iter()
+        .find(|k| k.name() == name)
     }
 }
 
@@ -80,7 +119,7 @@ impl Terms {
 }
 
 impl Terms {
-    /// The AMX layout of the same terms: the weight's sections, the activation's
+    /// The tile layout of the same terms: the weight's sections, the activation's
     /// sections, and the sweeps along `K` as `(first weight section, sections)`, each
     /// sweep pairing weight sections from its first with the activation's from section 0.
     /// Three terms convert `hi(x)` once: `[hi(w), hi(w)] . [hi(x), lo(x)]`, then

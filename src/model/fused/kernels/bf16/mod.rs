@@ -1,15 +1,17 @@
 //! Matrix products with bf16 operands and f32 accumulation: on Intel AMX tiles where the
-//! CPU and the operating system provide them (`tdpbf16ps`), and otherwise as a portable
-//! emulation that rounds both operands to bf16 and multiplies them in f32 through the
-//! ordinary product. A product of two bf16 values is exact in f32 (8 + 8 significant bits),
-//! so the two kernels compute the same sums of the same exact terms and differ only in the
-//! order of the f32 additions.
+//! CPU and the operating system provide them (`tdpbf16ps`), with AVX512-BF16 vector
+//! instructions (`vdpbf16ps`) on the same operand layouts where the CPU has those, and
+//! otherwise as a portable emulation that rounds both operands to bf16 and multiplies them
+//! in f32 through the ordinary product. A product of two bf16 values is exact in f32 (8 + 8
+//! significant bits), so the three kernels compute the same sums of the same exact terms
+//! and differ only in the order of the f32 additions.
 //!
 //! Rounding is to nearest, ties to even, as PyTorch's and OpenVINO's f32 -> bf16 casts
 //! round. The weights are rounded and laid out once, at load ([`Bf16Weight`]); the
 //! activations are rounded as they are packed, inside each product.
 //!
-//! Layouts (all zero-padded; a tile is 16 rows of 64 bytes, read at any row stride):
+//! Layouts, read by both the AMX and the AVX512-BF16 kernel (`tiled`; all zero-padded; a
+//! tile is 16 rows of 64 bytes, read at any row stride):
 //! - weights, packed at load as whole tiles, 1 KiB each, contiguous: as a left operand
 //!   `W [O, I]`, tile `(mb, kb)` holds rows `16 mb ..`, columns `32 kb ..`, row-major; as a
 //!   right operand `W^T [I, O]`, in the pair-interleaved (VNNI) layout `tdpbf16ps` reads:
@@ -26,11 +28,14 @@
 //! sections along `K`, and a product is one or two sweeps of the micro-kernel over them.
 
 mod amx;
+mod avx512_bf16;
+mod block;
 mod detect;
 mod emulated;
 mod kernel;
 mod packing;
 mod rounding;
+mod tiled;
 mod weight;
 
 pub use detect::amx_available;

@@ -1,17 +1,19 @@
-//! A weight matrix prepared at load for bf16 products, on either kernel.
+//! A weight matrix prepared at load for bf16 products, on any of the kernels.
 
 use rayon::prelude::*;
 
+use super::emulated;
 use super::kernel::{Bf16Kernel, Terms};
 use super::packing::{pack_a_into, pack_b_into, round_up, BLOCK};
-use super::{amx, emulated};
+use super::tiled::{self, TileKernel};
 use crate::model::fused::kernels::mat::{filled, View};
 use crate::model::fused::kernels::param::Real;
 use crate::model::fused::kernels::scratch::Scratch;
 
 /// A weight matrix `W [O, I]` prepared at load for bf16 products, by the kernel and the
-/// number of terms chosen then: as AMX tiles (`W` as a left operand for `W x`, `W^T` as
-/// a right operand for `x^T W^T`), or as its bf16 parts in f32 for the emulation.
+/// number of terms chosen then: as tiles for AMX or AVX512-BF16 (`W` as a left operand
+/// for `W x`, `W^T` as a right operand for `x^T W^T`), or as its bf16 parts in f32 for the
+/// emulation.
 #[derive(Debug, Clone)]
 pub struct Bf16Weight {
     rows: usize,
@@ -22,7 +24,9 @@ pub struct Bf16Weight {
 
 #[derive(Debug, Clone)]
 enum Form {
-    Amx {
+    Tiles {
+        /// The kernel that reads them.
+        kernel: TileKernel,
         /// `W` as left operand tiles.
         left: Vec<u32>,
         /// `W^T [I, O]` in the VNNI layout.
@@ -39,8 +43,13 @@ impl Bf16Weight {
         assert_eq!(w.len(), rows * cols, "weight shape");
         let dense = View::dense(w, rows, cols);
         let (a_parts, b_parts) = terms.parts();
-        let form = match kernel {
-            Bf16Kernel::Amx => {
+        let tiles = match kernel {
+            Bf16Kernel::Amx => Some(TileKernel::Amx),
+            Bf16Kernel::Avx512Bf16 => Some(TileKernel::Avx512Bf16),
+            Bf16Kernel::Emulated => None,
+        };
+        let form = match tiles {
+            Some(kernel) => {
                 let (w_parts, _, _) = terms.tile_parts();
                 let mut left = Vec::new();
                 pack_a_into(&mut left, dense, w_parts);
@@ -52,9 +61,13 @@ impl Bf16Weight {
                     round_up(rows.max(1), BLOCK),
                     w_parts,
                 );
-                Form::Amx { left, right_t }
+                Form::Tiles {
+                    kernel,
+                    left,
+                    right_t,
+                }
             }
-            Bf16Kernel::Emulated => Form::Emulated {
+            None => Form::Emulated {
                 left: emulated::prepare(dense, a_parts),
                 right_t: emulated::prepare(dense, b_parts),
             },
@@ -78,17 +91,17 @@ impl Bf16Weight {
             Form::Emulated { left, .. } => {
                 emulated::left_product(dst, left, self.rows, b_parts, x, parallel)
             }
-            Form::Amx { left, .. } => {
-                amx::left_product(dst, self.rows, left, x, self.terms, parallel)
+            Form::Tiles { kernel, left, .. } => {
+                tiled::left_product(*kernel, dst, self.rows, left, x, self.terms, parallel)
             }
         }
     }
 
     /// `W x + bias` (`bias` per row of the result) for `x [cols, L]`, a new dense `[rows,
     /// L]` matrix with the same bits as [`Bf16Weight::left_product`] onto the bias written
-    /// out first. On AMX the tiles start from the bias instead, so the result is written
-    /// once and never read (filling it first, then reading it back into the tiles, was a
-    /// full extra pass over every output of a bf16 forward).
+    /// out first. On the tile kernels the blocks start from the bias instead, so the result
+    /// is written once and never read (filling it first, then reading it back into the
+    /// tiles, was a full extra pass over every output of a bf16 forward).
     pub fn affine(&self, bias: &[f32], x: View<f32>, parallel: bool) -> Vec<f32> {
         assert!(
             x.rows == self.cols && bias.len() == self.rows && x.fits(),
@@ -101,17 +114,19 @@ impl Bf16Weight {
                 self.left_product(&mut dst, x, parallel);
                 dst
             }
-            Form::Amx { left, .. } => amx::affine(bias, left, x, self.terms, parallel),
+            Form::Tiles { kernel, left, .. } => {
+                tiled::affine(*kernel, bias, left, x, self.terms, parallel)
+            }
         }
     }
 
     /// [`Bf16Weight::left_product`] of the `x [cols, n]` whose row `r` `row(r, buf)`
     /// writes into `buf` (`n` long, every element; each row once, in parallel), added to
-    /// `dst`, or with `bias` (per row of `dst`) written over `dst` as `bias + W x` (on
-    /// AMX the tiles start from the bias and `dst` is never read). On AMX the rows go from
-    /// a small per-task buffer straight into the operand's bf16 pairs, and `x` is never
-    /// stored in f32; the result has the same bits as `left_product` of the stored `x`
-    /// (onto the bias written out). `T` must be f32 (the `T` of the caller's generic code).
+    /// `dst`, or with `bias` (per row of `dst`) written over `dst` as `bias + W x` (on the
+    /// tile kernels the blocks start from the bias and `dst` is never read). On the tile
+    /// kernels the rows go from a small per-task buffer straight into the operand's bf16
+    /// pairs, and `x` is never stored in f32; the result has the same bits as
+    /// `left_product` of the stored `x` (onto the bias written out). `T` must be f32 (the `T` of the caller's generic code).
     pub fn left_product_of_rows<T: Real>(
         &self,
         dst: &mut [f32],
@@ -141,9 +156,10 @@ impl Bf16Weight {
                 let x = T::as_f32(&x).expect("f32 checked above");
                 self.left_product(dst, View::dense(x, k, n), parallel);
             }
-            Form::Amx { left, .. } => {
+            Form::Tiles { kernel, left, .. } => {
                 let rows = (self.rows, k);
-                amx::left_product_of_rows(dst, bias, rows, left, n, row, self.terms, parallel)
+                let terms = self.terms;
+                tiled::left_product_of_rows(*kernel, dst, bias, rows, left, n, row, terms, parallel)
             }
         }
     }
@@ -159,9 +175,9 @@ impl Bf16Weight {
             Form::Emulated { right_t, .. } => {
                 emulated::right_product(dst, right_t, self.rows, a_parts, x, parallel)
             }
-            Form::Amx { right_t, .. } => {
-                amx::right_product(dst, self.rows, right_t, x, self.terms, parallel)
-            }
+            Form::Tiles {
+                kernel, right_t, ..
+            } => tiled::right_product(*kernel, dst, self.rows, right_t, x, self.terms, parallel),
         }
     }
 }
@@ -169,7 +185,7 @@ impl Bf16Weight {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::fused::kernels::bf16::detect::amx_available;
+    use crate::model::fused::kernels::bf16::detect::{amx_available, avx512_bf16_available};
 
     fn data(len: usize, seed: u32) -> Vec<f32> {
         (0..len)
@@ -360,6 +376,48 @@ mod tests {
     #[ignore = "needs Intel AMX; .ci/run runs it where the CPU has it"]
     fn amx_kernel_agrees_with_the_emulation() {
         require_amx();
+        agrees_with_the_emulation(Bf16Kernel::Amx);
+    }
+
+    // Likewise the AVX512-BF16 kernel's: `.ci/run` runs them (`cargo test --release
+    // avx512_bf16_kernel -- --ignored`) where /proc/cpuinfo lists `avx512_bf16`.
+    fn require_avx512_bf16() {
+        assert!(
+            avx512_bf16_available(),
+            "no AVX512-BF16 on this machine: these tests need it"
+        );
+    }
+
+    #[test]
+    #[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+    fn avx512_bf16_kernel_affine_is_the_product_onto_the_bias() {
+        require_avx512_bf16();
+        check_affine(Bf16Kernel::Avx512Bf16);
+    }
+
+    #[test]
+    #[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+    fn avx512_bf16_kernel_produced_rows_are_the_stored_product() {
+        require_avx512_bf16();
+        check_rows(Bf16Kernel::Avx512Bf16);
+    }
+
+    #[test]
+    #[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+    fn avx512_bf16_kernel_is_the_bf16_product() {
+        require_avx512_bf16();
+        check_all(Bf16Kernel::Avx512Bf16);
+    }
+
+    #[test]
+    #[ignore = "needs AVX512-BF16; .ci/run runs it where the CPU has it"]
+    fn avx512_bf16_kernel_agrees_with_the_emulation() {
+        require_avx512_bf16();
+        agrees_with_the_emulation(Bf16Kernel::Avx512Bf16);
+    }
+
+    /// `kernel` and the emulation agree to the f32 summation-order bound.
+    fn agrees_with_the_emulation(kernel: Bf16Kernel) {
         let (o, i, l) = (128, 256, 500);
         let (w, xd) = (data(o * i, 4), data(i * l, 6));
         for terms in [Terms::One, Terms::Three] {
@@ -369,15 +427,15 @@ mod tests {
                 Bf16Weight::new(&w, o, i, kernel, terms).left_product(&mut out, x, true);
                 out
             };
-            let (amx, emulated) = (run(Bf16Kernel::Amx), run(Bf16Kernel::Emulated));
-            let worst = amx
+            let (tiled, emulated) = (run(kernel), run(Bf16Kernel::Emulated));
+            let worst = tiled
                 .iter()
                 .zip(&emulated)
                 .map(|(a, e)| (a - e).abs())
                 .fold(0.0, f32::max);
             // Terms are below 1 in magnitude: K of them sum with errors below K ulps of K.
             let bound = (3 * i) as f32 * f32::EPSILON * i as f32;
-            assert!(worst <= bound, "{terms:?}: {worst} > {bound}");
+            assert!(worst <= bound, "{kernel:?} {terms:?}: {worst} > {bound}");
         }
     }
 }
@@ -390,31 +448,39 @@ mod speed {
     use crate::model::fused::kernels::matmul::matmul_into_with;
 
     /// Not part of the suite: interleaved timings of one large product (`mlp1.left.4`'s
-    /// shape). `cargo test --release --lib bf16::weight::speed -- --ignored --nocapture`.
+    /// shape) and one of a small pair's, on every kernel this machine runs. `cargo test
+    /// --release --lib bf16::weight::speed -- --ignored --nocapture`.
     #[test]
     #[ignore]
     fn product_rates() {
-        let (o, i, l) = (256, 256, 27000);
+        for (o, i, l) in [(256, 256, 27000), (128, 128, 2000)] {
+            rates(o, i, l);
+        }
+    }
+
+    fn rates(o: usize, i: usize, l: usize) {
         let w: Vec<f32> = (0..o * i).map(|v| (v % 17) as f32 * 0.01).collect();
         let x: Vec<f32> = (0..i * l).map(|v| (v % 13) as f32 * 0.01).collect();
         let xv = View::dense(&x, i, l);
         let mut dst = vec![0.0f32; o * l];
         let flop = 2.0 * (o * i * l) as f64;
-        let kinds: Vec<(&str, Option<Bf16Weight>)> = vec![
-            ("f32 gemm", None),
-            (
-                "amx one",
-                Some(Bf16Weight::new(&w, o, i, Bf16Kernel::Amx, Terms::One)),
-            ),
-            (
-                "amx three",
-                Some(Bf16Weight::new(&w, o, i, Bf16Kernel::Amx, Terms::Three)),
-            ),
-        ];
+        let mut kinds: Vec<(String, Option<Bf16Weight>)> = vec![("f32 gemm".into(), None)];
+        for kernel in [
+            Bf16Kernel::Amx,
+            Bf16Kernel::Avx512Bf16,
+            Bf16Kernel::Emulated,
+        ] {
+            for terms in [Terms::One, Terms::Three] {
+                if kernel.is_available() {
+                    let weight = Bf16Weight::new(&w, o, i, kernel, terms);
+                    kinds.push((format!("{} {terms:?}", kernel.name()), Some(weight)));
+                }
+            }
+        }
         let t = std::time::Instant::now();
         drop(pairs_of_right(xv, &[Part::Hi]));
         println!(
-            "conversion alone: {:.2} ms",
+            "{o}x{i}x{l}: conversion alone: {:.2} ms",
             t.elapsed().as_secs_f64() * 1e3
         );
         for round in 0..3 {
@@ -428,7 +494,7 @@ mod speed {
                 }
                 let s = t.elapsed().as_secs_f64() / 5.0;
                 println!(
-                    "round {round} {name}: {:.2} ms, {:.0} GFLOP/s",
+                    "round {round} {name}: {:.3} ms, {:.0} GFLOP/s",
                     s * 1e3,
                     flop / s / 1e9
                 );
