@@ -28,6 +28,35 @@ pub(super) enum TileKernel {
     Avx512Bf16,
 }
 
+/// A [`TileKernel`] started on this thread ([`BlockKernel::start`]).
+enum Started {
+    Amx(Tiles),
+    Avx512Bf16(Vectors),
+}
+
+impl Started {
+    fn new(kernel: TileKernel) -> Self {
+        match kernel {
+            TileKernel::Amx => Started::Amx(Tiles::start()),
+            TileKernel::Avx512Bf16 => Started::Avx512Bf16(Vectors::start()),
+        }
+    }
+
+    /// [`BlockKernel::run`] of the started kernel.
+    ///
+    /// # Safety
+    /// That of [`BlockKernel::run`].
+    unsafe fn run(&self, first: &Sweep, second: Option<&Sweep>, io: &BlockIo) {
+        // SAFETY: the caller's contract is the kernel's.
+        unsafe {
+            match self {
+                Started::Amx(k) => k.run(first, second, io),
+                Started::Avx512Bf16(k) => k.run(first, second, io),
+            }
+        }
+    }
+}
+
 /// `dst += W x` for `x [K, N]`, `dst` dense `[rows, N]`, `W` packed as left tiles.
 pub(super) fn left_product(
     kernel: TileKernel,
@@ -210,32 +239,10 @@ pub(super) fn right_product(
 /// Every 32 x 32 block of `dst [rows, cols] += A B`, summed over `sweeps` (`(first weight
 /// section, sections)`, of `kb1` tile blocks each): the operands' strips of a block start
 /// at `left(r0, section)` and `right(c0, section)`. In parallel chunks of [`CHUNK`]
-/// columns (`by_columns`) or rows, each task with its own [`BlockKernel::start`].
+/// columns (`by_columns`) or rows, each task with its own started `kernel`.
 #[allow(clippy::too_many_arguments)]
 fn run_blocks<'a>(
     kernel: TileKernel,
-    out: &SharedOut,
-    dims: (usize, usize),
-    kb1: usize,
-    sweeps: &[(usize, usize)],
-    by_columns: bool,
-    left: impl Fn(usize, usize) -> Operand<'a> + Sync,
-    right: impl Fn(usize, usize) -> Operand<'a> + Sync,
-    parallel: bool,
-) {
-    match kernel {
-        TileKernel::Amx => {
-            run_blocks_on::<Tiles>(out, dims, kb1, sweeps, by_columns, left, right, parallel)
-        }
-        TileKernel::Avx512Bf16 => {
-            run_blocks_on::<Vectors>(out, dims, kb1, sweeps, by_columns, left, right, parallel)
-        }
-    }
-}
-
-/// [`run_blocks`] on the block kernel `K`.
-#[allow(clippy::too_many_arguments)]
-fn run_blocks_on<'a, K: BlockKernel>(
     out: &SharedOut,
     (rows, cols): (usize, usize),
     kb1: usize,
@@ -250,7 +257,7 @@ fn run_blocks_on<'a, K: BlockKernel>(
     }
     let split = if by_columns { cols } else { rows };
     let task = |chunk: usize| {
-        let kernel = K::start();
+        let kernel = Started::new(kernel);
         let own = (chunk * CHUNK..((chunk + 1) * CHUNK).min(split)).step_by(BLOCK);
         let other = (0..if by_columns { rows } else { cols }).step_by(BLOCK);
         // Blocks in the order of `dst`'s rows, so that consecutive blocks read and write
@@ -351,8 +358,8 @@ unsafe impl Sync for SharedOut<'_> {}
 /// block `[r0 .., c0 ..]` no other thread accesses during the call; with `out.init` its
 /// elements may be uninitialised (they are only written).
 #[allow(clippy::too_many_arguments)]
-unsafe fn block<K: BlockKernel>(
-    kernel: &K,
+unsafe fn block(
+    kernel: &Started,
     first: Sweep,
     second: Option<Sweep>,
     out: &SharedOut,
