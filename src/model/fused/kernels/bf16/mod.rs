@@ -20,7 +20,9 @@
 //!   major, `O` padded to a multiple of 32.
 //! - activations, converted inside each product in one streaming pass: as a right operand,
 //!   row `p` holds the pairs of rows `2p, 2p + 1` across all columns (the VNNI layout, a
-//!   tile is 16 of its rows at the matrix's stride); as a left operand, the pairs of
+//!   tile is 16 of its rows at the matrix's stride, a whole number of blocks and, where
+//!   that is a multiple of 512 bytes, a cache line more: `right_width`); as a left
+//!   operand, the pairs of
 //!   consecutive columns, row by row. Converting tile by tile instead read the f32
 //!   activation in 512-byte pieces of far-apart rows and was bound by cache misses.
 //!

@@ -25,6 +25,25 @@ pub(super) fn round_up(v: usize, to: usize) -> usize {
     v.div_ceil(to) * to
 }
 
+/// The row stride, in pairs, of an activation `[K, n]` as a right operand: `n` padded to
+/// whole blocks, and by one cache line (16 pairs) more where that is a multiple of 128
+/// pairs (`n` = 500, 1000, 27 000, ...). A tile reads 16 rows of 64 bytes at this stride,
+/// and the AVX512-BF16 kernel reads a block's strip (two lines a row) once per eight
+/// output rows. At a multiple of 512 bytes those rows fall in at most 16 of a 64-set L1
+/// cache's sets (at a multiple of 1 KB in 8), whose 12 ways hold fewer lines than the
+/// strip of a long `K`, so they evict each other between those reads; an odd number of
+/// cache lines spreads them over every set (the kernel's loop alone on a `[128, 1024]`
+/// operand: 1.2-1.6x faster; the whole product at `n` = 1000, with the conversion:
+/// 4-10 %).
+pub(super) fn right_width(n: usize) -> usize {
+    let width = round_up(n.max(1), BLOCK);
+    if width.is_multiple_of(128) {
+        width + 16
+    } else {
+        width
+    }
+}
+
 /// Tile blocks along `K` of one operand section.
 pub(super) fn k_blocks_of(k: usize) -> usize {
     k.div_ceil(TILE_K).max(1)
@@ -156,13 +175,13 @@ pub(super) fn pack_b_into(
 
 /// The activation `x [K, N]` as a right operand: row `r` of the result holds, for every
 /// column `n`, the pair of rows `2 r, 2 r + 1` of the section `part` belongs to (pairs
-/// past `K` or `N` are zero), `[k_blocks * 16, N padded to 32]`. Rows are converted in
+/// past `K` or `N` are zero), `[k_blocks * 16, right_width(N)]`. Rows are converted in
 /// parallel, each read and written in order. The pairs are stored as f32 bit patterns in
 /// a pooled buffer (only ever moved, never used as floats).
 pub(super) fn pairs_of_right(x: View<f32>, parts: &[Part]) -> (Scratch<f32>, usize) {
     let (k, n) = (x.rows, x.cols);
     let kb1 = k_blocks_of(k);
-    let width = round_up(n.max(1), BLOCK);
+    let width = right_width(n);
     let rows = kb1 * parts.len() * 16;
     let mut out = Scratch::<f32>::new(rows * width);
     let vector = has_avx512bw();
@@ -246,7 +265,7 @@ pub(super) fn pairs_of_produced_rows<T: Real>(
     row: impl Fn(usize, &mut [T]) + Sync,
 ) -> (Scratch<f32>, usize) {
     let kb1 = k_blocks_of(k);
-    let width = round_up(n.max(1), BLOCK);
+    let width = right_width(n);
     let section = kb1 * 16 * width;
     let mut out = Scratch::<f32>::new(parts.len() * section);
     let vector = has_avx512bw();
