@@ -34,6 +34,11 @@ pub(crate) struct RobustArgs {
     /// winner): plain RANSAC with MSAC scoring.
     #[arg(long)]
     pub(crate) no_local_optimisation: bool,
+    /// No early rejection of candidates by Wald's SPRT: every minimal model is scored on
+    /// all correspondences, and sampling stops by RANSAC's plain confidence bound (more
+    /// accurate at high outlier rates, about twice as slow there; docs/geometry.md).
+    #[arg(long)]
+    pub(crate) no_sprt: bool,
     /// The least weight, in [0, 1], of a correspondence's term in the guided robust
     /// stage's score: each weighs `F + (1 - F) p`, `p` the network's inlier probability
     /// (docs/geometry.md). 1 ignores the network's probabilities (its order still guides
@@ -146,6 +151,7 @@ impl RobustArgs {
         robust.min_iterations = self.robust_min_iterations;
         robust.max_iterations = self.robust_max_iterations;
         robust.local_optimisation = !self.no_local_optimisation;
+        robust.sprt = !self.no_sprt;
         robust.prior_floor = self.robust_prior_floor;
         robust.seed = seed;
         if !(robust.sampson_threshold > 0.0 && robust.sampson_threshold.is_finite()) {

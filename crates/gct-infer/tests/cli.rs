@@ -935,6 +935,14 @@ fn robust_is_the_default_and_keeps_the_network_fields() {
         unweighted["results"][0]["robust"]["prior_floor"].as_f64(),
         Some(1.0)
     );
+    assert_eq!(r["robust"]["sprt"], true);
+    let unverified = json_of(&[args.as_slice(), &["--no-sprt"]].concat());
+    let u = &unverified["results"][0]["robust"];
+    assert_eq!(u["sprt"], false);
+    assert_eq!(
+        unverified["results"][0]["num_inliers"].as_u64().unwrap() as usize,
+        count_true(&unverified["results"][0]["inlier_mask"])
+    );
     // The network's own decision is still there, under its own name: ed < 1e-4.
     let ed = floats(&r["epipolar_distance"]);
     let net = bools(&r["network_inlier_mask"]);

@@ -11,13 +11,14 @@ use crate::arrays;
 use crate::errors::{raise, Kind};
 
 /// The keyword options of the robust stage, by `RobustOptions`' field names.
-pub const OPTION_NAMES: [&str; 9] = [
+pub const OPTION_NAMES: [&str; 10] = [
     "sampson_threshold",
     "confidence",
     "min_iterations",
     "max_iterations",
     "seed",
     "local_optimisation",
+    "sprt",
     "selection_factor",
     "cheirality",
     "prior_floor",
@@ -72,6 +73,7 @@ fn options_on(
                     .map_err(|_| bad_type("a non-negative integer"))?
             }
             "local_optimisation" => opts.local_optimisation = flag()?,
+            "sprt" => opts.sprt = flag()?,
             "selection_factor" => opts.selection_factor = float()?,
             "cheirality" => opts.cheirality = flag()?,
             "prior_floor" => opts.prior_floor = float()?,
@@ -163,7 +165,7 @@ impl PyRobustEstimate {
 /// [0, 1]) weights each correspondence's term in the score (guided MSAC, floored at
 /// `prior_floor`). Options, with the library's defaults: `sampson_threshold=1e-3`,
 /// `confidence=0.9999`, `min_iterations=1000`, `max_iterations=100000`, `seed=0`,
-/// `local_optimisation=True`, `selection_factor=1.0`, `cheirality=True`,
+/// `local_optimisation=True`, `sprt=True`, `selection_factor=1.0`, `cheirality=True`,
 /// `prior_floor=0.1`. Raises `InputError` for unusable input and `GeometryError` when
 /// no model is found.
 #[pyfunction]

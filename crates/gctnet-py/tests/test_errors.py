@@ -229,6 +229,8 @@ def test_robust_essential_errors(xs):
         gctnet.robust_essential(xs, inlier_probability=prior)
     with pytest.raises(errors.InvalidOptionError, match="prior_floor"):
         gctnet.robust_essential(xs, prior_floor=-0.5)
+    with pytest.raises(errors.InvalidOptionError, match="sprt"):
+        gctnet.robust_essential(xs, sprt="no")
 
 
 def test_images_and_sets_that_cannot_be_read_are_named(tmp_path):

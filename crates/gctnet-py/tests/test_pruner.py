@@ -104,6 +104,7 @@ def test_options_reach_the_robust_stage_as_the_cli_flags_do(tmp_path, motorcycle
         "--seed",
         7,
         "--no-local-optimisation",
+        "--no-sprt",
         "--threshold",
         "3e-4",
         "--output",
@@ -111,7 +112,9 @@ def test_options_reach_the_robust_stage_as_the_cli_flags_do(tmp_path, motorcycle
     )
     pruner = gctnet.Pruner(
         epipolar_threshold=3e-4,
-        robust=dict(sampson_threshold=2e-3, seed=7, local_optimisation=False),
+        robust=dict(
+            sampson_threshold=2e-3, seed=7, local_optimisation=False, sprt=False
+        ),
     )
     assert_same_as_cli(pruner.prune(motorcycle), tmp_path / "cli.npz")
 

@@ -677,3 +677,71 @@ fn a_bad_prior_is_an_error_naming_it() {
         }
     );
 }
+
+/// Noise-free correspondences of one pose, then uniform outliers in `[-1, 1]^4`, and
+/// the pose's unit-norm E.
+fn scene_with_outliers(
+    inliers: usize,
+    outliers: usize,
+    seed: u64,
+) -> (Vec<Correspondence>, Matrix3<f64>) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut unit = || rng.random_range(-1.0..1.0);
+    let r = nalgebra::Rotation3::new(Vector3::new(0.1, -0.2, 0.05)).into_inner();
+    let t = Vector3::new(1.0, 0.2, 0.1).normalize();
+    let mut corr = Vec::new();
+    while corr.len() < inliers {
+        let x = Vector3::new(unit(), unit(), 1.0) * (6.0 + 4.0 * unit());
+        let y = r * x + t;
+        if y[2] > 0.5 {
+            corr.push([x[0] / x[2], x[1] / x[2], y[0] / y[2], y[1] / y[2]]);
+        }
+    }
+    corr.extend((0..outliers).map(|_| [unit(), unit(), unit(), unit()]));
+    let e = t.cross_matrix() * r;
+    (corr, e / e.norm())
+}
+
+#[test]
+fn without_sprt_every_candidate_is_scored_and_the_plain_bound_stops_the_search() {
+    // 150 exact inliers among 300: the winner has every inlier (and the rare outlier that
+    // falls within the threshold), and without the SPRT the search stops where the field's
+    // bound says, log(1 - p) / log(1 - w^5) samples (Fischler & Bolles), computed here
+    // from the winner's own inlier share. With the test on, the bound allows for the good
+    // models it may reject, so it is never lower.
+    let (corr, truth) = scene_with_outliers(150, 150, 7);
+    let base = RobustOptions {
+        min_iterations: 1,
+        ..RobustOptions::default()
+    };
+    let plain = RobustOptions {
+        sprt: false,
+        ..base
+    };
+    for seed in 0..4 {
+        let off = robust_essential(&corr, Guidance::default(), &RobustOptions { seed, ..plain })
+            .expect("estimate without SPRT");
+        let on = robust_essential(&corr, Guidance::default(), &RobustOptions { seed, ..base })
+            .expect("estimate with SPRT");
+        for est in [&off, &on] {
+            assert!(
+                dist_up_to_sign(&est.essential, &truth) < 1e-6,
+                "seed {seed}: E off"
+            );
+            assert!(
+                est.num_inliers >= 150,
+                "seed {seed}: {} inliers",
+                est.num_inliers
+            );
+        }
+        let w = off.num_inliers as f64 / corr.len() as f64;
+        let bound = ((1.0f64 - 0.9999).ln() / (1.0 - w.powi(5)).ln()).round() as usize;
+        assert_eq!(off.iterations, bound, "seed {seed}: w = {w}");
+        assert!(
+            on.iterations >= bound,
+            "seed {seed}: {} < {bound}",
+            on.iterations
+        );
+    }
+}
