@@ -56,7 +56,7 @@ pub use error::{
 };
 pub use geometry::{
     robust_essential, robust_fundamental, Guidance, Intrinsics, RobustEstimate, RobustFundamental,
-    RobustOptions,
+    RobustOptions, SprtPolicy,
 };
 pub use model::{
     keep_freed_memory, Architecture, Config, ForwardOutput, GctNet, OaNet, OaNetConfig, Trace,

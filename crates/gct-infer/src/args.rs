@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
-use gctnet::geometry::{Intrinsics, RobustOptions, FUNDAMENTAL_THRESHOLD_PX};
+use gctnet::geometry::{Intrinsics, RobustOptions, SprtPolicy, FUNDAMENTAL_THRESHOLD_PX};
 use gctnet::io::read_npy;
 use gctnet::{Backend, EpipolarModel, Precision, Pruner, PrunerBuilder, Weights};
 
@@ -34,11 +34,13 @@ pub(crate) struct RobustArgs {
     /// winner): plain RANSAC with MSAC scoring.
     #[arg(long)]
     pub(crate) no_local_optimisation: bool,
-    /// No early rejection of candidates by Wald's SPRT: every minimal model is scored on
-    /// all correspondences, and sampling stops by RANSAC's plain confidence bound (more
-    /// accurate at high outlier rates, about twice as slow there; docs/geometry.md).
-    #[arg(long)]
-    pub(crate) no_sprt: bool,
+    /// Which robust searches verify candidates with Wald's SPRT, which rejects most
+    /// wrong models after a few dozen correspondences: guided ones (the network's order
+    /// guides the sampling), always (the fastest), or never (every candidate scored on all
+    /// correspondences; docs/geometry.md). Default: guided for the essential matrix,
+    /// always for the fundamental matrix.
+    #[arg(long, value_enum, value_name = "WHEN")]
+    pub(crate) sprt: Option<SprtArg>,
     /// The least weight, in [0, 1], of a correspondence's term in the guided robust
     /// stage's score: each weighs `F + (1 - F) p`, `p` the network's inlier probability
     /// (docs/geometry.md). 1 ignores the network's probabilities (its order still guides
@@ -55,6 +57,24 @@ pub(crate) struct EpipolarArgs {
     /// given. Default: essential with intrinsics, fundamental without.
     #[arg(long = "model", value_enum, value_name = "MODEL")]
     pub(crate) model: Option<ModelArg>,
+}
+
+/// `--sprt`: [`SprtPolicy`]'s values.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum SprtArg {
+    Guided,
+    Always,
+    Never,
+}
+
+impl From<SprtArg> for SprtPolicy {
+    fn from(arg: SprtArg) -> Self {
+        match arg {
+            SprtArg::Guided => SprtPolicy::Guided,
+            SprtArg::Always => SprtPolicy::Always,
+            SprtArg::Never => SprtPolicy::Never,
+        }
+    }
 }
 
 #[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -151,7 +171,9 @@ impl RobustArgs {
         robust.min_iterations = self.robust_min_iterations;
         robust.max_iterations = self.robust_max_iterations;
         robust.local_optimisation = !self.no_local_optimisation;
-        robust.sprt = !self.no_sprt;
+        if let Some(sprt) = self.sprt {
+            robust.sprt = sprt.into();
+        }
         robust.prior_floor = self.robust_prior_floor;
         robust.seed = seed;
         if !(robust.sampson_threshold > 0.0 && robust.sampson_threshold.is_finite()) {

@@ -110,7 +110,7 @@ fn robust_json(opts: &RobustOptions, stats: Option<RobustStats>) -> Value {
         "min_iterations": opts.min_iterations,
         "max_iterations": opts.max_iterations,
         "local_optimisation": opts.local_optimisation,
-        "sprt": opts.sprt,
+        "sprt": opts.sprt.name(),
         "prior_floor": opts.prior_floor,
         "seed": opts.seed,
         "iterations": stats.as_ref().map(|e| e.iterations),

@@ -935,14 +935,23 @@ fn robust_is_the_default_and_keeps_the_network_fields() {
         unweighted["results"][0]["robust"]["prior_floor"].as_f64(),
         Some(1.0)
     );
-    assert_eq!(r["robust"]["sprt"], true);
-    let unverified = json_of(&[args.as_slice(), &["--no-sprt"]].concat());
+    assert_eq!(r["robust"]["sprt"], "guided");
+    let unverified = json_of(&[args.as_slice(), &["--sprt", "never"]].concat());
     let u = &unverified["results"][0]["robust"];
-    assert_eq!(u["sprt"], false);
+    assert_eq!(u["sprt"], "never");
     assert_eq!(
         unverified["results"][0]["num_inliers"].as_u64().unwrap() as usize,
         count_true(&unverified["results"][0]["inlier_mask"])
     );
+    // The fundamental matrix (pixels without intrinsics) runs the test in every search
+    // unless told otherwise.
+    let px = common::testdata().join("motorcycle/pairs_px.npy");
+    let f_args = [px.to_str().unwrap(), "--pixels", "--weights", &w];
+    let f = json_of(&f_args);
+    assert_eq!(f["results"][0]["model"], "fundamental");
+    assert_eq!(f["results"][0]["robust"]["sprt"], "always");
+    let f = json_of(&[f_args.as_slice(), &["--sprt", "guided"]].concat());
+    assert_eq!(f["results"][0]["robust"]["sprt"], "guided");
     // The network's own decision is still there, under its own name: ed < 1e-4.
     let ed = floats(&r["epipolar_distance"]);
     let net = bools(&r["network_inlier_mask"]);

@@ -229,8 +229,11 @@ def test_robust_essential_errors(xs):
         gctnet.robust_essential(xs, inlier_probability=prior)
     with pytest.raises(errors.InvalidOptionError, match="prior_floor"):
         gctnet.robust_essential(xs, prior_floor=-0.5)
-    with pytest.raises(errors.InvalidOptionError, match="sprt"):
-        gctnet.robust_essential(xs, sprt="no")
+    for bad in ("no", True):
+        with pytest.raises(
+            errors.InvalidOptionError, match='sprt.*"guided", "always" or "never"'
+        ):
+            gctnet.robust_essential(xs, sprt=bad)
 
 
 def test_images_and_sets_that_cannot_be_read_are_named(tmp_path):

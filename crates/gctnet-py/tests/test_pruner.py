@@ -104,7 +104,8 @@ def test_options_reach_the_robust_stage_as_the_cli_flags_do(tmp_path, motorcycle
         "--seed",
         7,
         "--no-local-optimisation",
-        "--no-sprt",
+        "--sprt",
+        "never",
         "--threshold",
         "3e-4",
         "--output",
@@ -113,7 +114,7 @@ def test_options_reach_the_robust_stage_as_the_cli_flags_do(tmp_path, motorcycle
     pruner = gctnet.Pruner(
         epipolar_threshold=3e-4,
         robust=dict(
-            sampson_threshold=2e-3, seed=7, local_optimisation=False, sprt=False
+            sampson_threshold=2e-3, seed=7, local_optimisation=False, sprt="never"
         ),
     )
     assert_same_as_cli(pruner.prune(motorcycle), tmp_path / "cli.npz")

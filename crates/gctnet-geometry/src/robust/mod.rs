@@ -10,7 +10,7 @@
 //! | sampler | `UniformSampler`, or `OrderedSampler` (PROSAC, Chum & Matas 2005) when an order is given ([`Guidance::order`]) |
 //! | minimal solver | Nistér's five-point solver ([`five_point_essentials`], on the stack; `five_point` on a sample of indices) |
 //! | scorer | MSAC on the squared Sampson error, over all N correspondences, truncated at [`RobustOptions::selection_factor`] thresholds, each term weighted by the inlier prior where one is given (guided MSAC, [`Guidance::inlier_probability`]; `Scorer`) |
-//! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences (`Sprt`, Chum & Matas 2008) |
+//! | verification | Wald's SPRT rejects most bad models after a few dozen correspondences (`Sprt`, Chum & Matas 2008), in the searches [`RobustOptions::sprt`] names (by default the guided ones) |
 //! | cheirality | minimal solutions that admit no pose with all five points in front of both cameras are dropped; the best model is chosen with its inliers behind a camera counted as outliers (`sample_in_front`, [`in_front`], [`RobustOptions::cheirality`]) |
 //! | degeneracy | input guards (`check_input`); degenerate samples yield no model |
 //! | local optimisation | LO-RANSAC's inner sampling (`inner`: random halves of the correspondences near each new best minimal model, each fitted and refitted), then Levenberg-Marquardt on the truncated Sampson cost of the correspondences near it, and on the Cauchy cost of the winner's inliers at the end (`local_optimisation`, `final_refinement`, on [`refine_pose`](super::refine_pose)) |
@@ -94,14 +94,9 @@ pub struct RobustOptions {
     pub min_iterations: usize,
     /// Upper bound on the number of minimal samples drawn.
     pub max_iterations: usize,
-    /// Verify candidates with Wald's SPRT (on by default): most wrong models are
-    /// rejected after a few dozen correspondences instead of being scored on all of
-    /// them, and the stopping rule allows for the good ones it rejects. Off, every
-    /// candidate is scored in full and the search stops by the plain RANSAC bound,
-    /// which keeps the noisy good minimal models that the test may reject before local
-    /// optimisation sees them, at about twice the cost where the search runs to
-    /// [`RobustOptions::max_iterations`] (1.9-2.4x on the bundled evaluation sets).
-    pub sprt: bool,
+    /// Which searches verify candidates with Wald's SPRT ([`SprtPolicy`]; by default
+    /// those an inlier order guides, every one for the fundamental matrix).
+    pub sprt: SprtPolicy,
     /// Seed of the sampler; the same seed and input give the same result.
     pub seed: u64,
     /// Refine each promising minimal model on the correspondences near it
@@ -133,12 +128,69 @@ impl Default for RobustOptions {
             confidence: 0.9999,
             min_iterations: 1_000,
             max_iterations: 100_000,
-            sprt: true,
+            sprt: SprtPolicy::Guided,
             seed: 0,
             local_optimisation: true,
             selection_factor: 1.0,
             cheirality: true,
             prior_floor: 0.1,
+        }
+    }
+}
+
+/// Which searches verify their candidates with Wald's SPRT ([`RobustOptions::sprt`]).
+///
+/// With the test, most wrong models are rejected after a few dozen correspondences
+/// instead of being scored on all of them, and the stopping rule allows for the good
+/// ones it rejects; without it, every candidate is scored in full and the search stops
+/// by RANSAC's plain bound. The test assumes that a good model agrees with as many
+/// correspondences as the best one so far; a noisy all-inlier minimal sample, before
+/// local optimisation, agrees with fewer, so the test rejects some good models more often
+/// than its bound says. That costs little where all-inlier samples are common, as when
+/// an inlier order guides the sampling (PROSAC draws them first), and can cost the pose
+/// where they are rare, as in an unguided search at high outlier rates, where one of
+/// them may be the only one drawn. Measured on the bundled evaluation sets
+/// (docs/evaluation.md): unguided, the SPRT halves the time and loses 2 of 320
+/// pair-seeds within 5 degrees on the synthetic set; guided, it saves about a third of
+/// the time at the same accuracy on both sets. The fundamental matrix's defaults
+/// ([`RobustOptions::fundamental`]) run it in every search.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[non_exhaustive]
+pub enum SprtPolicy {
+    /// In a search that an inlier order guides ([`Guidance::order`]), not in an
+    /// unguided one (the default of [`RobustOptions::default`]).
+    #[default]
+    Guided,
+    /// In every search: the fastest (the default of [`RobustOptions::fundamental`]).
+    Always,
+    /// In none: every candidate scored on all correspondences.
+    Never,
+}
+
+impl SprtPolicy {
+    /// Every policy, in the order of [`SprtPolicy::name`]'s list.
+    pub const ALL: [SprtPolicy; 3] = [SprtPolicy::Guided, SprtPolicy::Always, SprtPolicy::Never];
+
+    /// The policy's name: `guided`, `always` or `never`.
+    pub fn name(self) -> &'static str {
+        match self {
+            SprtPolicy::Guided => "guided",
+            SprtPolicy::Always => "always",
+            SprtPolicy::Never => "never",
+        }
+    }
+
+    /// The policy named `name` ([`SprtPolicy::name`]), if any.
+    pub fn from_name(name: &str) -> Option<SprtPolicy> {
+        SprtPolicy::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// Whether a search verifies with the SPRT, given whether an order guides it.
+    pub fn applies(self, guided: bool) -> bool {
+        match self {
+            SprtPolicy::Guided => guided,
+            SprtPolicy::Always => true,
+            SprtPolicy::Never => false,
         }
     }
 }
@@ -171,10 +223,13 @@ pub const FUNDAMENTAL_THRESHOLD_PX: f64 = 1.0;
 impl RobustOptions {
     /// The defaults for [`robust_fundamental`] on pixel coordinates: those of
     /// [`RobustOptions::default`] with `sampson_threshold` =
-    /// [`FUNDAMENTAL_THRESHOLD_PX`].
+    /// [`FUNDAMENTAL_THRESHOLD_PX`] and the SPRT in every search
+    /// ([`SprtPolicy::Always`]): unguided, F's search without it was better on one bundled
+    /// set and worse on the other (docs/evaluation.md), at 1.5-2x the time.
     pub fn fundamental() -> Self {
         Self {
             sampson_threshold: FUNDAMENTAL_THRESHOLD_PX,
+            sprt: SprtPolicy::Always,
             ..Self::default()
         }
     }
@@ -209,7 +264,8 @@ fn check_options(opts: &RobustOptions) -> Result<(), GeometryError> {
 /// Robust essential matrix and pose of camera-normalised correspondences: LO-RANSAC
 /// (Chum, Matas & Kittler, 2003) on Nistér's five-point solver.
 ///
-/// Each minimal sample's solutions are verified (SPRT) and scored (MSAC) on all
+/// Each minimal sample's solutions are verified (SPRT, in the searches that
+/// [`RobustOptions::sprt`] names) and scored (MSAC) on all
 /// correspondences; every solution with more inliers or a lower score than all earlier
 /// minimal solutions is refined at once by local optimisation, and the better of it and
 /// its refinement replaces the best model where it beats it. The search stops when the
@@ -280,6 +336,7 @@ fn search<P: Estimator>(
         opts.seed,
         guidance.weights(opts.prior_floor),
     );
+    let verify = opts.sprt.applies(guidance.order.is_some());
     let mut sprt = Sprt::new(P::MODEL_COST);
     let mut best: Option<Model> = None;
     // Local optimisation runs on a minimal model with more inliers than every earlier
@@ -331,7 +388,7 @@ fn search<P: Estimator>(
             let best = best.as_ref().expect("just set");
             // Without a best model's inlier share the test never rejects: every candidate
             // is scored in full, and the bound below is RANSAC's own.
-            if opts.sprt {
+            if verify {
                 sprt.set_epsilon(best.inliers as f64 / corr.len() as f64);
             }
             needed = iterations_needed_sprt(

@@ -713,10 +713,11 @@ fn without_sprt_every_candidate_is_scored_and_the_plain_bound_stops_the_search()
     let (corr, truth) = scene_with_outliers(150, 150, 7);
     let base = RobustOptions {
         min_iterations: 1,
+        sprt: SprtPolicy::Always,
         ..RobustOptions::default()
     };
     let plain = RobustOptions {
-        sprt: false,
+        sprt: SprtPolicy::Never,
         ..base
     };
     for seed in 0..4 {
@@ -744,4 +745,50 @@ fn without_sprt_every_candidate_is_scored_and_the_plain_bound_stops_the_search()
             on.iterations
         );
     }
+}
+
+#[test]
+fn by_default_only_a_guided_search_runs_the_sprt() {
+    // The default policy is `Never` without an order and `Always` with one: the whole
+    // estimate equals that policy's, bit for bit, and differs from the other's (the
+    // SPRT's allowance for rejected good models changes the stopping bound).
+    let (corr, _) = scene_with_outliers(150, 150, 11);
+    let order: Vec<f64> = (0..corr.len())
+        .map(|i| if i < 150 { 1.0 } else { 0.0 } + 0.01 * ((i * 37) % 101) as f64)
+        .collect();
+    let opts = |sprt| RobustOptions {
+        min_iterations: 1,
+        sprt,
+        ..RobustOptions::default()
+    };
+    assert_eq!(RobustOptions::default().sprt, SprtPolicy::Guided);
+    assert_eq!(RobustOptions::fundamental().sprt, SprtPolicy::Always);
+    for (guidance, runs) in [
+        (Guidance::default(), SprtPolicy::Never),
+        (Guidance::order(&order), SprtPolicy::Always),
+    ] {
+        let guided = guidance.order.is_some();
+        let estimate =
+            |policy| robust_essential(&corr, guidance, &opts(policy)).expect("robust estimate");
+        let (default, always, never) = (
+            estimate(SprtPolicy::Guided),
+            estimate(SprtPolicy::Always),
+            estimate(SprtPolicy::Never),
+        );
+        assert_ne!(always, never, "guided {guided}: the policy changes nothing");
+        let expected = if runs == SprtPolicy::Always {
+            &always
+        } else {
+            &never
+        };
+        assert_eq!(
+            &default, expected,
+            "guided {guided}: the default is not {runs:?}"
+        );
+        assert!(SprtPolicy::Guided.applies(guided) == (runs == SprtPolicy::Always));
+    }
+    for policy in SprtPolicy::ALL {
+        assert_eq!(SprtPolicy::from_name(policy.name()), Some(policy));
+    }
+    assert_eq!(SprtPolicy::from_name("sometimes"), None);
 }

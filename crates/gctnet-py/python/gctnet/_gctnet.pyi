@@ -1,7 +1,7 @@
 """Type stubs of the native module `gctnet._gctnet` (re-exported by `gctnet`)."""
 
 from os import PathLike
-from typing import Optional, Sequence, Tuple, Union
+from typing import Literal, Optional, Sequence, Tuple, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -174,7 +174,7 @@ def robust_essential(
     max_iterations: int = 100000,
     seed: int = 0,
     local_optimisation: bool = True,
-    sprt: bool = True,
+    sprt: Literal["guided", "always", "never"] = "guided",
     selection_factor: float = 1.0,
     cheirality: bool = True,
     prior_floor: float = 0.1,
@@ -190,7 +190,7 @@ def robust_fundamental(
     max_iterations: int = 100000,
     seed: int = 0,
     local_optimisation: bool = True,
-    sprt: bool = True,
+    sprt: Literal["guided", "always", "never"] = "always",
     selection_factor: float = 1.0,
     cheirality: bool = True,
     prior_floor: float = 0.1,
