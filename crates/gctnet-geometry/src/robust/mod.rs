@@ -151,8 +151,8 @@ impl Default for RobustOptions {
 /// where they are rare, as in an unguided search at high outlier rates, where one of
 /// them may be the only one drawn. Measured on the bundled evaluation sets
 /// (docs/evaluation.md): unguided, the SPRT halves the time and loses 2 of 320
-/// pair-seeds within 5 degrees on the synthetic set; guided, it saves about a third of
-/// the time at the same accuracy on both sets. The fundamental matrix's defaults
+/// pair-seeds within 5 degrees on the synthetic set; guided, it leaves mAP@5 and mAP@10
+/// unchanged on both sets and saves 37 % of the time on the real one. The fundamental matrix's defaults
 /// ([`RobustOptions::fundamental`]) run it in every search.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[non_exhaustive]
