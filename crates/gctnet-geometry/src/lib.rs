@@ -54,7 +54,7 @@ pub use pose::{
 pub use refine::{refine_pose, Loss, RefineOptions, RefinedPose, MIN_REFINE_POINTS};
 pub use robust::{
     essential_from_fundamental, robust_essential, robust_fundamental, Guidance, RobustEstimate,
-    RobustFundamental, RobustOptions, SprtPolicy, FUNDAMENTAL_THRESHOLD_PX,
+    RobustFundamental, RobustOptions, SprtPolicy, FUNDAMENTAL_THRESHOLD_PX, SELECTION_FACTOR,
 };
 pub use solutions::MinimalSolutions;
 

@@ -171,7 +171,7 @@ impl PyRobustEstimate {
 /// [0, 1]) weights each correspondence's term in the score (guided MSAC, floored at
 /// `prior_floor`). Options, with the library's defaults: `sampson_threshold=1e-3`,
 /// `confidence=0.9999`, `min_iterations=1000`, `max_iterations=100000`, `seed=0`,
-/// `local_optimisation=True`, `sprt="guided"`, `selection_factor=1.0`, `cheirality=True`,
+/// `local_optimisation=True`, `sprt="guided"`, `selection_factor=1.15`, `cheirality=True`,
 /// `prior_floor=0.1`. Raises `InputError` for unusable input and `GeometryError` when
 /// no model is found.
 #[pyfunction]
@@ -320,7 +320,7 @@ impl PyRobustFundamental {
 /// `(u1, v1, u2, v2)`): LO-RANSAC on the seven-point solver with DEGENSAC's plane test,
 /// without the network. `scores` and `inlier_probability` guide the search as for
 /// `robust_essential`. Options as for `robust_essential`, with `sampson_threshold=1.0`
-/// in pixels and `sprt="always"` by default. Raises `InputError` for unusable input and `GeometryError`
+/// in pixels, `sprt="always"` and `selection_factor=1.0` by default. Raises `InputError` for unusable input and `GeometryError`
 /// when no model is found (exactly planar input among them).
 #[pyfunction]
 #[pyo3(signature = (px, scores=None, inlier_probability=None, **options))]

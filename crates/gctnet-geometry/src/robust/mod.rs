@@ -108,6 +108,8 @@ pub struct RobustOptions {
     /// true inliers a little beyond the threshold still favour the model they fit
     /// (the idea of MAGSAC's marginalisation over the noise scale). The inlier mask,
     /// the stopping rule and [`RobustEstimate::score`] use `sampson_threshold` itself.
+    /// E's default, [`SELECTION_FACTOR`], and F's 1 ([`RobustOptions::fundamental`])
+    /// are measured (docs/evaluation.md).
     pub selection_factor: f64,
     /// Use cheirality in the search ([`oriented_epipolar`], [`in_front`]; on by default): drop minimal-sample solutions that
     /// violate the oriented epipolar constraint on their five points, and choose the
@@ -131,7 +133,7 @@ impl Default for RobustOptions {
             sprt: SprtPolicy::Guided,
             seed: 0,
             local_optimisation: true,
-            selection_factor: 1.0,
+            selection_factor: SELECTION_FACTOR,
             cheirality: true,
             prior_floor: 0.1,
         }
@@ -150,9 +152,9 @@ impl Default for RobustOptions {
 /// an inlier order guides the sampling (PROSAC draws them first), and can cost the pose
 /// where they are rare, as in an unguided search at high outlier rates, where one of
 /// them may be the only one drawn. Measured on the bundled evaluation sets
-/// (docs/evaluation.md): unguided, the SPRT halves the time and loses 2 of 320
-/// pair-seeds within 5 degrees on the synthetic set; guided, it leaves mAP@5 and mAP@10
-/// unchanged on both sets and saves 37 % of the time on the real one. The fundamental matrix's defaults
+/// (docs/evaluation.md): unguided, the SPRT halves the time and costs 0.012 mAP@5 on
+/// the synthetic set; guided, it leaves mAP@5 unchanged on the real set and 0.003
+/// lower on the synthetic one, and saves 41-48 % of the time. The fundamental matrix's defaults
 /// ([`RobustOptions::fundamental`]) run it in every search.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 #[non_exhaustive]
@@ -195,6 +197,18 @@ impl SprtPolicy {
     }
 }
 
+/// The default [`RobustOptions::selection_factor`] of the essential matrix's search.
+///
+/// At a threshold near the noise level (1e-3 normalised is about a pixel at a focal of
+/// 1000) a good share of the true inliers lie beyond it (a third in the robust test
+/// cases, at a pixel of noise), and where two nearby models are about as good, a
+/// truncation at the threshold itself chooses between them by the few correspondences
+/// on its edge; a slightly looser one lets those just beyond it take part. Measured on
+/// the bundled sets (docs/evaluation.md), mAP@5 of robust estimation alone: 0.631 at
+/// 1 and 1.1, 0.650 at 1.15, 0.653 at 1.25 on the synthetic set, 0.750 at 1 and 1.15 on
+/// the real one; much looser truncations let the outliers near a wrong model favour it.
+pub const SELECTION_FACTOR: f64 = 1.15;
+
 /// The outcome of [`robust_essential`].
 #[derive(Debug, Clone, PartialEq)]
 #[non_exhaustive]
@@ -223,13 +237,16 @@ pub const FUNDAMENTAL_THRESHOLD_PX: f64 = 1.0;
 impl RobustOptions {
     /// The defaults for [`robust_fundamental`] on pixel coordinates: those of
     /// [`RobustOptions::default`] with `sampson_threshold` =
-    /// [`FUNDAMENTAL_THRESHOLD_PX`] and the SPRT in every search
+    /// [`FUNDAMENTAL_THRESHOLD_PX`], the SPRT in every search
     /// ([`SprtPolicy::Always`]): unguided, F's search without it was better on one bundled
-    /// set and worse on the other (docs/evaluation.md), at 1.5-2x the time.
+    /// set and worse on the other (docs/evaluation.md), at 1.5-2x the time; and the
+    /// score truncated at the threshold itself (`selection_factor` 1): at E's 1.15,
+    /// F's mAP@5 fell on the synthetic set and stayed level on the real one.
     pub fn fundamental() -> Self {
         Self {
             sampson_threshold: FUNDAMENTAL_THRESHOLD_PX,
             sprt: SprtPolicy::Always,
+            selection_factor: 1.0,
             ..Self::default()
         }
     }

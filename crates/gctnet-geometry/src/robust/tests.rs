@@ -202,15 +202,11 @@ fn robust_pose_within_one_degree_up_to_80_percent_outliers() {
         );
         println!("{share:>4} %  {o:>10.2}  {r:>6.2}  {a:>13.2}  {p:>7.2}");
         // Every case up to 50 % outliers; at 80 % (where both OpenCV estimators find
-        // none within a degree) at least half; never below OpenCV at any share; and
-        // PoseLib's share up to 50 %, within one case of it (a tenth) at 80 %: there,
-        // at a threshold equal to the noise, a search can end in one of several nearby
-        // minima of the truncated cost (over seeds 0-4, PoseLib has 48 of 50 runs
-        // within a degree, ours 47).
+        // none within a degree) at least half; never below OpenCV or PoseLib at any
+        // share.
         let floor = if *share <= 50 { 1.0 } else { 0.5 };
-        let poselib_floor = if *share <= 50 { p } else { p - 0.1 - 1e-9 };
         assert!(
-            o >= floor && o >= r.max(a) && o >= poselib_floor,
+            o >= floor && o >= r.max(a) && o >= p,
             "{share} % outliers: {o:.2} within 1 degree (OpenCV {r:.2} / {a:.2}, PoseLib {p:.2})"
         );
     }
@@ -763,6 +759,7 @@ fn by_default_only_a_guided_search_runs_the_sprt() {
     };
     assert_eq!(RobustOptions::default().sprt, SprtPolicy::Guided);
     assert_eq!(RobustOptions::fundamental().sprt, SprtPolicy::Always);
+    assert_eq!(RobustOptions::fundamental().selection_factor, 1.0);
     for (guidance, runs) in [
         (Guidance::default(), SprtPolicy::Never),
         (Guidance::order(&order), SprtPolicy::Always),

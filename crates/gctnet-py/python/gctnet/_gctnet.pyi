@@ -175,7 +175,7 @@ def robust_essential(
     seed: int = 0,
     local_optimisation: bool = True,
     sprt: Literal["guided", "always", "never"] = "guided",
-    selection_factor: float = 1.0,
+    selection_factor: float = 1.15,
     cheirality: bool = True,
     prior_floor: float = 0.1,
 ) -> RobustEstimate: ...
